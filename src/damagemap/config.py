@@ -1,0 +1,298 @@
+"""One typed settings tree with documented defaults.
+
+Every threshold the method uses lives here, grouped by stage. Values come from the defaults
+below, then an optional TOML file (same section and key names), then CLI overrides
+(``--set section.key=value`` or a command's own flags). A run writes the settings it used to
+``OUT/config.toml``; each stage's completion marker stores the hash of its own section so a
+changed setting redoes that stage and the ones after it.
+
+Each section validates itself in ``__post_init__`` (like COLMAP's options ``Check()``), so a
+bad TOML value is reported with its name instead of failing deep inside a stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from damagemap.errors import ConfigError
+
+
+def _check(cond: bool, message: str) -> None:
+    if not cond:
+        raise ConfigError(message)
+
+
+@dataclass
+class IngestSettings:
+    """Reading photos and their GPS tags."""
+
+    #: File extensions (case-insensitive) treated as photos.
+    extensions: list[str] = field(default_factory=lambda: [".jpg", ".jpeg", ".tif", ".tiff"])
+    #: Search sub-folders too.
+    recursive: bool = True
+    #: Skip photos whose bytes repeat an earlier photo (same SHA-256).
+    skip_duplicates: bool = True
+
+    def __post_init__(self) -> None:
+        _check(len(self.extensions) > 0, "ingest.extensions must not be empty")
+
+
+@dataclass
+class GeoreferenceSettings:
+    """Structure from motion with GPS priors, the upright ground plane and homographies."""
+
+    #: Photos are downscaled so their long side is at most this many pixels for SIFT.
+    sift_max_image_size: int = 1600
+    #: Maximum SIFT features per photo.
+    sift_max_num_features: int = 8192
+    #: Pair each photo with this many following photos in capture order.
+    sequential_overlap: int = 8
+    #: GPS pairing radius = factor x (altitude above ground x tan(half field of view) + ground range
+    #: of an oblique view); oblique photos see far, so a fixed 100-150 m radius misses pairs.
+    gps_radius_factor: float = 1.5
+    #: Never pair photos farther apart than this (metres), whatever the altitude.
+    gps_radius_max_m: float = 3000.0
+    #: At most this many GPS neighbours per photo.
+    gps_max_neighbors: int = 20
+    #: Assumed horizontal / vertical GPS error (1 sigma, metres) for the position priors.
+    gps_sigma_horizontal_m: float = 4.0
+    gps_sigma_vertical_m: float = 8.0
+    #: Ground height (metres, same datum as the EXIF altitude) when neither SfM nor a DEM gives it;
+    #: None = estimate from the reconstruction.
+    ground_elevation_m: float | None = None
+    #: "incremental" (COLMAP's default, robust) or "global" (GLOMAP-style, faster on long flights).
+    mapper: Literal["incremental", "global"] = "incremental"
+    #: A track is near-collinear when the ratio of the 2nd to 1st principal axis of the GPS
+    #: positions is below this; then the roll about the flight line is fixed by the ground plane.
+    collinearity_ratio: float = 0.1
+    #: RANSAC inlier distance (metres) for the ground plane fit to the 3D points.
+    plane_ransac_threshold_m: float = 2.0
+    #: RANSAC reprojection threshold (pixels, full resolution) for the per-photo homography.
+    homography_ransac_px: float = 8.0
+    #: Keep a photo when at least this share of its 2D-3D correspondences are homography inliers.
+    min_inlier_ratio: float = 0.2
+    #: Minimum number of 2D-3D correspondences to fit a homography at all.
+    min_correspondences: int = 12
+    #: gamma_area: footprints larger than this (km2) are filtered (paper's final choice: 5).
+    max_footprint_area_km2: float = 5.0
+    #: gamma_aspect: footprints whose minimum rotated rectangle is more elongated are filtered.
+    max_footprint_aspect: float = 4.0
+    #: "drop" photos whose border crosses the horizon (the paper) or "clip" them below
+    #: ``clip_min_depression_deg`` and within ``clip_max_range_m``.
+    horizon: Literal["drop", "clip"] = "drop"
+    clip_min_depression_deg: float = 10.0
+    clip_max_range_m: float = 3000.0
+    #: Optional DEM GeoTIFF (any CRS) used instead of the fitted plane.
+    dem: str | None = None
+    #: Threads for COLMAP (-1 = all cores).
+    num_threads: int = -1
+    #: Random seed for RANSAC and COLMAP.
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        _check(self.sift_max_image_size >= 200, "georeference.sift_max_image_size must be >= 200")
+        _check(0.0 <= self.min_inlier_ratio <= 1.0, "georeference.min_inlier_ratio must be in [0, 1]")
+        _check(self.max_footprint_area_km2 > 0, "georeference.max_footprint_area_km2 must be > 0")
+        _check(self.max_footprint_aspect >= 1, "georeference.max_footprint_aspect must be >= 1")
+        _check(self.homography_ransac_px > 0, "georeference.homography_ransac_px must be > 0")
+        _check(self.gps_sigma_horizontal_m > 0, "georeference.gps_sigma_horizontal_m must be > 0")
+        _check(self.gps_sigma_vertical_m > 0, "georeference.gps_sigma_vertical_m must be > 0")
+        _check(self.mapper in ("incremental", "global"), "georeference.mapper: incremental|global")
+        _check(self.horizon in ("drop", "clip"), "georeference.horizon must be drop or clip")
+        _check(0 < self.collinearity_ratio < 1, "georeference.collinearity_ratio must be in (0, 1)")
+
+
+@dataclass
+class DetectSettings:
+    """Flood classification and class activation maps."""
+
+    #: Model file (.safetensors with a .json beside it); "default" = the shipped FloodNet model.
+    model: str = "default"
+    #: Photos are resized (keeping aspect ratio) so the long side is this many pixels.
+    long_side: int = 448
+    batch_size: int = 4
+    #: Probability above which a photo counts as damaged; None = the model's own threshold.
+    threshold: float | None = None
+    #: CAM threshold: pixels with M_c >= this are damage (the paper uses 0).
+    cam_threshold: float = 0.0
+    #: Polygons smaller than this share of the photo area are specks and dropped.
+    min_polygon_area_fraction: float = 0.001
+    #: Douglas-Peucker tolerance (pixels, full resolution) for traced polygons.
+    simplify_tolerance_px: float = 2.0
+    #: "auto" (CUDA when present), "cpu" or "cuda".
+    device: str = "auto"
+    #: Write CAM overlay images (OUT/cam/NAME.jpg).
+    write_overlays: bool = True
+
+    def __post_init__(self) -> None:
+        _check(self.long_side >= 64, "detect.long_side must be >= 64")
+        _check(self.batch_size >= 1, "detect.batch_size must be >= 1")
+        _check(
+            self.threshold is None or 0.0 <= self.threshold <= 1.0,
+            "detect.threshold must be in [0, 1]",
+        )
+        _check(self.device in ("auto", "cpu", "cuda"), "detect.device must be auto, cpu or cuda")
+
+
+@dataclass
+class LocalizeSettings:
+    """Mapping damage polygons to the ground."""
+
+    #: Clip projected polygons to the photo's footprint.
+    clip_to_footprint: bool = True
+    #: Vote levels written as extra layers: regions seen as damage by >= k photos.
+    votes_levels: list[int] = field(default_factory=lambda: [1, 2, 3])
+
+    def __post_init__(self) -> None:
+        _check(all(k >= 1 for k in self.votes_levels), "localize.votes_levels must be >= 1")
+
+
+@dataclass
+class EvaluateSettings:
+    """Scoring against a reference extent, and the paper's gamma sensitivity grid."""
+
+    grid_area_km2: list[float] = field(default_factory=lambda: [1.0, 2.5, 5.0, 10.0])
+    grid_aspect: list[float] = field(default_factory=lambda: [2.0, 3.0, 4.0, 5.0])
+
+    def __post_init__(self) -> None:
+        _check(len(self.grid_area_km2) > 0, "evaluate.grid_area_km2 must not be empty")
+        _check(len(self.grid_aspect) > 0, "evaluate.grid_aspect must not be empty")
+
+
+@dataclass
+class Settings:
+    """All settings of a run."""
+
+    ingest: IngestSettings = field(default_factory=IngestSettings)
+    georeference: GeoreferenceSettings = field(default_factory=GeoreferenceSettings)
+    detect: DetectSettings = field(default_factory=DetectSettings)
+    localize: LocalizeSettings = field(default_factory=LocalizeSettings)
+    evaluate: EvaluateSettings = field(default_factory=EvaluateSettings)
+
+    # -- loading -----------------------------------------------------------------------------
+    @classmethod
+    def load(cls, toml_path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Settings:
+        """Defaults, then the TOML file, then ``overrides`` (``{"section.key": value}``)."""
+        data: dict[str, Any] = {}
+        if toml_path is not None:
+            path = Path(toml_path)
+            try:
+                data = tomllib.loads(path.read_text(encoding="utf-8"))
+            except FileNotFoundError:
+                raise ConfigError(f"settings file not found: {path}") from None
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"invalid TOML in {path}: {exc}") from None
+        for dotted, value in (overrides or {}).items():
+            section, _, key = dotted.partition(".")
+            if not key:
+                raise ConfigError(f"override {dotted!r} must look like section.key")
+            data.setdefault(section, {})[key] = value
+        return _build(cls, data, "")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_toml(self) -> str:
+        import tomli_w
+
+        # TOML has no null: leave unset optional values out (they fall back to the default).
+        return tomli_w.dumps(_drop_none(self.to_dict()))
+
+    def section_hash(self, section: str) -> str:
+        """Stable hash of one section, recorded in stage markers."""
+        return hash_jsonable(dataclasses.asdict(getattr(self, section)))
+
+
+def hash_jsonable(value: Any) -> str:
+    blob = json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _drop_none(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: (_drop_none(v) if isinstance(v, dict) else v) for k, v in d.items() if v is not None}
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """Parse ``section.key=value`` where value is TOML (bare words are taken as strings)."""
+    key, sep, raw = text.partition("=")
+    if not sep:
+        raise ConfigError(f"--set expects section.key=value, got {text!r}")
+    try:
+        value = tomllib.loads(f"v = {raw}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = raw
+    return key.strip(), value
+
+
+def _build(cls: type, data: dict[str, Any], prefix: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{prefix.rstrip('.') or 'settings'} must be a table")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(
+            f"unknown setting {prefix}{unknown[0]} (known: {', '.join(sorted(names))})"
+        )
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if dataclasses.is_dataclass(hint):
+            kwargs[name] = _build(hint, value, f"{prefix}{name}.")  # type: ignore[arg-type]
+        else:
+            kwargs[name] = _coerce(value, hint, f"{prefix}{name}")
+    try:
+        return cls(**kwargs)
+    except TypeError as exc:
+        raise ConfigError(f"{prefix.rstrip('.')}: {exc}") from None
+
+
+def _coerce(value: Any, hint: Any, name: str) -> Any:
+    """Check a TOML/CLI value against a type hint; ints are accepted for floats."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce(value, arg, name)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if errors else f"{name}: bad value {value!r}")
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{name} must be one of {', '.join(map(str, args))}, got {value!r}")
+        return value
+    if origin is list:
+        if not isinstance(value, list):
+            raise ConfigError(f"{name} must be a list, got {value!r}")
+        return [_coerce(v, args[0], f"{name}[]") for v in value]
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{name} must be a number, got {value!r}")
+        return float(value)
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{name} must be an integer, got {value!r}")
+        return value
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{name} must be true or false, got {value!r}")
+        return value
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{name} must be a string, got {value!r}")
+        return value
+    return value

@@ -1,0 +1,221 @@
+"""Stage order, caching and resume for ``damagemap run`` and the single-stage commands.
+
+Every stage is a plain function ``stage(work, ...) -> dict`` (a JSON-able summary) living in
+the module named after the method's part. :func:`run_stage` wraps it: it computes the stage
+key (its settings + inputs + the keys of the stages it depends on), skips the stage when a
+completion marker with the same key exists, and otherwise runs it and writes the marker last,
+so a process killed mid-stage simply redoes that stage on the next run.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from damagemap.config import Settings, hash_jsonable
+from damagemap.errors import InputError
+from damagemap.progress import log
+from damagemap.workdir import WorkDir
+
+
+@dataclass
+class StageResult:
+    stage: str
+    skipped: bool
+    summary: dict[str, Any]
+    seconds: float
+
+
+def run_stage(
+    work: WorkDir,
+    stage: str,
+    own_key: Any,
+    func: Callable[[], dict[str, Any]],
+    force: bool = False,
+) -> StageResult:
+    """Run ``func`` unless ``stage`` already finished with the same key."""
+    key = work.stage_key(stage, hash_jsonable(own_key))
+    if force:
+        work.invalidate(stage)
+    elif work.is_done(stage, key):
+        marker = work.marker(stage) or {}
+        log.info("%s: up to date, skipped (use --force %s to redo)", stage, stage)
+        return StageResult(stage, True, marker.get("summary", {}), 0.0)
+    # Downstream results are stale once this stage reruns.
+    work.invalidate(stage)
+    start = time.perf_counter()
+    summary = func()
+    seconds = time.perf_counter() - start
+    work.mark_done(stage, key, {**summary, "seconds": round(seconds, 3)})
+    return StageResult(stage, False, summary, seconds)
+
+
+def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
+    """SHA-256 of a file's bytes (identifies models and detection files in stage keys)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def folder_signature(images_dir: Path, extensions: list[str]) -> list[tuple[str, int, int]]:
+    """(relative path, size, mtime) of every candidate photo: a cheap 'did the input change'."""
+    exts = {e.lower() for e in extensions}
+    out = []
+    for p in sorted(images_dir.rglob("*")):
+        if p.is_file() and p.suffix.lower() in exts:
+            st = p.stat()
+            out.append((p.relative_to(images_dir).as_posix(), st.st_size, int(st.st_mtime)))
+    return out
+
+
+def record_inputs(work: WorkDir, settings: Settings, **inputs: Any) -> None:
+    """Write ``config.toml`` (settings used) and merge ``run.json`` (input paths)."""
+    work.write_text(work.config_toml, settings.to_toml())
+    current = work.read_json(work.run_json) if work.run_json.exists() else {}
+    current.update({k: (str(v) if isinstance(v, Path) else v) for k, v in inputs.items() if v is not None})
+    work.write_json(work.run_json, current)
+
+
+def recorded_images_dir(work: WorkDir) -> Path:
+    """The photo folder a previous stage of this run used."""
+    if work.run_json.exists():
+        value = work.read_json(work.run_json).get("images_dir")
+        if value:
+            return Path(value)
+    raise InputError(f"{work.root} has no recorded photo folder: run 'damagemap run IMAGES_DIR --out {work.root}' first")
+
+
+# -- the stages ---------------------------------------------------------------------------
+
+
+def stage_ingest(
+    work: WorkDir,
+    images_dir: Path,
+    settings: Settings,
+    ladi_metadata: Path | None = None,
+    force: bool = False,
+) -> StageResult:
+    from damagemap import ingest
+
+    images_dir = Path(images_dir).resolve()
+    if not images_dir.is_dir():
+        raise InputError(f"photo folder not found: {images_dir}")
+    record_inputs(work, settings, images_dir=images_dir, ladi_metadata=ladi_metadata)
+    own = {
+        "settings": settings.section_hash("ingest"),
+        "folder": str(images_dir),
+        "files": folder_signature(images_dir, settings.ingest.extensions),
+        "ladi": file_digest(ladi_metadata) if ladi_metadata else None,
+    }
+    return run_stage(
+        work,
+        "ingest",
+        own,
+        lambda: ingest.ingest(images_dir, work, settings.ingest, ladi_metadata=ladi_metadata),
+        force,
+    )
+
+
+def stage_georeference(work: WorkDir, images_dir: Path, settings: Settings, force: bool = False) -> StageResult:
+    from damagemap.georeference import georeference
+
+    own = {"settings": settings.section_hash("georeference")}
+    return run_stage(
+        work,
+        "georeference",
+        own,
+        lambda: georeference(work, Path(images_dir), settings.georeference),
+        force,
+    )
+
+
+def stage_detect(
+    work: WorkDir,
+    images_dir: Path,
+    settings: Settings,
+    detections: Path | None = None,
+    force: bool = False,
+) -> StageResult:
+    """Run the classifier, or take a ``detections.json`` from any other detector."""
+    from damagemap import detect
+
+    if detections is not None:
+        detections = Path(detections).resolve()
+        if not detections.is_file():
+            raise InputError(f"detections file not found: {detections}")
+        record_inputs(work, settings, detections=detections)
+        own: dict[str, Any] = {"detections": file_digest(detections)}
+        return run_stage(
+            work, "detect", own, lambda: detect.import_detections(work, detections, images_dir), force
+        )
+    model_path = detect.resolve_model_path(settings.detect.model)
+    own = {"settings": settings.section_hash("detect"), "model": file_digest(model_path)}
+    return run_stage(work, "detect", own, lambda: detect.detect(work, Path(images_dir), settings.detect), force)
+
+
+def stage_localize(work: WorkDir, settings: Settings, force: bool = False) -> StageResult:
+    from damagemap import localize
+
+    own = {"settings": settings.section_hash("localize")}
+    return run_stage(work, "localize", own, lambda: localize.localize(work, settings.localize), force)
+
+
+def stage_evaluate(
+    work: WorkDir,
+    settings: Settings,
+    reference: Path,
+    boundary: Path | None = None,
+    force: bool = False,
+) -> StageResult:
+    from damagemap import evaluate
+
+    reference = Path(reference).resolve()
+    own = {
+        "settings": settings.section_hash("evaluate"),
+        "reference": file_digest(reference) if reference.is_file() else str(reference),
+        "boundary": (file_digest(boundary) if Path(boundary).is_file() else str(boundary)) if boundary else None,
+    }
+    record_inputs(work, settings, reference=reference, boundary=Path(boundary).resolve() if boundary else None)
+    return run_stage(
+        work,
+        "evaluate",
+        own,
+        lambda: evaluate.evaluate(work, reference, boundary, settings.evaluate),
+        force,
+    )
+
+
+def stage_report(work: WorkDir, settings: Settings, force: bool = False) -> StageResult:
+    from damagemap import report
+
+    evaluated = work.marker("evaluate")
+    own = {"evaluated": (evaluated or {}).get("key")}
+    return run_stage(work, "report", own, lambda: report.write_report(work), force)
+
+
+def run_all(
+    work: WorkDir,
+    images_dir: Path,
+    settings: Settings,
+    detections: Path | None = None,
+    ladi_metadata: Path | None = None,
+    reference: Path | None = None,
+    boundary: Path | None = None,
+    force: set[str] | None = None,
+) -> list[StageResult]:
+    """ingest -> detect, georeference -> localize -> (evaluate) -> report."""
+    force = force or set()
+    results = [stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)]
+    results.append(stage_detect(work, images_dir, settings, detections, "detect" in force))
+    results.append(stage_georeference(work, images_dir, settings, "georeference" in force))
+    results.append(stage_localize(work, settings, "localize" in force))
+    if reference is not None:
+        results.append(stage_evaluate(work, settings, reference, boundary, "evaluate" in force))
+    results.append(stage_report(work, settings, "report" in force))
+    return results
