@@ -43,6 +43,11 @@ class IngestSettings:
 
     def __post_init__(self) -> None:
         _check(len(self.extensions) > 0, "ingest.extensions must not be empty")
+        # A leading dot keeps the scan and the stage key's folder signature in agreement.
+        _check(
+            all(len(e) > 1 and e.startswith(".") for e in self.extensions),
+            "ingest.extensions must look like .jpg (with the dot)",
+        )
 
 
 @dataclass
@@ -96,9 +101,23 @@ class GeoreferenceSettings:
     num_threads: int = -1
     #: Random seed for RANSAC and COLMAP.
     seed: int = 0
+    #: Smallest connected model (registered photos) the mapper keeps; smaller ones are dropped.
+    min_model_size: int = 3
+    #: Well-spread tracks get the full GPS similarity; when it leaves the fitted ground plane
+    #: tilted more than this (degrees), the upright correction is used instead.
+    max_plane_tilt_deg: float = 10.0
+    #: After georegistration, refine with a pose-prior bundle adjustment (GPS priors), then
+    #: re-impose the vertical up-vector.
+    refine_bundle_adjustment: bool = True
 
     def __post_init__(self) -> None:
         _check(self.sift_max_image_size >= 200, "georeference.sift_max_image_size must be >= 200")
+        _check(self.min_model_size >= 2, "georeference.min_model_size must be >= 2")
+        _check(0 < self.max_plane_tilt_deg < 90, "georeference.max_plane_tilt_deg must be in (0, 90)")
+        _check(self.plane_ransac_threshold_m > 0, "georeference.plane_ransac_threshold_m must be > 0")
+        _check(self.min_correspondences >= 4, "georeference.min_correspondences must be >= 4")
+        _check(0 < self.clip_min_depression_deg < 90, "georeference.clip_min_depression_deg must be in (0, 90)")
+        _check(self.clip_max_range_m > 0, "georeference.clip_max_range_m must be > 0")
         _check(0.0 <= self.min_inlier_ratio <= 1.0, "georeference.min_inlier_ratio must be in [0, 1]")
         _check(self.max_footprint_area_km2 > 0, "georeference.max_footprint_area_km2 must be > 0")
         _check(self.max_footprint_aspect >= 1, "georeference.max_footprint_aspect must be >= 1")
@@ -131,6 +150,8 @@ class DetectSettings:
     device: str = "auto"
     #: Write CAM overlay images (OUT/cam/NAME.jpg).
     write_overlays: bool = True
+    #: CPU threads for the network (torch.set_num_threads); 0 = torch's default (all cores).
+    num_threads: int = 2
 
     def __post_init__(self) -> None:
         _check(self.long_side >= 64, "detect.long_side must be >= 64")
@@ -140,6 +161,9 @@ class DetectSettings:
             "detect.threshold must be in [0, 1]",
         )
         _check(self.device in ("auto", "cpu", "cuda"), "detect.device must be auto, cpu or cuda")
+        _check(self.num_threads >= 0, "detect.num_threads must be >= 0")
+        _check(self.min_polygon_area_fraction >= 0, "detect.min_polygon_area_fraction must be >= 0")
+        _check(self.simplify_tolerance_px >= 0, "detect.simplify_tolerance_px must be >= 0")
 
 
 @dataclass
@@ -150,9 +174,16 @@ class LocalizeSettings:
     clip_to_footprint: bool = True
     #: Vote levels written as extra layers: regions seen as damage by >= k photos.
     votes_levels: list[int] = field(default_factory=lambda: [1, 2, 3])
+    #: GIS formats besides GeoJSON: "gpkg" (always written, the public contract) and "gdb"
+    #: (an Esri FileGDB via GDAL's OpenFileGDB driver, as FEMA asks for; `run --format gdb`).
+    formats: list[str] = field(default_factory=lambda: ["gpkg"])
 
     def __post_init__(self) -> None:
         _check(all(k >= 1 for k in self.votes_levels), "localize.votes_levels must be >= 1")
+        _check(
+            all(f in ("gpkg", "gdb") for f in self.formats),
+            "localize.formats may only contain gpkg and gdb",
+        )
 
 
 @dataclass
@@ -161,10 +192,15 @@ class EvaluateSettings:
 
     grid_area_km2: list[float] = field(default_factory=lambda: [1.0, 2.5, 5.0, 10.0])
     grid_aspect: list[float] = field(default_factory=lambda: [2.0, 3.0, 4.0, 5.0])
+    #: Also score the regions seen as damage by at least k photos, for each k here.
+    votes_levels: list[int] = field(default_factory=lambda: [2, 3])
 
     def __post_init__(self) -> None:
         _check(len(self.grid_area_km2) > 0, "evaluate.grid_area_km2 must not be empty")
         _check(len(self.grid_aspect) > 0, "evaluate.grid_aspect must not be empty")
+        _check(all(a > 0 for a in self.grid_area_km2), "evaluate.grid_area_km2 must be > 0")
+        _check(all(r >= 1 for r in self.grid_aspect), "evaluate.grid_aspect must be >= 1")
+        _check(all(k >= 1 for k in self.votes_levels), "evaluate.votes_levels must be >= 1")
 
 
 @dataclass
@@ -194,7 +230,10 @@ class Settings:
             section, _, key = dotted.partition(".")
             if not key:
                 raise ConfigError(f"override {dotted!r} must look like section.key")
-            data.setdefault(section, {})[key] = value
+            table = data.setdefault(section, {})
+            if not isinstance(table, dict):  # e.g. `ingest = 5` in the TOML file.
+                raise ConfigError(f"{section} must be a table")
+            table[key] = value
         return _build(cls, data, "")
 
     def to_dict(self) -> dict[str, Any]:

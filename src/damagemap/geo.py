@@ -52,7 +52,11 @@ class LocalFrame:
         """The UTM zone of the centroid of the given points."""
         if len(lons) == 0:
             raise InputError("no coordinates to choose a local coordinate system from")
-        return cls(utm_epsg(float(np.mean(lons)), float(np.mean(lats))))
+        # Circular mean of the longitudes: a flight across the antimeridian (179.9 and -179.9)
+        # must get zone 60/1, not the Greenwich zone an arithmetic mean (0) would give.
+        rad = np.radians(np.asarray(lons, float))
+        lon = float(np.degrees(np.arctan2(np.mean(np.sin(rad)), np.mean(np.cos(rad)))))
+        return cls(utm_epsg(lon, float(np.mean(lats))))
 
     @property
     def crs_name(self) -> str:
@@ -94,6 +98,8 @@ def geometry_to_geojson(geom: BaseGeometry | None) -> dict[str, Any] | None:
     if geom is None or geom.is_empty:
         return None
     geom = shapely.set_precision(geom, 10.0**-GEOJSON_DECIMALS) if geom.geom_type != "Point" else geom
+    if geom.is_empty:  # A sliver thinner than the 7-decimal grid collapses: publish null.
+        return None
     geom = _orient_rfc7946(geom)
     out = mapping(geom)
     return _round_coords(out)

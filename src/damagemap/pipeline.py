@@ -63,14 +63,20 @@ def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
-def folder_signature(images_dir: Path, extensions: list[str]) -> list[tuple[str, int, int]]:
-    """(relative path, size, mtime) of every candidate photo: a cheap 'did the input change'."""
-    exts = {e.lower() for e in extensions}
+def folder_signature(
+    images_dir: Path, extensions: list[str], recursive: bool = True, exclude: Path | None = None
+) -> list[tuple[str, int, int]]:
+    """(relative path, size, mtime) of every candidate photo: a cheap 'did the input change'.
+
+    Uses the same scan as ingest, so files ingest ignores (hidden ones, an output folder
+    inside the photo folder, whose CAM overlays change every run) do not redo the stage.
+    """
+    from damagemap.ingest import find_photos
+
     out = []
-    for p in sorted(images_dir.rglob("*")):
-        if p.is_file() and p.suffix.lower() in exts:
-            st = p.stat()
-            out.append((p.relative_to(images_dir).as_posix(), st.st_size, int(st.st_mtime)))
+    for p in find_photos(images_dir, extensions, recursive, exclude):
+        st = p.stat()
+        out.append((p.relative_to(images_dir).as_posix(), st.st_size, int(st.st_mtime)))
     return out
 
 
@@ -106,11 +112,22 @@ def stage_ingest(
     images_dir = Path(images_dir).resolve()
     if not images_dir.is_dir():
         raise InputError(f"photo folder not found: {images_dir}")
+    if ladi_metadata is None and work.run_json.exists():
+        # Commands without --ladi-metadata (detect, georeference, a plain rerun) keep the CSV
+        # this run was ingested with; otherwise its key changes and the photos lose their GPS.
+        recorded = work.read_json(work.run_json).get("ladi_metadata")
+        if recorded:
+            if not Path(recorded).is_file():
+                raise InputError(f"this run's LADI metadata {recorded} is gone: give --ladi-metadata")
+            ladi_metadata = Path(recorded)
+    ladi_metadata = Path(ladi_metadata).resolve() if ladi_metadata is not None else None
     record_inputs(work, settings, images_dir=images_dir, ladi_metadata=ladi_metadata)
     own = {
         "settings": settings.section_hash("ingest"),
         "folder": str(images_dir),
-        "files": folder_signature(images_dir, settings.ingest.extensions),
+        "files": folder_signature(
+            images_dir, settings.ingest.extensions, settings.ingest.recursive, work.root
+        ),
         "ladi": file_digest(ladi_metadata) if ladi_metadata else None,
     }
     return run_stage(

@@ -127,6 +127,15 @@ class WorkDir:
     def sfm_dir(self) -> Path:
         return self.root / "sfm"
 
+    def sfm_cache_dir(self, key: str) -> Path:
+        """Cached SfM (database + raw COLMAP models) for one hash of the SfM-relevant settings."""
+        return self.sfm_dir / f"cache-{key}"
+
+    @property
+    def sfm_model_dir(self) -> Path:
+        """The georegistered COLMAP models of the last georeference run (one folder per model)."""
+        return self.sfm_dir / "georegistered"
+
     @property
     def config_toml(self) -> Path:
         return self.root / "config.toml"

@@ -1,0 +1,124 @@
+"""Settings: defaults, TOML loading, overrides, validation, round trip through config.toml."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from damagemap.config import Settings, parse_override
+from damagemap.errors import ConfigError
+
+
+def _toml(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "settings.toml"
+    path.write_text(text)
+    return path
+
+
+def test_defaults_are_the_papers_choices() -> None:
+    s = Settings()
+    assert s.georeference.max_footprint_area_km2 == 5.0
+    assert s.detect.cam_threshold == 0.0
+    assert s.ingest.extensions == [".jpg", ".jpeg", ".tif", ".tiff"]
+    assert Settings.load() == s
+
+
+def test_toml_then_overrides(tmp_path: Path) -> None:
+    path = _toml(
+        tmp_path,
+        """
+[georeference]
+min_inlier_ratio = 0.3
+max_footprint_area_km2 = 2   # an int is fine for a float
+mapper = "global"
+
+[ingest]
+recursive = false
+""",
+    )
+    s = Settings.load(path, {"georeference.min_inlier_ratio": 0.4, "detect.device": "cpu"})
+    assert s.georeference.min_inlier_ratio == 0.4  # the override wins over the file
+    assert s.georeference.max_footprint_area_km2 == 2.0
+    assert isinstance(s.georeference.max_footprint_area_km2, float)
+    assert s.georeference.mapper == "global"
+    assert s.ingest.recursive is False
+    assert s.detect.device == "cpu"
+    assert s.georeference.sift_max_image_size == 1600  # untouched default
+
+
+@pytest.mark.parametrize(
+    ("text", "overrides", "fragment"),
+    [
+        ("[georeference]\nmin_inlier_ratio = 1.5\n", None, "min_inlier_ratio"),
+        ("[georeference]\nmapper = 'fast'\n", None, "mapper"),
+        ("[georeference]\nsift_max_image_size = 'big'\n", None, "must be an integer"),
+        ("[georeference]\nsift_max_image_size = 1600.5\n", None, "must be an integer"),
+        ("[detect]\nbatch_size = true\n", None, "must be an integer"),
+        ("[ingest]\nrecursive = 1\n", None, "true or false"),
+        ("[ingest]\nextensions = '.jpg'\n", None, "must be a list"),
+        ("[ingest]\nextensions = ['jpg']\n", None, "with the dot"),
+        ("[ingest]\nextensions = []\n", None, "must not be empty"),
+        ("[ingest]\nno_such_key = 1\n", None, "unknown setting ingest.no_such_key"),
+        ("[nosection]\nx = 1\n", None, "unknown setting nosection"),
+        ("ingest = 5\n", None, "ingest must be a table"),
+        ("ingest = 5\n", {"ingest.recursive": False}, "ingest must be a table"),
+        ("this is = not toml [", None, "invalid TOML"),
+        ("", {"georeference": 1}, "section.key"),
+        ("", {"localize.votes_levels": [0, 1]}, "votes_levels"),
+        ("", {"detect.threshold": 2.0}, "detect.threshold"),
+    ],
+)
+def test_bad_values_are_config_errors(
+    tmp_path: Path, text: str, overrides: dict[str, object] | None, fragment: str
+) -> None:
+    with pytest.raises(ConfigError, match=fragment):
+        Settings.load(_toml(tmp_path, text), overrides)
+
+
+def test_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="not found"):
+        Settings.load(tmp_path / "nope.toml")
+
+
+def test_optional_values() -> None:
+    s = Settings.load(None, {"georeference.ground_elevation_m": 12, "detect.threshold": 0.7})
+    assert s.georeference.ground_elevation_m == 12.0
+    assert s.detect.threshold == 0.7
+    assert Settings().detect.threshold is None
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("georeference.min_inlier_ratio=0.3", ("georeference.min_inlier_ratio", 0.3)),
+        ("detect.batch_size=8", ("detect.batch_size", 8)),
+        ("ingest.recursive=false", ("ingest.recursive", False)),
+        ("detect.model=my_model.safetensors", ("detect.model", "my_model.safetensors")),
+        ("georeference.dem=/data/dem.tif", ("georeference.dem", "/data/dem.tif")),
+        ("detect.device='cpu'", ("detect.device", "cpu")),
+        ("localize.votes_levels=[1, 2]", ("localize.votes_levels", [1, 2])),
+    ],
+)
+def test_parse_override(text: str, expected: tuple[str, object]) -> None:
+    assert parse_override(text) == expected
+
+
+def test_parse_override_needs_equals() -> None:
+    with pytest.raises(ConfigError, match="section.key=value"):
+        parse_override("georeference.min_inlier_ratio")
+
+
+def test_to_toml_round_trip_and_hash(tmp_path: Path) -> None:
+    s = Settings.load(None, {"georeference.ground_elevation_m": 5.0, "detect.batch_size": 2})
+    path = _toml(tmp_path, s.to_toml())
+    again = Settings.load(path)
+    assert again == s
+    assert again.section_hash("georeference") == s.section_hash("georeference")
+    # None values are left out of the TOML (it has no null) and come back as the default.
+    assert (
+        Settings.load(_toml(tmp_path, Settings().to_toml())).georeference.ground_elevation_m is None
+    )
+    changed = Settings.load(None, {"georeference.min_inlier_ratio": 0.5})
+    assert changed.section_hash("georeference") != s.section_hash("georeference")
+    assert changed.section_hash("ingest") == s.section_hash("ingest")
