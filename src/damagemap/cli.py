@@ -226,6 +226,13 @@ def detect(
 @click.option("--ladi-metadata", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="LADI-style GPS CSV.")
 @click.option("--reference", type=click.Path(exists=True, path_type=Path), help="Also evaluate against this flood extent.")
 @click.option("--boundary", type=click.Path(exists=True, path_type=Path), help="Evaluation boundary (area of interest).")
+@click.option(
+    "--format",
+    "formats",
+    multiple=True,
+    type=click.Choice(["gpkg", "gdb"]),
+    help="GIS output besides GeoJSON: gpkg (always written) and gdb (Esri FileGDB, OUT/damagemap.gdb). Repeatable.",
+)
 @force_option
 @click.pass_context
 def run(
@@ -237,6 +244,7 @@ def run(
     ladi_metadata: Path | None,
     reference: Path | None,
     boundary: Path | None,
+    formats: tuple[str, ...],
     force: tuple[str, ...],
 ) -> None:
     """The whole pipeline: ingest -> detect + georeference -> localize -> GIS outputs and map."""
@@ -244,7 +252,8 @@ def run(
 
     if model and detections:
         raise click.UsageError("give --model or --detections, not both")
-    settings = load_settings(ctx, **{"detect.model": model})
+    fmt = sorted({"gpkg", *formats}) if formats else None
+    settings = load_settings(ctx, **{"detect.model": model, "localize.formats": fmt})
     work = WorkDir(out)
     results = pipeline.run_all(
         work, images_dir, settings, detections, ladi_metadata, reference, boundary, set(force)
@@ -256,7 +265,7 @@ def run(
 @cli.command()
 @click.argument("out", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--reference", required=True, type=click.Path(exists=True, path_type=Path), help="Reference flood extent (any GDAL vector format, any CRS).")
-@click.option("--boundary", type=click.Path(exists=True, path_type=Path), help="Area of interest; default: the area the used photos see.")
+@click.option("--boundary", type=click.Path(exists=True, path_type=Path), help="Area of interest (any GDAL vector format, any CRS); default: none, every estimate counts (recall is always measured within the area the used photos see).")
 @click.pass_context
 def evaluate(ctx: click.Context, out: Path, reference: Path, boundary: Path | None) -> None:
     """Score a finished run in OUT against a reference extent (never redoes SfM)."""
@@ -272,6 +281,10 @@ def evaluate(ctx: click.Context, out: Path, reference: Path, boundary: Path | No
 # Commands defined beside the code they drive (each keeps its heavy imports inside the function).
 # Register new ones here, one line each.
 # --- command registry ---
+cli.add_command(__import__("damagemap.classify.command", fromlist=["train_command"]).train_command)
+cli.add_command(__import__("damagemap.classify.command", fromlist=["x"]).evaluate_classifier_command)
+cli.add_command(__import__("damagemap.demo", fromlist=["demo_command"]).demo_command)
+from damagemap.simulate.command import simulate_command; cli.add_command(simulate_command)  # noqa: E402, E702, I001
 # --- end command registry ---
 
 

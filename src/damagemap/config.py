@@ -103,16 +103,27 @@ class GeoreferenceSettings:
     seed: int = 0
     #: Smallest connected model (registered photos) the mapper keeps; smaller ones are dropped.
     min_model_size: int = 3
-    #: Well-spread tracks get the full GPS similarity; when it leaves the fitted ground plane
-    #: tilted more than this (degrees), the upright correction is used instead.
+    #: Where "up" comes from. "plane" (the paper): always the normal of the ground plane fitted
+    #: to the 3D points, then only yaw + scale + translation are fitted to GPS. "auto": the
+    #: plane only for near-collinear tracks (see collinearity_ratio) or when the full 7-DOF GPS
+    #: similarity tilts the plane by more than max_plane_tilt_deg; otherwise that similarity.
+    #: "plane" is the default because the 8 m vertical GPS error tilts the full similarity
+    #: even on well-spread flights (benchmarks/georeference.py, two-line flight).
+    up_vector: Literal["plane", "auto"] = "plane"
     max_plane_tilt_deg: float = 10.0
     #: After georegistration, refine with a pose-prior bundle adjustment (GPS priors), then
-    #: re-impose the vertical up-vector.
-    refine_bundle_adjustment: bool = True
+    #: re-impose the vertical up-vector. Off by default: it changed no benchmark number by
+    #: more than 1 cm (the mapper's final BA already uses the same GPS priors).
+    refine_bundle_adjustment: bool = False
+    #: "upright" (ground plane + up-vector, the paper's method) or "plain" (only pycolmap's
+    #: align_reconstruction_to_locations similarity to GPS; kept as the benchmark baseline).
+    registration: Literal["upright", "plain"] = "upright"
 
     def __post_init__(self) -> None:
         _check(self.sift_max_image_size >= 200, "georeference.sift_max_image_size must be >= 200")
         _check(self.min_model_size >= 2, "georeference.min_model_size must be >= 2")
+        _check(self.registration in ("upright", "plain"), "georeference.registration: upright|plain")
+        _check(self.up_vector in ("plane", "auto"), "georeference.up_vector: plane|auto")
         _check(0 < self.max_plane_tilt_deg < 90, "georeference.max_plane_tilt_deg must be in (0, 90)")
         _check(self.plane_ransac_threshold_m > 0, "georeference.plane_ransac_threshold_m must be > 0")
         _check(self.min_correspondences >= 4, "georeference.min_correspondences must be >= 4")
@@ -150,8 +161,9 @@ class DetectSettings:
     device: str = "auto"
     #: Write CAM overlay images (OUT/cam/NAME.jpg).
     write_overlays: bool = True
-    #: CPU threads for the network (torch.set_num_threads); 0 = torch's default (all cores).
-    num_threads: int = 2
+    #: CPU threads for the network; 0 = the cores other processes leave idle (1 on a busy
+    #: machine, where torch's threads would spin-wait on each other and run slower).
+    num_threads: int = 0
 
     def __post_init__(self) -> None:
         _check(self.long_side >= 64, "detect.long_side must be >= 64")

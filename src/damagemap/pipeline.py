@@ -63,6 +63,19 @@ def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def vector_digest(path: Path) -> list[tuple[str, str]] | str:
+    """Digest of a vector dataset: every file of a folder (a .gdb, a folder of shapefiles) or
+    a file and its sidecars (``x.shp`` with ``x.prj``, ``x.dbf``, ...); the path when absent."""
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(p for p in path.rglob("*") if p.is_file())
+    elif path.is_file():
+        files = sorted(p for p in path.parent.glob(f"{path.stem}.*") if p.is_file())
+    else:
+        return str(path)
+    return [(p.name, file_digest(p)) for p in files]
+
+
 def folder_signature(
     images_dir: Path, extensions: list[str], recursive: bool = True, exclude: Path | None = None
 ) -> list[tuple[str, int, int]]:
@@ -195,8 +208,8 @@ def stage_evaluate(
     reference = Path(reference).resolve()
     own = {
         "settings": settings.section_hash("evaluate"),
-        "reference": file_digest(reference) if reference.is_file() else str(reference),
-        "boundary": (file_digest(boundary) if Path(boundary).is_file() else str(boundary)) if boundary else None,
+        "reference": vector_digest(reference),
+        "boundary": vector_digest(Path(boundary)) if boundary else None,
     }
     record_inputs(work, settings, reference=reference, boundary=Path(boundary).resolve() if boundary else None)
     return run_stage(

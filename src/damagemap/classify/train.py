@@ -1,0 +1,596 @@
+"""Fine-tuning a flood classifier: augmentation, class balance, early stopping, checkpoints.
+
+:func:`train_classifier` is the Python API (the ``damagemap train`` command and the demo call
+it). It splits the photos (seeded, stratified 80/10/10, saved with the model), caches the
+decoded, downscaled photos in memory (decoding a JPEG costs more than a CPU forward pass of a
+small network at 320 px), fine-tunes with augmentation suited to aerial photos, stops early on
+the validation loss, and writes the best epoch as a model file with val/test metrics.
+
+Augmentation: random resized crops, horizontal flips, and for nadir photos vertical flips and
+90-degree rotations (an aerial view has no "up"; for oblique photos with a horizon turn
+``rotate90``/``vflip`` off), small rotations and colour jitter (sun, haze, camera white
+balance). Class imbalance: the cross-entropy is weighted by inverse class frequency.
+Training first updates only the head for ``warmup_epochs`` (so random head gradients do not
+wreck the pretrained features), then also the backbone except its first ``frozen_blocks``
+stages (cheaper on CPU, and early filters transfer unchanged).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import os
+import random
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+from torch import nn
+
+from damagemap.classify.backbones import (
+    BACKBONES,
+    FloodClassifier,
+    build_model,
+    freeze_batchnorm_of_frozen,
+    set_trainable,
+)
+from damagemap.classify.datasets import PhotoDataset, Sample, split_dataset
+from damagemap.classify.modelfile import ModelMeta, save_model
+from damagemap.config import hash_jsonable
+from damagemap.errors import ConfigError, InputError
+from damagemap.progress import log, track
+from damagemap.workdir import atomic_path, write_json_atomic
+
+
+def _check(cond: bool, message: str) -> None:
+    if not cond:
+        raise ConfigError(message)
+
+
+@dataclass
+class TrainSettings:
+    """Settings of one training run (stored in the model metadata)."""
+
+    #: "efficientnet_lite0" (ImageNet weights offline) or "resnet50" (the paper's).
+    backbone: str = "efficientnet_lite0"
+    #: "imagenet", "none" (random init) or a path to weights / a damagemap model.
+    pretrained: str = "imagenet"
+    #: Side of the square training crops; validation/test photos keep their aspect ratio with
+    #: this long side.
+    input_size: int = 320
+    epochs: int = 12
+    batch_size: int = 16
+    #: Learning rate of the head; the backbone uses ``lr * backbone_lr_factor``.
+    lr: float = 2e-3
+    backbone_lr_factor: float = 0.1
+    weight_decay: float = 1e-4
+    #: Epochs at the start in which only the linear head is trained.
+    warmup_epochs: int = 1
+    #: Number of early backbone stages never trained (stem = stage 0).
+    frozen_blocks: int = 0
+    #: Stop when the validation loss has not improved for this many epochs.
+    patience: int = 4
+    #: "balanced" (inverse class frequency weights in the loss) or "none".
+    class_weighting: str = "balanced"
+    #: Decision threshold on the positive-class probability written into the model.
+    threshold: float = 0.5
+    seed: int = 0
+    val_fraction: float = 0.1
+    test_fraction: float = 0.1
+    #: Augmentation (see the module docstring).
+    crop_scale_min: float = 0.35
+    hflip: bool = True
+    vflip: bool = True
+    rotate90: bool = True
+    rotate_degrees: float = 10.0
+    color_jitter: float = 0.25
+    #: Keep decoded, downscaled photos in memory (long side = 1.25 x input_size).
+    cache_images: bool = True
+    #: Stop (after the current batch) once training has run this long; None = no limit.
+    time_budget_s: float | None = None
+    #: "auto" (CUDA when present), "cpu" or "cuda".
+    device: str = "auto"
+    #: CPU threads for torch; 0 = automatic (see :func:`choose_threads`).
+    num_threads: int = 0
+    #: Store weights as float16 (halves the file; the shipped model uses it).
+    half: bool = False
+    #: Resume from the checkpoint beside the output model when its settings match.
+    resume: bool = False
+
+    def __post_init__(self) -> None:
+        _check(self.backbone in BACKBONES, f"backbone must be one of {', '.join(BACKBONES)}")
+        _check(self.input_size >= 32, "input_size must be >= 32")
+        _check(self.epochs >= 1, "epochs must be >= 1")
+        _check(self.batch_size >= 1, "batch_size must be >= 1")
+        _check(
+            self.lr > 0 and self.backbone_lr_factor >= 0, "lr must be > 0, backbone_lr_factor >= 0"
+        )
+        _check(
+            self.warmup_epochs >= 0 and self.frozen_blocks >= 0,
+            "warmup_epochs/frozen_blocks must be >= 0",
+        )
+        _check(self.patience >= 1, "patience must be >= 1")
+        _check(
+            self.class_weighting in ("balanced", "none"), "class_weighting must be balanced or none"
+        )
+        _check(0.0 < self.threshold < 1.0, "threshold must be in (0, 1)")
+        _check(0.05 <= self.crop_scale_min <= 1.0, "crop_scale_min must be in [0.05, 1]")
+        _check(self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda")
+        _check(self.num_threads >= 0, "num_threads must be >= 0")
+        _check(self.time_budget_s is None or self.time_budget_s > 0, "time_budget_s must be > 0")
+
+    def key(self) -> str:
+        """Hash of the settings that change what is trained (resume refuses a mismatch)."""
+        skip = {
+            "resume",
+            "time_budget_s",
+            "device",
+            "num_threads",
+            "epochs",
+            "patience",
+            "cache_images",
+        }
+        return hash_jsonable({k: v for k, v in dataclasses.asdict(self).items() if k not in skip})
+
+
+@dataclass
+class TrainResult:
+    model_path: Path
+    #: {"val": {...}, "test": {...}} at the model's threshold (see :func:`binary_metrics`).
+    metrics: dict[str, Any]
+    epochs_run: int
+    best_epoch: int
+    seconds: float
+    split_counts: dict[str, int]
+    history: list[dict[str, float]] = field(default_factory=list)
+    stopped_by: str = "epochs"
+
+
+# -- metrics ---------------------------------------------------------------------------------
+
+
+def roc_auc(labels: Sequence[int], scores: Sequence[float]) -> float | None:
+    """Area under the ROC curve (Mann-Whitney U with tie correction); None for one class."""
+    y = np.asarray(labels, dtype=int)
+    s = np.asarray(scores, dtype=float)
+    n_pos, n_neg = int(y.sum()), int((1 - y).sum())
+    if n_pos == 0 or n_neg == 0:
+        return None
+    order = np.argsort(s, kind="mergesort")
+    ranks = np.empty(len(s), dtype=float)
+    sorted_s = s[order]
+    i = 0
+    while i < len(s):  # average ranks over ties
+        j = i
+        while j + 1 < len(s) and sorted_s[j + 1] == sorted_s[i]:
+            j += 1
+        ranks[order[i : j + 1]] = (i + j) / 2.0 + 1.0
+        i = j + 1
+    u = ranks[y == 1].sum() - n_pos * (n_pos + 1) / 2.0
+    return float(u / (n_pos * n_neg))
+
+
+def binary_metrics(
+    labels: Sequence[int], probs: Sequence[float], threshold: float
+) -> dict[str, Any]:
+    """Accuracy, precision, recall, F1, ROC AUC and the confusion counts."""
+    y = np.asarray(labels, dtype=int)
+    p = np.asarray(probs, dtype=float)
+    pred = (p >= threshold).astype(int)
+    tp = int(((pred == 1) & (y == 1)).sum())
+    fp = int(((pred == 1) & (y == 0)).sum())
+    fn = int(((pred == 0) & (y == 1)).sum())
+    tn = int(((pred == 0) & (y == 0)).sum())
+    n = len(y)
+    precision = tp / (tp + fp) if tp + fp else None
+    recall = tp / (tp + fn) if tp + fn else None
+    f1 = (
+        2 * precision * recall / (precision + recall)
+        if precision and recall
+        else (0.0 if precision is not None and recall is not None else None)
+    )
+    return {
+        "n": n,
+        "positives": int(y.sum()),
+        "accuracy": (tp + tn) / n if n else None,
+        "precision": precision,
+        "recall": recall,
+        "f1": f1,
+        "roc_auc": roc_auc(y.tolist(), p.tolist()),
+        "tp": tp,
+        "fp": fp,
+        "fn": fn,
+        "tn": tn,
+        "threshold": threshold,
+    }
+
+
+# -- data ------------------------------------------------------------------------------------
+
+
+def load_rgb(path: Path, long_side: int) -> torch.Tensor:
+    """Photo as uint8 (3, H, W) with its long side = ``long_side`` (aspect kept, no EXIF turn).
+
+    The EXIF orientation is deliberately not applied: detection works on the stored pixels,
+    the same ones structure from motion sees.
+    """
+    try:
+        with Image.open(path) as src:
+            src.draft("RGB", (long_side, long_side))  # JPEG: decode at a reduced scale, faster
+            rgb = src.convert("RGB")
+        w, h = rgb.size
+        scale = long_side / max(w, h)
+        size = (max(1, round(w * scale)), max(1, round(h * scale)))
+        rgb = rgb.resize(size, Image.Resampling.BILINEAR, reducing_gap=2.0)
+        arr = np.asarray(rgb, dtype=np.uint8).copy()
+    except (OSError, ValueError) as exc:
+        raise InputError(f"cannot read photo {path}: {exc}") from None
+    return torch.from_numpy(arr).permute(2, 0, 1).contiguous()
+
+
+class PhotoCache:
+    """Decoded, downscaled photos, kept in memory when ``enabled``."""
+
+    def __init__(self, long_side: int, enabled: bool = True) -> None:
+        self.long_side = long_side
+        self.enabled = enabled
+        self._store: dict[Path, torch.Tensor] = {}
+
+    def get(self, path: Path) -> torch.Tensor:
+        hit = self._store.get(path)
+        if hit is not None:
+            return hit
+        img = load_rgb(path, self.long_side)
+        if self.enabled:
+            self._store[path] = img
+        return img
+
+
+def _augmenter(settings: TrainSettings) -> Any:
+    from torchvision.transforms import v2
+
+    ops: list[Any] = [
+        v2.RandomResizedCrop(
+            settings.input_size,
+            scale=(settings.crop_scale_min, 1.0),
+            ratio=(3 / 4, 4 / 3),
+            antialias=True,
+        )
+    ]
+    if settings.hflip:
+        ops.append(v2.RandomHorizontalFlip())
+    if settings.vflip:
+        ops.append(v2.RandomVerticalFlip())
+    if settings.rotate_degrees > 0:
+        ops.append(v2.RandomRotation(settings.rotate_degrees))
+    if settings.color_jitter > 0:
+        j = settings.color_jitter
+        ops.append(v2.ColorJitter(brightness=j, contrast=j, saturation=j, hue=min(0.05, j / 5)))
+    return v2.Compose(ops)
+
+
+def _train_batches(
+    samples: list[Sample], cache: PhotoCache, settings: TrainSettings, rng: random.Random
+) -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
+    aug = _augmenter(settings)
+    order = list(range(len(samples)))
+    rng.shuffle(order)
+    for start in range(0, len(order), settings.batch_size):
+        idx = order[start : start + settings.batch_size]
+        imgs = []
+        for i in idx:
+            img = aug(cache.get(samples[i].path))
+            if settings.rotate90:
+                img = torch.rot90(img, rng.randrange(4), dims=(1, 2))
+            imgs.append(img)
+        yield torch.stack(imgs), torch.tensor([samples[i].label for i in idx])
+
+
+def _eval_batches(
+    samples: list[Sample], cache: PhotoCache, batch_size: int
+) -> Iterator[tuple[list[int], torch.Tensor]]:
+    """Batches of photos with equal shapes (kept at their aspect ratio), in sample order."""
+    groups: dict[tuple[int, int], list[int]] = {}
+    images: dict[int, torch.Tensor] = {}
+    for i, s in enumerate(samples):
+        img = cache.get(s.path)
+        images[i] = img
+        groups.setdefault((img.shape[1], img.shape[2]), []).append(i)
+    for idx in groups.values():
+        for start in range(0, len(idx), batch_size):
+            part = idx[start : start + batch_size]
+            yield part, torch.stack([images[i] for i in part])
+
+
+@torch.no_grad()
+def predict_probabilities(
+    model: FloodClassifier,
+    samples: list[Sample],
+    cache: PhotoCache,
+    device: torch.device,
+    positive_index: int = 1,
+    batch_size: int = 8,
+) -> list[float]:
+    """Positive-class probability of each sample (softmax), in sample order."""
+    was_training = model.training
+    model.eval()
+    out = [0.0] * len(samples)
+    for idx, batch in _eval_batches(samples, cache, batch_size):
+        probs = (
+            torch.softmax(model(batch.to(device)).float(), dim=1)[:, positive_index].cpu().tolist()
+        )
+        for i, p in zip(idx, probs, strict=True):
+            out[i] = float(p)
+    model.train(was_training)
+    return out
+
+
+def _loss_on(
+    model: FloodClassifier,
+    samples: list[Sample],
+    cache: PhotoCache,
+    device: torch.device,
+    weights: torch.Tensor,
+    batch_size: int,
+) -> tuple[float, list[float]]:
+    probs = predict_probabilities(model, samples, cache, device, batch_size=batch_size)
+    y = torch.tensor([s.label for s in samples])
+    p = torch.tensor(probs).clamp(1e-6, 1 - 1e-6)
+    logp = torch.stack([torch.log(1 - p), torch.log(p)], dim=1)
+    loss = nn.functional.nll_loss(logp, y, weight=weights.cpu())
+    return float(loss), probs
+
+
+def choose_threads(requested: int = 0) -> int:
+    """Torch CPU threads: ``requested`` if > 0, else the cores left idle by other processes.
+
+    On an oversubscribed machine (load average >= cores), torch's OpenMP threads spin waiting
+    for each other and two threads run several times *slower* than one (measured: 11 s vs
+    1.7 s for one EfficientNet-Lite0 batch on 2 shared cores), so automatic mode then uses 1.
+    """
+    if requested > 0:
+        return requested
+    cores = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = 0.0
+    return max(1, min(cores, int(cores - load + 0.5)))
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device cuda requested but CUDA is not available")
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+def checkpoint_path(model_path: Path) -> Path:
+    return Path(model_path).with_suffix(".ckpt.pt")
+
+
+def split_path(model_path: Path) -> Path:
+    return Path(model_path).with_suffix(".split.json")
+
+
+# -- training --------------------------------------------------------------------------------
+
+
+def train_classifier(
+    dataset: PhotoDataset, settings: TrainSettings, out_model_path: str | Path
+) -> TrainResult:
+    """Fine-tune a classifier on ``dataset`` and write ``out_model_path`` (.safetensors + .json).
+
+    Also writes ``NAME.split.json`` (the photo keys of each split) and, while training,
+    ``NAME.ckpt.pt`` (a weights-only checkpoint after every epoch; removed at the end unless
+    the time budget stopped training, so ``resume`` can continue it).
+    """
+    started = time.perf_counter()
+    out_model_path = Path(out_model_path)
+    if out_model_path.suffix != ".safetensors":
+        raise InputError(f"model file must end in .safetensors: {out_model_path}")
+    torch.set_num_threads(choose_threads(settings.num_threads))
+    torch.manual_seed(settings.seed)
+    rng = random.Random(settings.seed)
+    device = resolve_device(settings.device)
+
+    split = split_dataset(
+        dataset.samples, settings.seed, settings.val_fraction, settings.test_fraction
+    )
+    by_key = {s.key: s for s in dataset.samples}
+    train_s = [by_key[k] for k in split["train"]]
+    val_s = [by_key[k] for k in split["val"]]
+    test_s = [by_key[k] for k in split["test"]]
+    if not train_s or len({s.label for s in train_s}) < 2:
+        raise InputError(f"training split needs photos of both classes (have {dataset.counts()})")
+    # Early stopping on the training loss when there is no validation set (tiny datasets).
+    monitor = val_s or train_s
+    model = build_model(settings.backbone, settings.pretrained, num_classes=2).to(device)
+    write_json_atomic(split_path(out_model_path), {"seed": settings.seed, **split})
+    n_pos = sum(s.label for s in train_s)
+    n_neg = len(train_s) - n_pos
+    if settings.class_weighting == "balanced":
+        weights = torch.tensor(
+            [len(train_s) / (2 * n_neg), len(train_s) / (2 * n_pos)], dtype=torch.float32
+        )
+    else:
+        weights = torch.ones(2)
+    weights = weights.to(device)
+    criterion = nn.CrossEntropyLoss(weight=weights)
+    blocks = model.feature_blocks()
+    frozen = min(settings.frozen_blocks, len(blocks))
+    head_params = list(model.head.parameters())
+    backbone_params = [p for b in blocks[frozen:] for p in b.parameters()]
+    optimizer = torch.optim.AdamW(
+        [
+            {"params": head_params, "lr": settings.lr},
+            {"params": backbone_params, "lr": settings.lr * settings.backbone_lr_factor},
+        ],
+        weight_decay=settings.weight_decay,
+    )
+    base_lrs = [g["lr"] for g in optimizer.param_groups]
+    cache = PhotoCache(round(settings.input_size * 1.25), settings.cache_images)
+    eval_cache = PhotoCache(settings.input_size, settings.cache_images)
+
+    start_epoch = 0
+    best_loss = math.inf
+    best_epoch = -1
+    best_state: dict[str, torch.Tensor] = copy.deepcopy(model.state_dict())
+    history: list[dict[str, float]] = []
+    ckpt = checkpoint_path(out_model_path)
+    if settings.resume and ckpt.is_file():
+        state: Any = torch.load(ckpt, map_location=device, weights_only=True)
+        if state.get("settings_key") != settings.key() or state.get("split") != split:
+            raise InputError(
+                f"{ckpt} was written with other settings or data; remove it or drop --resume"
+            )
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        best_state = state["best_state"]
+        best_loss, best_epoch = float(state["best_loss"]), int(state["best_epoch"])
+        history = list(state["history"])
+        start_epoch = int(state["epoch"]) + 1
+        log.info("resuming from %s after epoch %d", ckpt, start_epoch)
+
+    stopped_by = "epochs"
+    epoch = start_epoch - 1
+    for epoch in range(start_epoch, settings.epochs):
+        warm = epoch < settings.warmup_epochs
+        set_trainable(model, len(blocks) if warm else frozen)
+        # Cosine decay after warm-up.
+        progress = max(0, epoch - settings.warmup_epochs) / max(
+            1, settings.epochs - settings.warmup_epochs
+        )
+        for g, lr0 in zip(optimizer.param_groups, base_lrs, strict=True):
+            g["lr"] = lr0 * 0.5 * (1 + math.cos(math.pi * progress))
+        model.train()
+        freeze_batchnorm_of_frozen(model)
+        total, seen = 0.0, 0
+        n_batches = math.ceil(len(train_s) / settings.batch_size)
+        out_of_time = False
+        for images, labels in track(
+            _train_batches(train_s, cache, settings, rng),
+            f"epoch {epoch + 1}/{settings.epochs}",
+            total=n_batches,
+            unit="batch",
+        ):
+            images, labels = images.to(device), labels.to(device)
+            optimizer.zero_grad(set_to_none=True)
+            loss = criterion(model(images), labels)
+            loss.backward()
+            optimizer.step()
+            total += float(loss.detach()) * len(labels)
+            seen += len(labels)
+            if (
+                settings.time_budget_s is not None
+                and time.perf_counter() - started > settings.time_budget_s
+            ):
+                out_of_time = True
+                break
+        val_loss, val_probs = _loss_on(
+            model, monitor, eval_cache, device, weights, settings.batch_size
+        )
+        val_m = binary_metrics([s.label for s in monitor], val_probs, settings.threshold)
+        history.append(
+            {
+                "epoch": epoch + 1,
+                "train_loss": total / max(1, seen),
+                "val_loss": val_loss,
+                "val_accuracy": val_m["accuracy"] or 0.0,
+                "val_f1": val_m["f1"] or 0.0,
+            }
+        )
+        log.info(
+            "epoch %d: train loss %.4f, val loss %.4f, val acc %.3f, val F1 %s",
+            epoch + 1,
+            total / max(1, seen),
+            val_loss,
+            val_m["accuracy"],
+            val_m["f1"],
+        )
+        if val_loss < best_loss:
+            best_loss, best_epoch = val_loss, epoch
+            best_state = copy.deepcopy(model.state_dict())
+        with atomic_path(ckpt) as tmp:
+            torch.save(
+                {
+                    "model": model.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "best_state": best_state,
+                    "best_loss": best_loss,
+                    "best_epoch": best_epoch,
+                    "epoch": epoch,
+                    "history": history,
+                    "settings_key": settings.key(),
+                    "split": split,
+                },
+                tmp,
+            )
+        if out_of_time:
+            stopped_by = "time_budget"
+            break
+        if epoch - best_epoch >= settings.patience and not warm:
+            stopped_by = "early_stopping"
+            break
+
+    model.load_state_dict(best_state)
+    model.eval()
+    metrics: dict[str, Any] = {}
+    for name, part in (("val", val_s), ("test", test_s)):
+        if not part:
+            continue
+        probs = predict_probabilities(
+            model, part, eval_cache, device, batch_size=settings.batch_size
+        )
+        metrics[name] = binary_metrics([s.label for s in part], probs, settings.threshold)
+        if part[0].labels:  # LADI: also score against the other label schemes (Table 3)
+            metrics[f"{name}_by_scheme"] = {
+                sch: binary_metrics([s.labels[sch] for s in part], probs, settings.threshold)
+                for sch in part[0].labels
+            }
+    seconds = time.perf_counter() - started
+    meta = ModelMeta(
+        backbone=settings.backbone,
+        classes=list(dataset.classes),
+        positive_index=1,
+        input_size=settings.input_size,
+        mean=list(model.info.mean),
+        std=list(model.info.std),
+        threshold=settings.threshold,
+        training={
+            "data": dataset.source,
+            "settings": dataclasses.asdict(settings),
+            "split": {k: len(v) for k, v in split.items()},
+            "split_file": split_path(out_model_path).name,
+            "best_epoch": best_epoch + 1,
+            "epochs_run": epoch + 1,
+            "stopped_by": stopped_by,
+            "seconds": round(seconds, 1),
+            "device": str(device),
+            "history": history,
+        },
+        metrics=metrics,
+    )
+    save_model(model, meta, out_model_path, half=settings.half)
+    if stopped_by == "time_budget":
+        # Keep the checkpoint: ``resume`` continues where the budget cut training short.
+        log.info("time budget reached after epoch %d; %s kept for --resume", epoch + 1, ckpt)
+    else:
+        ckpt.unlink(missing_ok=True)
+    return TrainResult(
+        model_path=out_model_path,
+        metrics=metrics,
+        epochs_run=epoch + 1,
+        best_epoch=best_epoch + 1,
+        seconds=seconds,
+        split_counts={k: len(v) for k, v in split.items()},
+        history=history,
+        stopped_by=stopped_by,
+    )

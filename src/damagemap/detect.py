@@ -1,0 +1,406 @@
+"""The detect stage: flood probability and CAM damage polygons for every usable photo.
+
+Writes ``OUT/detections.json`` (a public contract; ``run --detections`` accepts the same file
+from any other detector)::
+
+    {"model": {...},
+     "pixel_convention": "...",
+     "images": [{"image": "DSC_0001.jpg", "probability": 0.93, "is_damage": true,
+                 "width": 6000, "height": 4000,
+                 "polygons": [{"exterior": [[x, y], ...], "holes": [[[x, y], ...], ...]}]}]}
+
+``image`` is the photo's path relative to the photo folder (``PhotoRecord.image``);
+``width``/``height`` and all coordinates are pixels of the stored image as PIL loads it,
+*without* applying the EXIF orientation (the pixels structure from motion sees): x right,
+y down, origin at the top-left corner. Also ``OUT/masks/STEM.png`` (0/255 mask at photo
+resolution, rasterised from the polygons) and ``OUT/cam/NAME.jpg`` overlays.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from damagemap import cam as camlib
+from damagemap.config import DetectSettings
+from damagemap.errors import InputError
+from damagemap.ingest import PhotoRecord, usable_photos
+from damagemap.progress import log, track
+from damagemap.workdir import WorkDir
+
+#: File name of the shipped default model inside ``damagemap/models/``.
+DEFAULT_MODEL = "floodnet_efficientnet_lite0.safetensors"
+PIXEL_CONVENTION = (
+    "pixels of the stored image without EXIF orientation applied; x right, y down, origin at "
+    "the top-left corner; pixel (col, row) covers [col, col+1) x [row, row+1)"
+)
+
+
+def models_dir() -> Path:
+    return Path(__file__).resolve().parent / "models"
+
+
+def resolve_model_path(name: str) -> Path:
+    """``"default"`` -> the shipped FloodNet model; otherwise a model file path.
+
+    ``NAME``, ``NAME.json`` and ``NAME.safetensors`` all name the same model.
+    """
+    if name == "default":
+        path = models_dir() / DEFAULT_MODEL
+        if not path.is_file():
+            raise InputError(
+                f"the shipped default model {path} is missing; reinstall damagemap or pass --model "
+                "(train one with 'damagemap train --floodnet DIR --out MODEL.safetensors')"
+            )
+        return path
+    path = Path(name).expanduser()
+    if path.suffix == ".json":
+        path = path.with_suffix(".safetensors")
+    elif path.suffix != ".safetensors" and not path.is_file():
+        path = path.with_name(path.name + ".safetensors")
+    if not path.is_file():
+        raise InputError(f"model file not found: {name} (a model is NAME.safetensors + NAME.json)")
+    return path
+
+
+def _check_unique_stems(photos: list[PhotoRecord]) -> None:
+    """masks/STEM.png must not collide for two photos in different sub-folders."""
+    seen: dict[str, str] = {}
+    for p in photos:
+        stem = Path(p.image).stem
+        if stem in seen:
+            raise InputError(
+                f"photos {seen[stem]} and {p.image} share the name {stem!r}; their masks/{stem}.png "
+                "would collide: rename one"
+            )
+        seen[stem] = p.image
+
+
+def _stored_size(path: Path) -> tuple[int, int]:
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return int(im.width), int(im.height)
+    except OSError as exc:
+        raise InputError(f"cannot read photo {path}: {exc}") from None
+
+
+def _inference_size(width: int, height: int, long_side: int) -> tuple[int, int]:
+    scale = long_side / max(width, height)
+    return max(32, round(width * scale)), max(32, round(height * scale))
+
+
+def _clear_stale(folder: Path, keep: set[str], suffix: str) -> None:
+    """Remove outputs of photos that are no longer part of the run."""
+    if not folder.is_dir():
+        return
+    for f in folder.glob(f"*{suffix}"):
+        if f.name not in keep:
+            f.unlink(missing_ok=True)
+
+
+def _write_mask(work: WorkDir, image: str, mask: np.ndarray) -> None:
+    with work.atomic_path(work.mask_png(image)) as tmp:
+        if not cv2.imwrite(str(tmp), mask):
+            raise InputError(f"cannot write {work.mask_png(image)}")
+
+
+def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[str, Any]:
+    """Classify every usable photo, trace CAM polygons of the damaged ones, write the outputs."""
+    import torch
+
+    from damagemap.classify.modelfile import load_model
+    from damagemap.classify.train import choose_threads, load_rgb, resolve_device
+    from damagemap.pipeline import file_digest
+
+    images_dir = Path(images_dir)
+    photos = usable_photos(work)
+    _check_unique_stems(photos)
+    torch.set_num_threads(choose_threads(settings.num_threads))
+    device = resolve_device(settings.device)
+    model_path = resolve_model_path(settings.model)
+    model, meta = load_model(model_path, device)
+    threshold = meta.threshold if settings.threshold is None else settings.threshold
+    w_cam, b_cam = camlib.cam_weights(
+        model.head.weight.detach().cpu().numpy(),
+        model.head.bias.detach().cpu().numpy(),
+        meta.positive_index,
+    )
+
+    # Full-resolution sizes first (cheap header reads), then batches of equal inference size.
+    jobs: list[tuple[PhotoRecord, Path, int, int]] = []
+    for p in photos:
+        path = images_dir / p.image
+        if not path.is_file():
+            raise InputError(f"photo {path} listed in {work.images_geojson} is missing")
+        w, h = _stored_size(path)
+        if p.width and p.height and (p.width, p.height) != (w, h):
+            log.warning(
+                "%s: images.geojson says %dx%d, file is %dx%d; using the file",
+                p.image,
+                p.width,
+                p.height,
+                w,
+                h,
+            )
+        jobs.append((p, path, w, h))
+    batches: list[list[tuple[PhotoRecord, Path, int, int]]] = []
+    for job in jobs:
+        size = _inference_size(job[2], job[3], settings.long_side)
+        last = batches[-1] if batches else None
+        if (
+            last
+            and len(last) < settings.batch_size
+            and _inference_size(last[0][2], last[0][3], settings.long_side) == size
+        ):
+            last.append(job)
+        else:
+            batches.append([job])
+
+    entries: list[dict[str, Any]] = []
+    n_polygons = 0
+    with torch.no_grad():
+        for batch in track(batches, "detect", total=len(batches), unit="batch"):
+            size = _inference_size(batch[0][2], batch[0][3], settings.long_side)
+            imgs = []
+            for _, path, _, _ in batch:
+                img = load_rgb(path, settings.long_side)
+                if (img.shape[2], img.shape[1]) != size:
+                    img = (
+                        torch.nn.functional.interpolate(
+                            img[None].float(),
+                            size=(size[1], size[0]),
+                            mode="bilinear",
+                            align_corners=False,
+                        )[0]
+                        .round()
+                        .clamp(0, 255)
+                        .to(torch.uint8)
+                    )
+                imgs.append(img)
+            x = torch.stack(imgs).to(device)
+            logits, feats = model.forward_with_features(x)
+            probs = torch.softmax(logits.float(), dim=1)[:, meta.positive_index].cpu().numpy()
+            feats_np = feats.float().cpu().numpy()
+            for i, (rec, _path, w, h) in enumerate(batch):
+                cam = camlib.class_activation_map(feats_np[i], w_cam)
+                prob = float(probs[i])
+                if not math.isfinite(prob):
+                    raise InputError(f"{rec.image}: the model returned a non-finite probability")
+                is_damage = prob >= threshold
+                if is_damage:
+                    polys, mask = camlib.cam_polygons(
+                        cam,
+                        w,
+                        h,
+                        settings.cam_threshold,
+                        settings.min_polygon_area_fraction,
+                        settings.simplify_tolerance_px,
+                    )
+                else:
+                    polys, mask = [], np.zeros((h, w), dtype=np.uint8)
+                n_polygons += len(polys)
+                _write_mask(work, rec.image, mask)
+                if settings.write_overlays:
+                    rgb = imgs[i].permute(1, 2, 0).numpy()
+                    panel = camlib.overlay(rgb, (w, h), cam, polys, prob, is_damage)
+                    with work.atomic_path(work.cam_overlay(rec.image)) as tmp:
+                        cv2.imwrite(str(tmp), panel, [cv2.IMWRITE_JPEG_QUALITY, 88])
+                entries.append(
+                    {
+                        "image": rec.image,
+                        "probability": round(prob, 6),
+                        "is_damage": bool(is_damage),
+                        "width": w,
+                        "height": h,
+                        "polygons": [p.to_json() for p in polys],
+                        # Extra, informative fields (not part of the contract): the CAM grid
+                        # size and the logit difference the CAM decomposes.
+                        "cam_grid": [int(cam.shape[1]), int(cam.shape[0])],
+                        "logit": round(float(cam.mean() + b_cam), 6),
+                    }
+                )
+    _clear_stale(work.masks_dir, {work.mask_png(p.image).name for p in photos}, ".png")
+    if settings.write_overlays:
+        _clear_stale(work.cam_dir, {work.cam_overlay(p.image).name for p in photos}, ".jpg")
+    model_info = {
+        "name": model_path.name,
+        "path": str(model_path),
+        "sha256": file_digest(model_path),
+        "backbone": meta.backbone,
+        "classes": meta.classes,
+        "positive_class": meta.classes[meta.positive_index],
+        "threshold": threshold,
+        "cam_threshold": settings.cam_threshold,
+        "long_side": settings.long_side,
+        "version": meta.version,
+        "training_data": meta.training.get("data", {}).get("kind"),
+    }
+    work.write_json(
+        work.detections_json,
+        {"model": model_info, "pixel_convention": PIXEL_CONVENTION, "images": entries},
+    )
+    damaged = sum(e["is_damage"] for e in entries)
+    return {
+        "photos": len(entries),
+        "damage": damaged,
+        "polygons": n_polygons,
+        "model": model_path.name,
+        "threshold": threshold,
+    }
+
+
+# -- detections.json from another detector ---------------------------------------------------
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_ring(
+    ring: Any, where: str, width: int | None, height: int | None, errors: list[str]
+) -> None:
+    if not isinstance(ring, list) or len(ring) < 3:
+        errors.append(f"{where}: a ring needs at least 3 [x, y] points")
+        return
+    for pt in ring:
+        if not (isinstance(pt, list | tuple) and len(pt) == 2 and all(_is_number(c) for c in pt)):
+            errors.append(f"{where}: points must be [x, y] numbers, got {pt!r}")
+            return
+        # Half a pixel of slack: vertices may sit on the outer pixel edges.
+        if (
+            width is not None
+            and height is not None
+            and not (-0.5 <= pt[0] <= width + 0.5 and -0.5 <= pt[1] <= height + 0.5)
+        ):
+            errors.append(f"{where}: point {pt} lies outside the {width}x{height} photo")
+            return
+
+
+def validate_detections(data: Any) -> list[str]:
+    """Schema errors of a detections.json document (empty when valid)."""
+    errors: list[str] = []
+    if not isinstance(data, dict) or not isinstance(data.get("images"), list):
+        return ['top level must be an object with an "images" list']
+    if "model" in data and not isinstance(data["model"], dict):
+        errors.append('"model" must be an object')
+    seen: set[str] = set()
+    for n, e in enumerate(data["images"]):
+        where = f"images[{n}]"
+        if not isinstance(e, dict):
+            errors.append(f"{where} must be an object")
+            continue
+        image = e.get("image")
+        if not isinstance(image, str) or not image:
+            errors.append(f"{where}.image must be a non-empty string")
+            continue
+        where = f"images[{n}] ({image})"
+        if image in seen:
+            errors.append(f"{where}: listed twice")
+        seen.add(image)
+        if not (_is_number(e.get("probability")) and 0.0 <= e["probability"] <= 1.0):
+            errors.append(f"{where}.probability must be a number in [0, 1]")
+        if not isinstance(e.get("is_damage"), bool):
+            errors.append(f"{where}.is_damage must be true or false")
+        w, h = e.get("width"), e.get("height")
+        if not (
+            isinstance(w, int)
+            and isinstance(h, int)
+            and not isinstance(w, bool)
+            and w > 0
+            and h > 0
+        ):
+            errors.append(f"{where}.width/height must be positive integers")
+            w = h = None
+        polys = e.get("polygons")
+        if not isinstance(polys, list):
+            errors.append(f"{where}.polygons must be a list")
+            continue
+        if polys and e.get("is_damage") is False:
+            errors.append(f"{where}: has polygons but is_damage is false")
+        for k, poly in enumerate(polys):
+            pw = f"{where}.polygons[{k}]"
+            if not isinstance(poly, dict) or "exterior" not in poly:
+                errors.append(f"{pw} must be an object with exterior (and holes)")
+                continue
+            _check_ring(poly["exterior"], f"{pw}.exterior", w, h, errors)
+            holes = poly.get("holes", [])
+            if not isinstance(holes, list):
+                errors.append(f"{pw}.holes must be a list of rings")
+                continue
+            for j, hole in enumerate(holes):
+                _check_ring(hole, f"{pw}.holes[{j}]", w, h, errors)
+    return errors
+
+
+def import_detections(work: WorkDir, path: Path, images_dir: Path) -> dict[str, Any]:
+    """Validate a detections.json from any detector against the schema and the run's photos,
+    copy it to ``OUT/detections.json`` and write the masks its polygons describe."""
+    path = Path(path)
+    data = work.read_json(path)
+    errors = validate_detections(data)
+    if errors:
+        more = f" (and {len(errors) - 3} more)" if len(errors) > 3 else ""
+        raise InputError(f"{path} is not a valid detections file: {'; '.join(errors[:3])}{more}")
+    photos = usable_photos(work)
+    _check_unique_stems(photos)
+    by_image = {p.image: p for p in photos}
+    names: dict[str, list[PhotoRecord]] = {}
+    for p in photos:
+        names.setdefault(Path(p.image).name, []).append(p)
+    entries = []
+    for e in data["images"]:
+        rec = by_image.get(e["image"])
+        if rec is None:  # another detector may list bare file names
+            cands = names.get(Path(e["image"]).name, [])
+            rec = cands[0] if len(cands) == 1 else None
+        if rec is None:
+            raise InputError(
+                f"{path}: {e['image']} is not a usable photo of this run (see {work.images_geojson})"
+            )
+        photo = Path(images_dir) / rec.image
+        # The file itself is the authority on its size; the record is a fallback.
+        w, h = _stored_size(photo) if photo.is_file() else (rec.width, rec.height)
+        if (e["width"], e["height"]) != (w, h):
+            raise InputError(
+                f"{path}: {e['image']} is {e['width']}x{e['height']} in the file but the photo is {w}x{h} "
+                "(pixel coordinates must be of the stored image, without EXIF rotation)"
+            )
+        entries.append({**e, "image": rec.image})
+    listed = {e["image"] for e in entries}
+    missing = [p.image for p in photos if p.image not in listed]
+    if missing:
+        log.warning(
+            "%s lists %d of %d usable photos; the others count as not damaged (e.g. %s)",
+            path.name,
+            len(entries),
+            len(photos),
+            missing[0],
+        )
+    n_polygons = 0
+    for e in entries:
+        polys = e["polygons"] if e["is_damage"] else []
+        n_polygons += len(polys)
+        _write_mask(work, e["image"], camlib.polygons_to_mask(polys, e["width"], e["height"]))
+    _clear_stale(work.masks_dir, {work.mask_png(e["image"]).name for e in entries}, ".png")
+    model = data.get("model") or {}
+    work.write_json(
+        work.detections_json,
+        {
+            **data,
+            "model": {**model, "imported_from": str(path)},
+            "pixel_convention": data.get("pixel_convention", PIXEL_CONVENTION),
+            "images": entries,
+        },
+    )
+    return {
+        "photos": len(entries),
+        "damage": sum(bool(e["is_damage"]) for e in entries),
+        "polygons": n_polygons,
+        "imported": path.name,
+    }

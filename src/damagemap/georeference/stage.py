@@ -1,0 +1,478 @@
+"""The georeference stage: photos with GPS -> footprints.geojson + per-photo homographies.
+
+Steps (see the package docstring): cached SfM (:mod:`.sfm`) -> per model georegistration
+with the up-vector (:mod:`.upright`), optional pose-prior bundle adjustment -> ground plane ->
+per-photo RANSAC homography (:mod:`.homography`) -> footprint + filters (:mod:`.footprint`)
+-> ``footprints.geojson``, ``georeference.json``, statuses in ``images.geojson``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pycolmap
+
+from damagemap.config import GeoreferenceSettings
+from damagemap.geo import LocalFrame, feature, write_geojson
+from damagemap.georeference import upright
+from damagemap.georeference.footprint import Footprint, FootprintFilters, assess
+from damagemap.georeference.homography import HomographyFit, fit_homography
+from damagemap.georeference.sfm import SfmResult, run_sfm
+from damagemap.ingest import PhotoRecord, load_photos
+from damagemap.progress import log, track
+from damagemap.workdir import WorkDir, atomic_path
+
+# Statuses of photos that get no footprint (georeference.json / images.geojson).
+NOT_ENOUGH_PHOTOS = "not_enough_photos"
+NO_GPS_BASELINE = "no_gps_baseline"
+NO_FEATURES = "no_features"
+NO_OVERLAP = "no_overlap"
+NOT_REGISTERED = "not_registered"
+NOT_GEOREGISTERED = "not_georegistered"
+NO_HOMOGRAPHY = "no_homography"
+NOT_USABLE = "not_usable"
+MISSING_FILE = "missing_file"
+
+
+@dataclass
+class PhotoResult:
+    """Everything the outputs say about one photo."""
+
+    photo: PhotoRecord
+    status: str
+    reason: str | None = None
+    model: int | None = None
+    fit: HomographyFit | None = None
+    footprint: Footprint | None = None
+    camera_local: np.ndarray | None = None
+    gps_residual_m: float | None = None
+    gps_residual_horizontal_m: float | None = None
+
+
+@dataclass
+class ModelReport:
+    index: int
+    registered: int
+    method: str | None = None
+    collinearity: float | None = None
+    tilt_before_deg: float | None = None
+    tilt_after_deg: float | None = None
+    ground_z_m: float | None = None
+    plane_rms_m: float | None = None
+    ba: str | None = None
+    error: str | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _filters(settings: GeoreferenceSettings) -> FootprintFilters:
+    return FootprintFilters(
+        min_inlier_ratio=settings.min_inlier_ratio,
+        max_area_km2=settings.max_footprint_area_km2,
+        max_aspect=settings.max_footprint_aspect,
+        horizon=settings.horizon,
+        clip_min_depression_deg=settings.clip_min_depression_deg,
+        clip_max_range_m=settings.clip_max_range_m,
+    )
+
+
+def _sim3d(sim: upright.Similarity) -> pycolmap.Sim3d:
+    return pycolmap.Sim3d(float(sim.scale), pycolmap.Rotation3d(sim.rotation), sim.translation.reshape(3, 1))
+
+
+def _model_arrays(rec: pycolmap.Reconstruction, names: list[str], gps: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    by_name = {im.name: im for im in rec.images.values() if im.has_pose}
+    cams = np.array([by_name[n].projection_center() for n in names])
+    g = np.array([gps[n] for n in names])
+    pts = np.array([p.xyz for p in rec.points3D.values() if p.track.length() >= 2]) if rec.num_points3D() else np.zeros((0, 3))
+    return cams, g, pts
+
+
+def _refine_ba(rec: pycolmap.Reconstruction, gps: dict[str, np.ndarray], settings: GeoreferenceSettings) -> str:
+    """Pose-prior bundle adjustment keeping the GPS priors (the up-vector is re-imposed after)."""
+    priors = []
+    config = pycolmap.BundleAdjustmentConfig()
+    cov = np.diag([settings.gps_sigma_horizontal_m**2] * 2 + [settings.gps_sigma_vertical_m**2])
+    for image_id, im in rec.images.items():
+        if not im.has_pose:
+            continue
+        config.add_image(image_id)
+        if im.name in gps:
+            prior = pycolmap.PosePrior()
+            prior.corr_data_id = im.data_id
+            prior.position = gps[im.name]
+            prior.position_covariance = cov
+            prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
+            priors.append(prior)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.refine_principal_point = False
+    options.ceres.solver_options.max_num_iterations = 50
+    options.ceres.solver_options.num_threads = settings.num_threads
+    prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
+    try:
+        adjuster = pycolmap.create_pose_prior_bundle_adjuster(options, prior_options, config, priors, rec)
+        summary = adjuster.solve()
+    except (RuntimeError, ValueError) as exc:
+        return f"skipped: {exc}"
+    return f"{getattr(summary, 'termination_type', 'done')}".split(".")[-1]
+
+
+def _register_model(
+    rec: pycolmap.Reconstruction,
+    names: list[str],
+    gps: dict[str, np.ndarray],
+    settings: GeoreferenceSettings,
+    report: ModelReport,
+    rng: np.random.Generator,
+) -> upright.Plane:
+    """Georegister ``rec`` in place (upright, GPS-aligned); returns the final ground plane."""
+    kwargs: dict[str, Any] = {
+        "collinearity_ratio": settings.collinearity_ratio,
+        "plane_threshold_m": settings.plane_ransac_threshold_m,
+        "max_tilt_deg": settings.max_plane_tilt_deg,
+        "gps_sigma_m": settings.gps_sigma_horizontal_m,
+        "always_upright": settings.up_vector == "plane",
+    }
+    if settings.registration == "plain":
+        _register_plain(rec, names, gps, settings, report)
+    else:
+        _register_upright(rec, names, gps, settings, report, rng, kwargs)
+    cams, _, pts = _model_arrays(rec, names, gps)
+    plane = upright.ground_plane(pts, cams, settings.plane_ransac_threshold_m, rng)
+    if plane is None:
+        raise upright.RegistrationError("no ground plane after registration")
+    report.tilt_after_deg = round(upright.tilt_deg(plane.normal), 3)
+    report.plane_rms_m = round(plane.rms, 3)
+    centre = cams.mean(axis=0)
+    report.ground_z_m = round(plane.z_at(float(centre[0]), float(centre[1])), 3)
+    return plane
+
+
+def _register_plain(
+    rec: pycolmap.Reconstruction,
+    names: list[str],
+    gps: dict[str, np.ndarray],
+    settings: GeoreferenceSettings,
+    report: ModelReport,
+) -> None:
+    """Baseline: COLMAP's RANSAC similarity to the GPS positions, nothing else."""
+    ransac = pycolmap.RANSACOptions()
+    ransac.max_error = 3.0 * settings.gps_sigma_horizontal_m
+    ransac.random_seed = settings.seed
+    locations = np.array([gps[n] for n in names])
+    if len(names) < 3:
+        raise upright.RegistrationError("align_reconstruction_to_locations needs at least 3 photos")
+    try:
+        sim = pycolmap.align_reconstruction_to_locations(rec, names, locations, 3, ransac)
+    except ValueError as exc:  # COLMAP's checks (degenerate input) surface as ValueError.
+        raise upright.RegistrationError(f"align_reconstruction_to_locations failed: {exc}") from None
+    if sim is None:
+        raise upright.RegistrationError("align_reconstruction_to_locations found no similarity")
+    rec.transform(sim)
+    report.method = "plain"
+    report.collinearity = round(upright.principal_axis_ratio(locations), 4)
+
+
+def _register_upright(
+    rec: pycolmap.Reconstruction,
+    names: list[str],
+    gps: dict[str, np.ndarray],
+    settings: GeoreferenceSettings,
+    report: ModelReport,
+    rng: np.random.Generator,
+    kwargs: dict[str, Any],
+) -> None:
+    cams, g, pts = _model_arrays(rec, names, gps)
+    reg = upright.georegister(cams, g, pts, rng=rng, **kwargs)
+    rec.transform(_sim3d(reg.transform))
+    report.method = reg.method
+    report.collinearity = round(reg.collinearity, 4)
+    report.tilt_before_deg = None if reg.tilt_before_deg is None else round(reg.tilt_before_deg, 3)
+    report.extra["gps_outliers"] = int((~reg.gps_inliers).sum())
+    report.extra["upright_reason"] = reg.info.get("upright_reason")
+    if settings.refine_bundle_adjustment and len(names) >= 3:
+        report.ba = _refine_ba(rec, gps, settings)
+        # BA keeps the GPS priors but nothing holds the roll about a flight line: register
+        # again (the plane and the yaw/scale fit), which re-imposes the vertical up-vector.
+        cams, g, pts = _model_arrays(rec, names, gps)
+        reg = upright.georegister(cams, g, pts, rng=rng, **kwargs)
+        rec.transform(_sim3d(reg.transform))
+        report.method = reg.method
+
+
+def _photo_correspondences(rec: pycolmap.Reconstruction, im: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
+    pix, xyz = [], []
+    points3d = rec.points3D
+    for p2d in im.points2D:
+        if p2d.has_point3D():
+            pix.append(p2d.xy)
+            xyz.append(points3d[p2d.point3D_id].xyz)
+    return np.asarray(pix, float).reshape(-1, 2), np.asarray(xyz, float).reshape(-1, 3)
+
+
+def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings) -> dict[str, Any]:
+    """Run the stage; writes footprints.geojson, georeference.json, statuses in images.geojson."""
+    start = time.perf_counter()
+    all_records = load_photos(work)
+    candidates = [p for p in all_records if p.ok and p.lat is not None and p.lon is not None]
+    results: dict[str, PhotoResult] = {p.image: PhotoResult(p, NOT_REGISTERED) for p in candidates}
+    # A photo listed by ingest but gone from the folder (moved, renamed) is reported, not fatal.
+    photos = []
+    for p in candidates:
+        if (Path(images_dir) / p.image).is_file():
+            photos.append(p)
+        else:
+            results[p.image].status = MISSING_FILE
+            results[p.image].reason = f"file not found in {images_dir}"
+    models: list[ModelReport] = []
+    sfm: SfmResult | None = None
+    lons = [float(p.lon) for p in photos if p.lon is not None]
+    lats = [float(p.lat) for p in photos if p.lat is not None]
+    frame = LocalFrame.for_points(lons, lats) if photos else None
+    rng = np.random.default_rng(settings.seed)
+    if settings.dem:
+        # Not implemented yet: say so instead of silently pretending the relief was used.
+        log.warning("georeference: --dem is not supported yet; the fitted ground plane is used")
+
+    if frame is not None and len(photos) < 2:
+        for r in results.values():
+            if r.status == MISSING_FILE:
+                continue
+            r.status, r.reason = NOT_ENOUGH_PHOTOS, "structure from motion needs at least 2 overlapping photos"
+    elif frame is not None:
+        x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
+        spread = float(np.hypot(np.ptp(np.atleast_1d(x)), np.ptp(np.atleast_1d(y))))
+        if spread < max(1.0, settings.gps_sigma_horizontal_m):
+            for r in results.values():
+                if r.status == MISSING_FILE:
+                    continue
+                r.status = NO_GPS_BASELINE
+                r.reason = f"all photos within {spread:.1f} m of each other: GPS cannot fix scale and orientation"
+        else:
+            sfm = run_sfm(work, Path(images_dir), photos, frame, settings)
+            _process_models(sfm, photos, results, models, settings, rng)
+
+    _write_outputs(work, frame, sfm, all_records, results, models, settings, time.perf_counter() - start)
+    counts: dict[str, int] = {}
+    for r in results.values():
+        counts[r.status] = counts.get(r.status, 0) + 1
+    registered = sum(1 for r in results.values() if r.model is not None)
+    res = [float(r.gps_residual_m) for r in results.values() if r.gps_residual_m is not None]
+    return {
+        "photos": len(photos),
+        "registered": registered,
+        "footprints": sum(1 for r in results.values() if r.fit is not None and r.fit.homography is not None),
+        "used": counts.get("used", 0),
+        "statuses": counts,
+        "gps_residual_median_m": round(float(np.median(res)), 2) if res else None,
+        "sfm_cached": bool(sfm.cached) if sfm else False,
+    }
+
+
+def _process_models(
+    sfm: SfmResult,
+    photos: list[PhotoRecord],
+    results: dict[str, PhotoResult],
+    models: list[ModelReport],
+    settings: GeoreferenceSettings,
+    rng: np.random.Generator,
+) -> None:
+    frame = LocalFrame(sfm.epsg)
+    x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
+    alts = np.array([np.nan if p.alt is None else p.alt for p in photos], float)
+    alts = np.where(np.isnan(alts), np.nanmedian(alts) if np.isfinite(alts).any() else 0.0, alts)
+    gps = {p.image: np.array([xi, yi, zi]) - sfm.origin for p, xi, yi, zi in zip(photos, np.atleast_1d(x), np.atleast_1d(y), alts, strict=True)}
+    filters = _filters(settings)
+    shift = np.array([[1.0, 0.0, sfm.origin[0]], [0.0, 1.0, sfm.origin[1]], [0.0, 0.0, 1.0]])
+
+    for k, rec in enumerate(sfm.reconstructions):
+        # A photo in several overlapping models belongs to the largest (models are sorted).
+        names = [im.name for im in rec.images.values() if im.has_pose and im.name in results and results[im.name].model is None]
+        report = ModelReport(index=k, registered=len(names))
+        models.append(report)
+        if len(names) < 2:
+            report.error = "no photos left that are not in a larger model"
+            continue
+        try:
+            plane = _register_model(rec, names, gps, settings, report, rng)
+        except upright.RegistrationError as exc:
+            report.error = str(exc)
+            for n in names:
+                results[n].status, results[n].reason = NOT_GEOREGISTERED, f"model {k}: {exc}"
+            continue
+        by_name = {im.name: im for im in rec.images.values()}
+        for name in track(names, desc=f"homographies (model {k})"):
+            im = by_name[name]
+            r = results[name]
+            r.model = k
+            centre = np.asarray(im.projection_center())
+            r.camera_local = centre + sfm.origin
+            d = centre - gps[name]
+            r.gps_residual_m = float(np.linalg.norm(d))
+            r.gps_residual_horizontal_m = float(np.linalg.norm(d[:2]))
+            pix, xyz = _photo_correspondences(rec, im)
+            fit = fit_homography(pix, xyz[:, :2], settings.homography_ransac_px, settings.min_correspondences, settings.seed)
+            r.fit = fit
+            if fit.homography is None:
+                r.status, r.reason = NO_HOMOGRAPHY, fit.reason
+                continue
+            fit.homography = shift @ fit.homography
+            cam = im.camera
+            height = float(centre[2] - plane.z_at(float(centre[0]), float(centre[1])))
+            fp = assess(
+                fit.homography,
+                int(cam.width),
+                int(cam.height),
+                fit.inlier_ratio,
+                filters,
+                nadir_xy=r.camera_local[:2],
+                camera_height_m=height,
+            )
+            r.footprint = fp
+            r.status, r.reason = fp.status, fp.reason
+
+    info = sfm.photo_info
+    for r in results.values():
+        if r.model is not None or r.status != NOT_REGISTERED:
+            continue
+        pi = info.get(r.photo.image, {})
+        if pi.get("keypoints", 0) == 0:
+            r.status, r.reason = NO_FEATURES, "no SIFT features (blank, blurred or unreadable photo)"
+        elif pi.get("verified_pairs", 0) == 0:
+            r.status, r.reason = NO_OVERLAP, "no verified matches with any other photo (no overlap)"
+        else:
+            r.reason = f"matched {pi.get('verified_pairs')} photos but the mapper could not register it"
+
+
+def _rounded(h: np.ndarray) -> list[list[float]]:
+    return [[float(f"{v:.12g}") for v in row] for row in np.asarray(h, float)]
+
+
+def _stats(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"median": None, "p90": None, "max": None}
+    arr = np.asarray(values)
+    return {
+        "median": round(float(np.median(arr)), 3),
+        "p90": round(float(np.percentile(arr, 90)), 3),
+        "max": round(float(arr.max()), 3),
+    }
+
+
+def _write_outputs(
+    work: WorkDir,
+    frame: LocalFrame | None,
+    sfm: SfmResult | None,
+    all_records: list[PhotoRecord],
+    results: dict[str, PhotoResult],
+    models: list[ModelReport],
+    settings: GeoreferenceSettings,
+    seconds: float,
+) -> None:
+    # 1. Georegistered COLMAP models (a new folder replaces the old one atomically).
+    if sfm is not None and sfm.reconstructions:
+        with atomic_path(work.sfm_model_dir) as tmp:
+            tmp.mkdir(parents=True)
+            for k, rec in enumerate(sfm.reconstructions):
+                if k < len(models) and models[k].error is None:
+                    (tmp / str(k)).mkdir()
+                    rec.write(str(tmp / str(k)))
+            (tmp / "frame.json").write_text(
+                json.dumps({"crs": f"EPSG:{sfm.epsg}", "origin": sfm.origin.tolist(), "note": "model coordinates = local - origin"}),
+                encoding="utf-8",
+            )
+
+    # 2. footprints.geojson: every photo with a homography.
+    features = []
+    crs = frame.crs_name if frame else None
+    for r in results.values():
+        if r.fit is None or r.fit.homography is None or r.footprint is None:
+            continue
+        fp = r.footprint
+        geom = frame.geometry_to_wgs84(fp.geometry) if (frame and fp.geometry is not None) else None
+        props = {
+            "image": r.photo.image,
+            "status": r.status,
+            "reason": r.reason,
+            "inlier_ratio": round(r.fit.inlier_ratio, 4),
+            "n_correspondences": r.fit.n_correspondences,
+            "n_inliers": r.fit.n_inliers,
+            "area_km2": None if fp.area_km2 is None else round(fp.area_km2, 6),
+            "aspect_ratio": None if fp.aspect_ratio is None or not np.isfinite(fp.aspect_ratio) else round(fp.aspect_ratio, 4),
+            "reprojection_error_px": None if r.fit.reprojection_error_px is None else round(r.fit.reprojection_error_px, 3),
+            "homography": _rounded(r.fit.homography),
+            "crs": crs,
+            "width": r.photo.width,
+            "height": r.photo.height,
+            "crosses_horizon": fp.crosses_horizon,
+            "clipped": fp.clipped,
+            "model": r.model,
+            "camera_local": None if r.camera_local is None else [round(float(v), 3) for v in r.camera_local],
+            "gps_residual_m": None if r.gps_residual_m is None else round(r.gps_residual_m, 3),
+        }
+        features.append(feature(geom, props))
+    write_geojson(work.footprints_geojson, features, extra={"crs_local": crs})
+
+    # 3. georeference.json
+    registered = [r for r in results.values() if r.model is not None]
+    tilts_b = [m.tilt_before_deg for m in models if m.tilt_before_deg is not None]
+    tilts_a = [m.tilt_after_deg for m in models if m.tilt_after_deg is not None]
+    status_counts: dict[str, int] = {}
+    for r in results.values():
+        status_counts[r.status] = status_counts.get(r.status, 0) + 1
+    main = next((m for m in models if m.error is None), None)
+    doc = {
+        "crs": crs,
+        "total": len(results),
+        "registered": len(registered),
+        "with_homography": len(features),
+        "statuses": status_counts,
+        "gps_residual_m": _stats([r.gps_residual_m for r in registered if r.gps_residual_m is not None]),
+        "gps_residual_horizontal_m": _stats([r.gps_residual_horizontal_m for r in registered if r.gps_residual_horizontal_m is not None]),
+        "collinearity": main.collinearity if main else None,
+        "plane_tilt_before_deg": tilts_b[0] if tilts_b else None,
+        "plane_tilt_after_deg": tilts_a[0] if tilts_a else None,
+        "models": [m.__dict__ for m in models],
+        "sfm": None if sfm is None else {"key": sfm.key, "cached": sfm.cached, "folder": sfm.cache_dir.name, **sfm.stats},
+        "seconds": round(seconds, 2),
+        "ground": "plane fitted to the 3D points (RANSAC)" + ("; DEM given but not supported yet" if settings.dem else ""),
+        "images": [
+            {
+                "image": r.photo.image,
+                "status": r.status,
+                "reason": r.reason,
+                "model": r.model,
+                "focal_source": (sfm.photo_info.get(r.photo.image, {}).get("focal_source") if sfm else None),
+            }
+            for r in results.values()
+        ],
+    }
+    work.write_json(work.georeference_json, doc)
+
+    # 4. Statuses into images.geojson (ingest's own status is kept).
+    _update_images_geojson(work, all_records, results)
+
+
+def _update_images_geojson(work: WorkDir, all_records: list[PhotoRecord], results: dict[str, PhotoResult]) -> None:
+    path = work.images_geojson
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        log.warning("georeference: could not update %s (%s)", path, exc)
+        return
+    for feat in data.get("features", []):
+        props = feat.setdefault("properties", {})
+        r = results.get(props.get("image"))
+        if r is None:
+            props["georeference_status"] = NOT_USABLE
+            props["georeference_reason"] = f"ingest status {props.get('status')}"
+        else:
+            props["georeference_status"] = r.status
+            props["georeference_reason"] = r.reason
+    extra = {k: v for k, v in data.items() if k not in ("type", "features")}
+    write_geojson(path, data.get("features", []), extra=extra or None)

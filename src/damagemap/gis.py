@@ -1,0 +1,204 @@
+"""GIS file I/O: multi-layer GeoPackage / FileGDB writing and reading any GDAL vector format.
+
+Everything goes through ``pyogrio.raw`` (GDAL) with shapely geometries, without pandas.
+Writes are atomic: all layers go into a temporary dataset beside the target, which then
+replaces the target in one rename, so a killed process never leaves a half-written GPKG or
+``.gdb`` folder behind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyogrio
+import pyogrio.raw
+import shapely
+from pyproj import CRS
+from shapely.geometry.base import BaseGeometry
+
+from damagemap.errors import InputError
+from damagemap.workdir import atomic_path
+
+#: GDAL driver per output format name (``--format``).
+DRIVERS = {"gpkg": "GPKG", "gdb": "OpenFileGDB"}
+
+
+@dataclass
+class Layer:
+    """One vector layer to write: geometries (all of one type) and typed attribute columns.
+
+    Column values may be str, int, float, bool or None; lists and dicts are stored as JSON
+    text because neither GPKG nor FileGDB has list fields.
+    """
+
+    name: str
+    geometry_type: str  # "Point", "MultiPolygon", ...
+    geometries: list[BaseGeometry | None] = field(default_factory=list)
+    columns: dict[str, list[Any]] = field(default_factory=dict)
+    #: numpy dtype per column for an empty layer's schema (values decide otherwise).
+    dtypes: dict[str, str] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for key, values in self.columns.items():
+            if len(values) != len(self.geometries):
+                raise ValueError(
+                    f"layer {self.name}: column {key} has {len(values)} values for {len(self.geometries)} features"
+                )
+
+
+def _column_array(values: list[Any]) -> np.ndarray:
+    """A numpy column GDAL can write: int32 / float64 (NaN = null) / object strings."""
+    present = [v for v in values if v is not None]
+    if present and all(isinstance(v, bool) for v in present):
+        # Booleans as 0/1 integers (FileGDB has no boolean type); null stays null via float.
+        if len(present) == len(values):
+            return np.array([int(v) for v in values], dtype=np.int32)
+        return np.array([math.nan if v is None else float(v) for v in values], dtype=np.float64)
+    if present and all(isinstance(v, int) and not isinstance(v, bool) for v in present):
+        if len(present) == len(values) and all(-(2**31) <= v < 2**31 for v in present):
+            # int32: FileGDB writes int64 as float unless targeting ArcGIS Pro 3.2+.
+            return np.array(values, dtype=np.int32)
+        return np.array([math.nan if v is None else float(v) for v in values], dtype=np.float64)
+    if present and all(isinstance(v, int | float) and not isinstance(v, bool) for v in present):
+        return np.array([math.nan if v is None else float(v) for v in values], dtype=np.float64)
+    out = np.empty(len(values), dtype=object)
+    for i, v in enumerate(values):
+        if v is None:
+            out[i] = None
+        elif isinstance(v, list | tuple | dict):
+            out[i] = json.dumps(v, separators=(",", ":"))
+        else:
+            out[i] = str(v)
+    return out
+
+
+def _as_multi(geom: BaseGeometry | None, geometry_type: str) -> BaseGeometry | None:
+    """Polygons become MultiPolygons in a MultiPolygon layer (one type per layer)."""
+    if geom is None or geom.is_empty:
+        return None
+    if geometry_type == "MultiPolygon" and geom.geom_type == "Polygon":
+        return shapely.MultiPolygon([geom])
+    return geom
+
+
+def write_layers(
+    target: str | Path, layers: Sequence[Layer], crs: CRS | str, fmt: str = "gpkg"
+) -> Path:
+    """Write ``layers`` into one dataset at ``target`` (replaced atomically)."""
+    driver = DRIVERS[fmt]
+    crs_text = CRS.from_user_input(crs).to_wkt() if not isinstance(crs, str) else crs
+    target = Path(target)
+    _remove_stale_temporaries(target)
+    # SQLite would fsync after every layer (about 0.1 s each): the dataset is a temporary
+    # file renamed into place only when complete, so one fsync at the end is enough.
+    previous = pyogrio.get_gdal_config_option("OGR_SQLITE_SYNCHRONOUS")
+    pyogrio.set_gdal_config_options({"OGR_SQLITE_SYNCHRONOUS": "OFF"})
+    try:
+        with atomic_path(target) as tmp:
+            _write_all(tmp, layers, driver, crs_text)
+            _fsync_tree(tmp)
+    finally:
+        pyogrio.set_gdal_config_options({"OGR_SQLITE_SYNCHRONOUS": previous})
+    return target
+
+
+def _remove_stale_temporaries(target: Path) -> None:
+    """Delete temporaries of ``target`` left by a killed earlier run (``.NAME.*.tmp.EXT*``).
+
+    A run folder has one writer at a time, so any such file is an orphan.
+    """
+    if not target.parent.is_dir():
+        return
+    for stale in target.parent.glob(f".{target.stem}.*.tmp{target.suffix}*"):
+        if stale.is_dir():
+            shutil.rmtree(stale, ignore_errors=True)
+        else:
+            stale.unlink(missing_ok=True)
+
+
+def _fsync_tree(path: Path) -> None:
+    files = [path] if path.is_file() else [p for p in path.rglob("*") if p.is_file()]
+    for f in files:
+        fd = os.open(f, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def _write_all(tmp: Path, layers: Sequence[Layer], driver: str, crs_text: str) -> None:
+    """Create the dataset with the first layer, then append the others."""
+    for i, layer in enumerate(layers):
+        geoms = [_as_multi(g, layer.geometry_type) for g in layer.geometries]
+        wkb = np.array([None if g is None else shapely.to_wkb(g) for g in geoms], dtype=object)
+        names = list(layer.columns)
+        data = [
+            np.array([], dtype=layer.dtypes[n])
+            if not layer.columns[n] and n in layer.dtypes
+            else _column_array(layer.columns[n])
+            for n in names
+        ]
+        with warnings.catch_warnings():
+            # GDAL warns about FileGDB field-width details that do not change the values.
+            warnings.simplefilter("ignore", RuntimeWarning)
+            pyogrio.raw.write(
+                str(tmp),
+                wkb,
+                data,
+                names,
+                layer=layer.name,
+                driver=driver,
+                geometry_type=layer.geometry_type,
+                crs=crs_text,
+                append=i > 0,
+            )
+
+
+@dataclass
+class VectorData:
+    """Geometries (None for empty records) and attributes read from a GDAL vector source."""
+
+    geometries: list[BaseGeometry | None]
+    columns: dict[str, list[Any]]
+    crs: CRS | None
+    layer: str
+
+
+def read_vector(
+    path: str | Path, layer: str | None = None, what: str = "vector file"
+) -> VectorData:
+    """Read one layer of any GDAL vector source (file or folder) into shapely geometries.
+
+    Without ``layer``, a single-layer source is read; a multi-layer source uses its first
+    layer with polygon geometry (the usual case for a flood extent or boundary).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{what} not found: {path}")
+    try:
+        if layer is None:
+            available = pyogrio.list_layers(str(path))
+            if len(available) == 0:
+                raise InputError(f"{what} {path} has no layers")
+            polygonal = [str(n) for n, t in available if t and "Polygon" in str(t)]
+            layer = polygonal[0] if polygonal else str(available[0][0])
+        meta, _fids, wkb, fields = pyogrio.raw.read(str(path), layer=layer)
+    except (pyogrio.errors.DataSourceError, pyogrio.errors.DataLayerError) as exc:
+        raise InputError(f"cannot read {what} {path}: {str(exc).splitlines()[0]}") from None
+    geoms: list[BaseGeometry | None] = [
+        None if b is None else shapely.from_wkb(b) for b in (wkb if wkb is not None else [])
+    ]
+    names = [str(n) for n in meta.get("fields", [])]
+    columns = {n: list(col.tolist()) for n, col in zip(names, fields, strict=False)}
+    crs_text = meta.get("crs")
+    crs = CRS.from_user_input(crs_text) if crs_text else None
+    return VectorData(geoms, columns, crs, layer)

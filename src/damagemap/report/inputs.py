@@ -1,0 +1,217 @@
+"""Read whatever outputs a run folder holds, for the map and the figures.
+
+The report runs after ``localize`` and, optionally, ``evaluate``; any file may be missing
+(a run without evaluation, a detections file without CAM overlays, a photo folder moved
+away), so every loader here returns an empty value instead of failing and the callers draw
+what exists.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import shapely
+from shapely.geometry.base import BaseGeometry
+
+from damagemap.errors import DamagemapError
+from damagemap.geo import WGS84, LocalFrame, feature_geometry, read_geojson, transform_geometry
+from damagemap.progress import log
+from damagemap.workdir import WorkDir
+
+#: Displayed reference / boundary geometries are simplified until they have at most this
+#: many vertices, so a parish-sized flood extent does not make the page tens of MB.
+MAX_DISPLAY_VERTICES = 150_000
+
+
+@dataclass
+class RunOutputs:
+    """Everything the report draws, loaded once from ``OUT/``."""
+
+    work: WorkDir
+    images: list[dict[str, Any]] = field(default_factory=list)
+    footprints: list[dict[str, Any]] = field(default_factory=list)
+    #: detections.json ``images`` entries by image name (as in images.geojson).
+    detections: dict[str, dict[str, Any]] = field(default_factory=dict)
+    model: dict[str, Any] = field(default_factory=dict)
+    damage: list[dict[str, Any]] = field(default_factory=list)
+    damage_footprints: list[dict[str, Any]] = field(default_factory=list)
+    damage_points: list[dict[str, Any]] = field(default_factory=list)
+    report: dict[str, Any] = field(default_factory=dict)
+    georeference: dict[str, Any] = field(default_factory=dict)
+    evaluation: dict[str, Any] | None = None
+    run: dict[str, Any] = field(default_factory=dict)
+    #: Reference flood extent and evaluation boundary in WGS84 (None when not evaluated or
+    #: unreadable).
+    reference: BaseGeometry | None = None
+    boundary: BaseGeometry | None = None
+
+    @property
+    def images_dir(self) -> Path | None:
+        value = self.run.get("images_dir")
+        return Path(value) if value else None
+
+    def photo_path(self, image: str) -> Path | None:
+        """The original photo, when the photo folder recorded in run.json still has it."""
+        folder = self.images_dir
+        if folder is None:
+            return None
+        path = folder / image
+        return path if path.is_file() else None
+
+    def footprint_by_image(self) -> dict[str, dict[str, Any]]:
+        return {str(f["properties"].get("image")): f for f in self.footprints}
+
+
+def _features(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    try:
+        return read_geojson(path)
+    except DamagemapError as exc:
+        log.warning("report: skipping %s (%s)", path.name, exc)
+        return []
+
+
+def _json(path: Path) -> Any:
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        log.warning("report: skipping %s (%s)", path.name, exc)
+        return None
+
+
+def load_outputs(work: WorkDir) -> RunOutputs:
+    """Load every output that exists in ``work``; missing ones stay empty."""
+    out = RunOutputs(work=work)
+    out.images = _features(work.images_geojson)
+    out.footprints = _features(work.footprints_geojson)
+    out.damage = _features(work.damage_geojson)
+    out.damage_footprints = _features(work.damage_footprints_geojson)
+    out.damage_points = _features(work.damage_points_geojson)
+    det = _json(work.detections_json)
+    if isinstance(det, dict):
+        out.model = det.get("model") or {}
+        out.detections = {
+            str(d.get("image")): d for d in det.get("images", []) if isinstance(d, dict)
+        }
+    out.report = _json(work.report_json) or {}
+    out.georeference = _json(work.georeference_json) or {}
+    out.run = _json(work.run_json) or {}
+    evaluation = _json(work.evaluation_json)
+    out.evaluation = evaluation if isinstance(evaluation, dict) else None
+    if out.evaluation is not None:
+        # The reference is drawn only for an evaluated run: then it is known to be readable and
+        # to be the extent the printed precisions refer to.
+        frame = run_frame(out)
+        ref = out.run.get("reference") or (out.evaluation.get("reference") or {}).get("path")
+        if ref:
+            out.reference = load_extent(Path(ref), "reference", frame)
+        bnd = out.run.get("boundary") or (out.evaluation.get("boundary") or {}).get("path")
+        if bnd:
+            out.boundary = load_extent(Path(bnd), "boundary", frame)
+    return out
+
+
+def run_frame(out: RunOutputs) -> LocalFrame | None:
+    """The run's local UTM frame: the footprints' ``crs``, else the zone of the photos."""
+    for f in out.footprints:
+        crs = str(f["properties"].get("crs") or "")
+        if crs.upper().startswith("EPSG:") and crs[5:].isdigit():
+            return LocalFrame(int(crs[5:]))
+    lons, lats = [], []
+    for f in out.images + out.footprints:
+        g = feature_geometry(f)
+        if g is not None and not g.is_empty:
+            c = g.centroid
+            lons.append(c.x)
+            lats.append(c.y)
+    return LocalFrame.for_points(lons, lats) if lons else None
+
+
+def load_extent(path: Path, what: str, frame: LocalFrame | None) -> BaseGeometry | None:
+    """A reference or boundary file (any GDAL vector format, any CRS) as one WGS84 geometry.
+
+    Uses the evaluate stage's loader when there is one (so the map shows exactly the
+    polygons that were scored, repaired the same way), else reads the file with pyogrio.
+    Failures are logged, never raised: the map is still useful without the layer.
+    """
+    if not path.exists():
+        log.warning("report: %s %s not found; map drawn without it", what, path)
+        return None
+    try:
+        geom = _load_with_evaluate(path, what, frame)
+        if geom is None:
+            geom = _load_with_pyogrio(path)
+    except Exception as exc:  # A broken reference must not lose the whole report.
+        log.warning("report: cannot read %s %s (%s); map drawn without it", what, path, exc)
+        return None
+    if geom is None or geom.is_empty:
+        return None
+    return simplify_for_display(geom)
+
+
+def _load_with_evaluate(path: Path, what: str, frame: LocalFrame | None) -> BaseGeometry | None:
+    if frame is None:
+        return None
+    try:
+        from damagemap import evaluate
+    except ImportError:
+        return None
+    loader = getattr(evaluate, "load_extent", None)
+    if loader is None:
+        return None
+    extent = loader(path, frame, what)  # geometry in the run's local frame
+    geom = getattr(extent, "geometry", None)
+    return frame.geometry_to_wgs84(geom) if isinstance(geom, BaseGeometry) else None
+
+
+def _load_with_pyogrio(path: Path) -> BaseGeometry | None:
+    import pyogrio.raw
+
+    meta, _fids, wkb, _fields = pyogrio.raw.read(path, read_geometry=True)
+    geoms = [g for g in shapely.from_wkb(wkb) if g is not None and not g.is_empty]
+    if not geoms:
+        return None
+    geom = shapely.union_all(shapely.make_valid(geoms))
+    crs = meta.get("crs")
+    if crs and str(crs).upper() not in ("EPSG:4326", "OGC:CRS84"):
+        geom = transform_geometry(geom, crs, WGS84)
+    return geom
+
+
+def simplify_for_display(geom: BaseGeometry) -> BaseGeometry:
+    """Fewer vertices for drawing only (never used for metrics)."""
+    tolerance = 1e-6  # degrees, ~0.1 m
+    while shapely.get_num_coordinates(geom) > MAX_DISPLAY_VERTICES and tolerance < 0.01:
+        geom = shapely.simplify(geom, tolerance, preserve_topology=True)
+        tolerance *= 3
+    return geom
+
+
+def union_of(features: list[dict[str, Any]]) -> BaseGeometry | None:
+    geoms = [g for g in (feature_geometry(f) for f in features) if g is not None and not g.is_empty]
+    return shapely.union_all(geoms) if geoms else None
+
+
+def thumbnail_data_uri(path: Path, max_width: int, quality: int = 70) -> str | None:
+    """A small JPEG of ``path`` as a ``data:`` URI (None when the file cannot be read)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as src:
+            img = src.convert("RGB")
+        if img.width > max_width:
+            img = img.resize((max_width, max(1, round(img.height * max_width / img.width))))
+        buf = io.BytesIO()
+        img.save(buf, "JPEG", quality=quality, optimize=True)
+    except OSError as exc:
+        log.warning("report: no thumbnail for %s (%s)", path.name, exc)
+        return None
+    return "data:image/jpeg;base64," + base64.b64encode(buf.getvalue()).decode("ascii")

@@ -1,0 +1,75 @@
+"""The run's headline numbers, counted from its output files (shown on the map and by ``demo``).
+
+Counted here from the public files rather than taken from each stage's own summary, so the
+numbers mean the same whichever stage implementation or cached run produced the files.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from damagemap.report.inputs import RunOutputs
+
+#: The three estimates of the paper, as evaluation.json names them, with display labels.
+ESTIMATES: tuple[tuple[str, str], ...] = (
+    ("gps", "GPS tags"),
+    ("footprints", "Image footprints (SfM + binary)"),
+    ("cam", "SfM + CAM (ours)"),
+)
+
+
+def run_summary(out: RunOutputs) -> dict[str, Any]:
+    """Photo counts and, when evaluated, precision/recall/IoU of the three estimates."""
+    photos = len(out.images)
+    with_gps = sum(1 for f in out.images if f["properties"].get("status") == "ok")
+    georeferenced = sum(1 for f in out.footprints if f["properties"].get("homography") is not None)
+    used = sum(1 for f in out.footprints if f["properties"].get("status") == "used")
+    damaged = sum(1 for d in out.detections.values() if d.get("is_damage"))
+    summary: dict[str, Any] = {
+        "photos": photos,
+        "with_gps": with_gps,
+        "georeferenced": georeferenced,
+        "used": used,
+        "classified_damage": damaged,
+        "damage_polygons": len(out.damage),
+    }
+    if out.evaluation is not None:
+        metrics: dict[str, Any] = {}
+        for key, _label in ESTIMATES:
+            m = out.evaluation.get(key)
+            if isinstance(m, dict):
+                metrics[key] = {
+                    k: m.get(k)
+                    for k in ("precision", "recall", "iou", "f1")
+                    if m.get(k) is not None
+                }
+        summary["metrics"] = metrics
+    return summary
+
+
+def fmt_share(value: Any) -> str:
+    """0.873 -> '87.3%'; missing -> 'n/a'."""
+    if not isinstance(value, int | float):
+        return "n/a"
+    return f"{100.0 * float(value):.1f}%"
+
+
+def summary_rows(summary: dict[str, Any]) -> list[list[str]]:
+    """[label, value] rows for a small table."""
+    rows = [
+        ["Photos", str(summary["photos"])],
+        ["With GPS", str(summary["with_gps"])],
+        ["Georeferenced (SfM)", str(summary["georeferenced"])],
+        ["Used (after filters)", str(summary["used"])],
+        ["Classified as damage", str(summary["classified_damage"])],
+    ]
+    for key, label in ESTIMATES:
+        m = summary.get("metrics", {}).get(key)
+        if m:
+            rows.append(
+                [
+                    label,
+                    f"precision {fmt_share(m.get('precision'))}, recall {fmt_share(m.get('recall'))}",
+                ]
+            )
+    return rows

@@ -1,0 +1,410 @@
+"""``OUT/map.html``: one self-contained page that works offline.
+
+Why not folium's template: it loads Leaflet, jQuery and Bootstrap from CDNs, so the page
+is blank without a network, which is exactly the situation after a flood. The page is
+written here instead, from a small template with the vendored Leaflet 1.9.4
+(``assets/``, BSD-2-Clause) inlined, its CSS images as ``data:`` URIs and the photo
+thumbnails as small base64 JPEGs.
+
+Safety: every value that comes from the data (photo file names above all) travels as JSON
+inside ``<script type="application/json">`` with ``<``, ``>`` and ``&`` escaped, is read
+with ``JSON.parse`` and is put into the page with ``textContent`` only, so a photo named
+``<script>alert(1)</script>.jpg`` is shown as text and never runs.
+
+The online OpenStreetMap basemap is an opt-in base layer: by default nothing is fetched,
+so the page renders without errors with the network unplugged.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import json
+import math
+from importlib import resources
+from typing import Any
+
+from matplotlib import colormaps
+from matplotlib.colors import to_hex
+from shapely.geometry.base import BaseGeometry
+
+from damagemap.geo import geometry_to_geojson
+from damagemap.progress import log
+from damagemap.report.inputs import RunOutputs, thumbnail_data_uri
+from damagemap.report.summary import run_summary, summary_rows
+
+#: Colour map for damage probability (blue = dry, red = flooded) and the no-detection grey.
+PROBABILITY_CMAP = "coolwarm"
+NO_DETECTION_COLOR = "#8c8c8c"
+#: Total budget for embedded thumbnails; past it popups show numbers only.
+THUMBNAIL_BUDGET_BYTES = 6_000_000
+
+#: Human-readable reasons for the footprint filter statuses (footprints.geojson ``status``).
+FILTER_REASONS = {
+    "low_inliers": "homography inlier ratio below georeference.min_inlier_ratio",
+    "horizon": "the photo sees the horizon (unbounded footprint)",
+    "too_large": "footprint area above gamma_area (georeference.max_footprint_area_km2)",
+    "too_elongated": "footprint aspect ratio above gamma_aspect (georeference.max_footprint_aspect)",
+}
+
+#: The opt-in online basemap (never loaded unless the user picks it in the layer switcher).
+OSM_TILES = "https://tile.openstreetmap.org/{z}/{x}/{y}.png"
+OSM_ATTRIBUTION = (
+    '&copy; <a href="https://www.openstreetmap.org/copyright">OpenStreetMap</a> contributors'
+)
+
+
+def probability_color(p: Any) -> str:
+    if not isinstance(p, int | float) or not math.isfinite(p):
+        return NO_DETECTION_COLOR
+    return str(to_hex(colormaps[PROBABILITY_CMAP](min(1.0, max(0.0, float(p))))))
+
+
+def _gradient_css() -> str:
+    stops = [f"{probability_color(i / 10)} {i * 10}%" for i in range(11)]
+    return "linear-gradient(to right, " + ", ".join(stops) + ")"
+
+
+def _num(value: Any, digits: int = 3) -> str:
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return f"{value:.{digits}g}" if math.isfinite(value) else "n/a"
+    return "n/a" if value is None else str(value)
+
+
+def _fc(features: list[dict[str, Any]]) -> dict[str, Any]:
+    return {"type": "FeatureCollection", "features": features}
+
+
+def _display_feature(geom: dict[str, Any] | None, props: dict[str, Any]) -> dict[str, Any] | None:
+    if geom is None:
+        return None
+    return {"type": "Feature", "geometry": geom, "properties": props}
+
+
+class _Thumbs:
+    """Assigns each photo one embedded thumbnail, shared by its point and its footprint."""
+
+    def __init__(self, out: RunOutputs, n_photos: int) -> None:
+        self.out = out
+        self.data: dict[str, str] = {}
+        self.keys: dict[str, str | None] = {}
+        self.used = 0
+        self.skipped = 0
+        # Narrower thumbnails for big flights keep the page at a few MB.
+        self.width = 600 if n_photos <= 60 else (420 if n_photos <= 300 else 270)
+
+    def key(self, image: str) -> str | None:
+        if image in self.keys:
+            return self.keys[image]
+        key: str | None = None
+        overlay = self.out.work.cam_overlay(image)
+        source, width = (
+            (overlay, self.width)
+            if overlay.is_file()
+            else (self.out.photo_path(image), self.width // 2)
+        )
+        if source is not None and self.used < THUMBNAIL_BUDGET_BYTES:
+            uri = thumbnail_data_uri(source, width)
+            if uri is not None:
+                key = f"t{len(self.data)}"
+                self.data[key] = uri
+                self.used += len(uri)
+        elif source is not None:
+            self.skipped += 1
+        self.keys[image] = key
+        return key
+
+
+def _photo_rows(image: str, out: RunOutputs, footprint: dict[str, Any] | None) -> list[list[str]]:
+    det = out.detections.get(image)
+    rows: list[list[str]] = []
+    if det is not None:
+        rows.append(["Damage probability", _num(det.get("probability"))])
+        rows.append(["Classified as damage", _num(bool(det.get("is_damage")))])
+        rows.append(["CAM polygons", str(len(det.get("polygons") or []))])
+    else:
+        rows.append(["Damage probability", "not detected"])
+    if footprint is not None:
+        fp = footprint["properties"]
+        status = str(fp.get("status"))
+        rows.append(
+            [
+                "Footprint",
+                status + (f" ({FILTER_REASONS[status]})" if status in FILTER_REASONS else ""),
+            ]
+        )
+        if fp.get("reason"):
+            rows.append(["Reason", str(fp.get("reason"))])
+        rows.append(["Inlier ratio", _num(fp.get("inlier_ratio"))])
+        rows.append(["Area (km²)", _num(fp.get("area_km2"))])
+        rows.append(["Aspect ratio", _num(fp.get("aspect_ratio"))])
+        if fp.get("gps_residual_m") is not None:
+            rows.append(["SfM vs GPS (m)", _num(fp.get("gps_residual_m"))])
+    return rows
+
+
+def build_page_data(out: RunOutputs) -> dict[str, Any]:
+    """The JSON the page draws: layers (GeoJSON + style), thumbnails, legend and summary."""
+    footprints = out.footprint_by_image()
+    n_photos = len(out.images)
+    thumbs = _Thumbs(out, n_photos)
+    layers: list[dict[str, Any]] = []
+    legend: list[dict[str, Any]] = []
+
+    def add_layer(
+        layer_id: str,
+        name: str,
+        features: list[dict[str, Any]],
+        style: dict[str, Any],
+        visible: bool = True,
+        kind: str = "polygon",
+    ) -> None:
+        layers.append(
+            {
+                "id": layer_id,
+                "name": name,
+                "visible": visible,
+                "kind": kind,
+                "style": style,
+                "geojson": _fc(features),
+            }
+        )
+        legend.append({"label": name, "kind": kind, "style": style, "count": len(features)})
+
+    def geometry_layer(geom: BaseGeometry | None, title: str) -> list[dict[str, Any]]:
+        feat = _display_feature(
+            geometry_to_geojson(geom), {"title": title, "thumb": None, "rows": []}
+        )
+        return [feat] if feat else []
+
+    if out.evaluation is not None and out.reference is not None:
+        add_layer(
+            "reference",
+            "Reference flood extent",
+            geometry_layer(out.reference, "Reference flood extent"),
+            {"color": "#1f4e9c", "weight": 1, "fillColor": "#4a90d9", "fillOpacity": 0.3},
+        )
+    if out.evaluation is not None and out.boundary is not None:
+        add_layer(
+            "boundary",
+            "Evaluation boundary",
+            geometry_layer(out.boundary, "Evaluation boundary"),
+            {"color": "#222222", "weight": 2, "dashArray": "6 4", "fill": False},
+        )
+
+    filtered: list[dict[str, Any]] = []
+    used: list[dict[str, Any]] = []
+    for f in out.footprints:
+        props = f["properties"]
+        image = str(props.get("image"))
+        status = str(props.get("status"))
+        det = out.detections.get(image)
+        rows = _photo_rows(image, out, f)
+        display = _display_feature(
+            f.get("geometry"),
+            {
+                "title": image,
+                "thumb": thumbs.key(image),
+                "rows": rows,
+                "style": {"color": probability_color(det.get("probability") if det else None)},
+            },
+        )
+        if display is None:
+            continue
+        (used if status == "used" else filtered).append(display)
+    add_layer(
+        "filtered_footprints",
+        "Filtered footprints (reason in popup)",
+        filtered,
+        {"color": "#7a7a7a", "weight": 1, "dashArray": "4 4", "fillOpacity": 0.03},
+        visible=False,
+    )
+    add_layer(
+        "used_footprints",
+        "Used footprints (outline = probability)",
+        used,
+        {"color": "#2e7d32", "weight": 1.5, "fillOpacity": 0.05},
+    )
+
+    if out.damage_footprints:
+        add_layer(
+            "damage_footprints",
+            "Damage: image footprints (SfM + binary)",
+            _estimate_features(out.damage_footprints, "Damage estimate (SfM + binary)"),
+            {"color": "#e08a00", "weight": 1, "fillColor": "#f5b041", "fillOpacity": 0.35},
+            visible=False,
+        )
+    damage = []
+    max_votes = max((int(f["properties"].get("votes") or 1) for f in out.damage), default=1)
+    reds = colormaps["Reds"]
+    for feat in _estimate_features(out.damage, "Damage (SfM + CAM)"):
+        votes = int(feat["properties"].pop("_votes", 1) or 1)
+        shade = 0.45 + 0.55 * (votes / max(1, max_votes))
+        feat["properties"]["style"] = {
+            "fillColor": str(to_hex(reds(shade))),
+            "fillOpacity": 0.35 + 0.35 * votes / max(1, max_votes),
+        }
+        damage.append(feat)
+    add_layer(
+        "damage",
+        "Damage: SfM + CAM (darker = more votes)",
+        damage,
+        # Thin outlines: the regions partition the union, so thick edges would hide the fill.
+        {"color": "#a50f15", "weight": 0.4, "fillColor": "#de2d26", "fillOpacity": 0.5},
+    )
+
+    points: list[dict[str, Any]] = []
+    for f in out.images:
+        geom = f.get("geometry")
+        if not geom:
+            continue
+        props = f["properties"]
+        image = str(props.get("image"))
+        det = out.detections.get(image)
+        rows = _photo_rows(image, out, footprints.get(image))
+        rows += [
+            ["GPS", f"{_num(props.get('lat'), 8)}, {_num(props.get('lon'), 8)}"],
+            ["Altitude (m)", _num(props.get("alt"), 5)],
+            ["Time", _num(props.get("time"))],
+        ]
+        if props.get("georeference_status"):
+            rows.append(
+                [
+                    "Georeference",
+                    f"{props.get('georeference_status')} {props.get('georeference_reason') or ''}".strip(),
+                ]
+            )
+        point = _display_feature(
+            geom,
+            {
+                "title": image,
+                "thumb": thumbs.key(image),
+                "rows": rows,
+                "style": {"fillColor": probability_color(det.get("probability") if det else None)},
+            },
+        )
+        if point is not None:
+            points.append(point)
+    add_layer(
+        "photos",
+        "Photo GPS points (colour = damage probability)",
+        points,
+        {
+            "radius": 6,
+            "color": "#222222",
+            "weight": 1,
+            "fillColor": NO_DETECTION_COLOR,
+            "fillOpacity": 0.9,
+        },
+        kind="point",
+    )
+    if thumbs.skipped:
+        log.warning("report: thumbnail budget reached; %d popups show numbers only", thumbs.skipped)
+
+    summary = run_summary(out)
+    return {
+        "title": f"damagemap: {out.work.root.resolve().name}",
+        "layers": layers,
+        "legend": legend,
+        "gradient": _gradient_css(),
+        "thumbs": thumbs.data,
+        "summary": summary_rows(summary),
+        "basemap": {"url": OSM_TILES, "attribution": OSM_ATTRIBUTION},
+    }
+
+
+def _estimate_features(features: list[dict[str, Any]], title: str) -> list[dict[str, Any]]:
+    """Damage polygons with their votes and provenance as popup rows."""
+    out = []
+    for f in features:
+        geom = f.get("geometry")
+        if not geom:
+            continue
+        props = f.get("properties") or {}
+        rows = []
+        for key, value in props.items():
+            if isinstance(value, list):
+                value = ", ".join(str(v) for v in value[:20]) + (" ..." if len(value) > 20 else "")
+            elif isinstance(value, dict):
+                value = json.dumps(value)[:200]
+            rows.append([str(key), _num(value)])
+        display = _display_feature(
+            geom, {"title": title, "thumb": None, "rows": rows, "_votes": props.get("votes", 1)}
+        )
+        if display is not None:
+            out.append(display)
+    return out
+
+
+# -- page assembly ------------------------------------------------------------------------
+
+
+def _asset(name: str) -> bytes:
+    return resources.files("damagemap.report").joinpath("assets", name).read_bytes()
+
+
+def _inline_css() -> str:
+    css = _asset("leaflet.css").decode("utf-8")
+    # Leaflet's CSS points at images/*.png beside it; a single file has nothing beside it.
+    for name in ("layers.png", "layers-2x.png", "marker-icon.png"):
+        uri = "data:image/png;base64," + base64.b64encode(_asset(name)).decode("ascii")
+        css = css.replace(f"url(images/{name})", f"url({uri})")
+    return css
+
+
+def safe_json(value: Any) -> str:
+    """JSON that cannot close the ``<script>`` element it sits in, nor open another."""
+    text = json.dumps(value, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+    return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
+
+
+def render_page(page: dict[str, Any]) -> str:
+    """The complete HTML text of the map page."""
+    leaflet_js = _asset("leaflet.js").decode("utf-8")
+    map_js = _asset("map.js").decode("utf-8")
+    map_css = _asset("map.css").decode("utf-8")
+    for text in (leaflet_js, map_js):
+        if "</script" in text.lower():  # Would end the inline element early.
+            raise RuntimeError("inline script contains '</script'")
+    return _TEMPLATE.format(
+        title=html.escape(page["title"]),
+        leaflet_css=_inline_css(),
+        map_css=map_css,
+        leaflet_js=leaflet_js,
+        map_js=map_js,
+        data=safe_json(page),
+    )
+
+
+def write_map(out: RunOutputs) -> dict[str, Any]:
+    """Write ``OUT/map.html``; returns the feature count of each layer."""
+    page = build_page_data(out)
+    text = render_page(page)
+    out.work.write_text(out.work.map_html, text)
+    counts = {layer["id"]: len(layer["geojson"]["features"]) for layer in page["layers"]}
+    return {"map": str(out.work.map_html), "map_bytes": len(text.encode("utf-8")), "layers": counts}
+
+
+# Placeholders use str.format, so literal braces in the template are doubled.
+_TEMPLATE = """<!DOCTYPE html>
+<html lang="en">
+<head>
+<meta charset="utf-8">
+<meta name="viewport" content="width=device-width, initial-scale=1">
+<title>{title}</title>
+<style>{leaflet_css}</style>
+<style>{map_css}</style>
+</head>
+<body>
+<div id="map"></div>
+<div id="damagemap-status" hidden></div>
+<script type="application/json" id="damagemap-data">{data}</script>
+<script>{leaflet_js}</script>
+<script>{map_js}</script>
+</body>
+</html>
+"""

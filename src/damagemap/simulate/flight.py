@@ -1,0 +1,680 @@
+"""Simulated flights: plan a handheld oblique photo flight, render it, write photos and truth.
+
+:func:`simulate_flight` is the entry point; :class:`FlightSpec` holds every parameter with
+documented defaults (a fixed-wing line at 450 m above ground, 24 photos of 1500 x 1000 px
+through a 35 mm lens on a 36 mm sensor, looking out of the right window 30-60 deg off nadir).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time as _time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timedelta
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import shapely
+
+from damagemap.errors import ConfigError
+from damagemap.geo import LocalFrame, feature, utm_epsg, write_geojson
+from damagemap.progress import log, track
+from damagemap.simulate.camera import Camera, look_rotation
+from damagemap.simulate.exif import build_exif, insert_exif
+from damagemap.simulate.ground import Ground, GroundSpec, generate_ground
+from damagemap.simulate.render import RenderOptions, camera_footprint, finish_photo, render
+from damagemap.simulate.truth import CONVENTIONS, TrueCamera
+from damagemap.workdir import write_bytes_atomic, write_json_atomic
+
+
+@dataclass
+class FlightSpec:
+    """Every parameter of a simulated flight (defaults give a useful oblique flight)."""
+
+    #: Random seed: the same spec and seed give byte-identical photos and truth.
+    seed: int = 0
+    # -- site ---------------------------------------------------------------------------
+    #: Centre of the flight (WGS84); default near Baton Rouge, Louisiana.
+    lat: float = 30.45
+    lon: float = -91.19
+    #: Height of the flat ground (metres above mean sea level; EXIF altitudes share the datum).
+    ground_elevation_m: float = 10.0
+    #: Gentle relief (DEM mode) amplitude in metres; 0 = flat ground. Written to truth/dem.tif.
+    dem_relief_m: float = 0.0
+    #: Share of the simulated area (boundary) that is flooded.
+    flood_fraction: float = 0.25
+    #: Texture resolution in metres per texel (coarsened automatically for very large areas).
+    ground_resolution_m: float = 0.5
+    #: Cap on texture texels (memory ~ 50 bytes per texel while generating).
+    max_texels: int = 16_000_000
+    #: Finer texture where some camera sees the ground finer than a coarse texel (near the
+    #: track): its resolution (metres per texel) and texel cap (0 = no fine texture).
+    fine_resolution_m: float = 0.3
+    max_fine_texels: int = 16_000_000
+    # -- flight -------------------------------------------------------------------------
+    #: Number of photos (split evenly across the lines).
+    images: int = 24
+    #: Number of near-straight flight lines (flown back and forth, camera on the same side).
+    lines: int = 1
+    #: Height above ground (metres).
+    agl_m: float = 450.0
+    #: Altitude wander along the line (metres, 1 sigma of a smooth random walk).
+    agl_jitter_m: float = 8.0
+    #: Direction of travel of the first line (deg clockwise from north).
+    heading_deg: float = 75.0
+    #: Random wander of the heading (deg per photo, bounded to +-6 deg): near-straight lines.
+    heading_wander_deg: float = 1.0
+    #: Distance between flight lines (metres), towards the side the camera looks at.
+    line_spacing_m: float = 800.0
+    #: Mean distance between photos (metres); None = from ``overlap`` (near edge of the frame).
+    spacing_m: float | None = None
+    #: Target forward overlap between neighbouring photos at the near edge (auto spacing).
+    overlap: float = 0.75
+    #: Opportunistic irregular spacing: each gap is mean x U(1 - j, 1 + j).
+    spacing_jitter: float = 0.35
+    #: Ground speed (m/s), for the timestamps.
+    speed_mps: float = 55.0
+    #: Capture time of the first photo (ISO 8601, local time as a camera would store it).
+    start_time: str = "2016-08-15T15:30:00"
+    # -- handheld camera ------------------------------------------------------------------
+    #: Window the photographer shoots from (relative to the direction of travel).
+    side: Literal["right", "left"] = "right"
+    #: Off-nadir tilt range of the optical axis (deg; 0 = straight down, 90 = horizontal).
+    tilt_min_deg: float = 30.0
+    tilt_max_deg: float = 60.0
+    #: Share of photos tilted up to show the horizon (sky in the upper 15-35 % of the frame).
+    horizon_fraction: float = 0.1
+    #: Jitter of the look direction (yaw, deg 1 sigma) and roll about the optical axis.
+    yaw_jitter_deg: float = 8.0
+    roll_jitter_deg: float = 4.0
+    # -- optics -------------------------------------------------------------------------
+    width: int = 1500
+    #: Image height in pixels; None = 2/3 of the width (3:2 like a DSLR).
+    height: int | None = None
+    focal_mm: float = 35.0
+    sensor_width_mm: float = 36.0
+    #: Radial distortion (COLMAP RADIAL k1, k2 on normalised coordinates).
+    k1: float = 0.0
+    k2: float = 0.0
+    jpeg_quality: int = 90
+    #: Sensor noise (DN, 1 sigma), maximum defocus blur (px sigma), exposure change (+-).
+    noise_sigma: float = 2.0
+    blur_sigma_max: float = 0.6
+    exposure_jitter: float = 0.08
+    #: Meteorological visibility for the haze (metres).
+    visibility_m: float = 15000.0
+    make: str = "Damagemap"
+    model: str = "SimCam FX"
+    # -- GPS ----------------------------------------------------------------------------
+    #: Consumer-GPS error in the EXIF: sigma per horizontal axis, and vertical (metres).
+    gps_sigma_h_m: float = 4.0
+    gps_sigma_v_m: float = 8.0
+    # -- truth --------------------------------------------------------------------------
+    #: Footprints and masks stop at this horizontal distance from the camera (metres).
+    max_range_m: float = 3000.0
+    #: File names are PREFIX0001.jpg, ...
+    image_prefix: str = "IMG_"
+
+    def __post_init__(self) -> None:
+        def check(cond: bool, msg: str) -> None:
+            if not cond:
+                raise ConfigError(msg)
+
+        check(self.images >= 1, "--images must be >= 1")
+        check(1 <= self.lines <= self.images, "--lines must be between 1 and the number of images")
+        check(20.0 <= self.agl_m <= 5000.0, "--agl must be between 20 and 5000 m")
+        check(
+            0.0 <= self.tilt_min_deg <= self.tilt_max_deg < 89.0,
+            "tilt range must satisfy 0 <= min <= max < 89 deg",
+        )
+        check(0.0 <= self.horizon_fraction <= 1.0, "--horizon-fraction must be in [0, 1]")
+        check(64 <= self.width <= 12000, "--width must be between 64 and 12000 px")
+        check(
+            self.height is None or 48 <= self.height <= 12000,
+            "--height must be between 48 and 12000 px",
+        )
+        check(
+            self.focal_mm > 0 and self.sensor_width_mm > 0,
+            "focal length and sensor width must be > 0",
+        )
+        check(0.0 <= self.flood_fraction <= 0.9, "--flood-fraction must be in [0, 0.9]")
+        check(self.gps_sigma_h_m >= 0 and self.gps_sigma_v_m >= 0, "GPS sigmas must be >= 0")
+        check(0.0 < self.overlap < 0.98, "--overlap must be in (0, 0.98)")
+        check(0.0 <= self.spacing_jitter < 1.0, "--spacing-jitter must be in [0, 1)")
+        check(self.spacing_m is None or self.spacing_m > 0, "--spacing must be > 0")
+        check(1 <= self.jpeg_quality <= 100, "--jpeg-quality must be in 1..100")
+        check(
+            self.max_range_m > self.agl_m * 0.5,
+            "--max-range must exceed half the height above ground",
+        )
+        check(self.ground_resolution_m > 0, "--ground-resolution must be > 0")
+        check(self.fine_resolution_m > 0, "--fine-resolution must be > 0")
+        check(
+            abs(self.k1) < 0.5 and abs(self.k2) < 0.5, "distortion k1, k2 must be small (|k| < 0.5)"
+        )
+        check(self.side in ("right", "left"), "--side must be right or left")
+        check(-90 < self.lat < 90 and -180 <= self.lon <= 180, "--lat/--lon out of range")
+        try:
+            datetime.fromisoformat(self.start_time)
+        except ValueError:
+            raise ConfigError(f"--start-time is not ISO 8601: {self.start_time!r}") from None
+
+    @property
+    def image_height(self) -> int:
+        return self.height if self.height is not None else int(round(self.width * 2 / 3))
+
+    @property
+    def focal_px(self) -> float:
+        return self.focal_mm / self.sensor_width_mm * self.width
+
+    @property
+    def sensor_height_mm(self) -> float:
+        return self.sensor_width_mm * self.image_height / self.width
+
+    def render_options(self) -> RenderOptions:
+        return RenderOptions(
+            max_range_m=self.max_range_m,
+            visibility_m=self.visibility_m,
+            exposure_jitter=self.exposure_jitter,
+            noise_sigma=self.noise_sigma,
+            blur_sigma_max=self.blur_sigma_max,
+        )
+
+
+@dataclass
+class PlannedPhoto:
+    """One planned exposure: name, time, true camera and the noisy GPS fix."""
+
+    name: str
+    time: datetime
+    camera: Camera
+    tilt_deg: float
+    azimuth_deg: float
+    roll_deg: float
+    line: int
+    gps_local: np.ndarray
+
+
+@dataclass
+class SimulatedFlight:
+    """A written simulated flight: paths, and the truth in memory (local UTM frame)."""
+
+    root: Path
+    spec: FlightSpec
+    frame: LocalFrame
+    images: list[Path]
+    cameras: list[TrueCamera]
+    #: Local-frame geometries: per-image footprint, flood extent, boundary, standing water.
+    footprints: dict[str, shapely.Geometry]
+    flood: shapely.Geometry
+    boundary: shapely.Geometry
+    standing_water: shapely.Geometry
+    ground: Ground | None = field(default=None, repr=False)
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def images_dir(self) -> Path:
+        return self.root / "images"
+
+    @property
+    def truth_dir(self) -> Path:
+        return self.root / "truth"
+
+    @property
+    def masks_dir(self) -> Path:
+        return self.truth_dir / "masks"
+
+    @property
+    def cameras_json(self) -> Path:
+        return self.truth_dir / "cameras.json"
+
+    @property
+    def footprints_geojson(self) -> Path:
+        return self.truth_dir / "footprints.geojson"
+
+    @property
+    def flood_geojson(self) -> Path:
+        return self.truth_dir / "flood.geojson"
+
+    @property
+    def boundary_geojson(self) -> Path:
+        return self.truth_dir / "boundary.geojson"
+
+    def mask_path(self, image: str) -> Path:
+        return self.masks_dir / f"{Path(image).stem}.png"
+
+    @property
+    def ground_elevation_m(self) -> float:
+        return self.spec.ground_elevation_m
+
+
+# ---------------------------------------------------------------------------------------
+# planning
+
+
+def _smooth_walk(rng: np.random.Generator, n: int, sigma: float, corr: float = 0.85) -> np.ndarray:
+    """AR(1) sequence with stationary standard deviation ``sigma`` (smooth handheld drift)."""
+    out = np.zeros(n)
+    if n == 0 or sigma <= 0:
+        return out
+    out[0] = rng.normal(0, sigma)
+    innov = sigma * math.sqrt(1 - corr * corr)
+    for i in range(1, n):
+        out[i] = corr * out[i - 1] + rng.normal(0, innov)
+    return out
+
+
+def auto_spacing(spec: FlightSpec) -> float:
+    """Photo spacing giving ``spec.overlap`` at the near (bottom) edge of a mean-tilt frame."""
+    if spec.spacing_m is not None:
+        return spec.spacing_m
+    half_v = math.atan(spec.image_height / 2 / spec.focal_px)
+    tilt = math.radians(0.5 * (spec.tilt_min_deg + spec.tilt_max_deg))
+    beta = max(tilt - half_v, 0.0)
+    slant = spec.agl_m / math.cos(beta)
+    width = slant * math.cos(half_v) * spec.width / spec.focal_px
+    return max((1.0 - spec.overlap) * width, 1.0)
+
+
+def plan_flight(spec: FlightSpec, frame: LocalFrame) -> list[PlannedPhoto]:
+    """Deterministic positions, attitudes, times and GPS fixes of every photo."""
+    rng = np.random.default_rng([spec.seed, 0xF11])
+    ox, oy = (float(v) for v in frame.to_local(spec.lon, spec.lat))
+    h, w, f = spec.image_height, spec.width, spec.focal_px
+    spacing = auto_spacing(spec)
+    per_line = [
+        spec.images // spec.lines + (1 if i < spec.images % spec.lines else 0)
+        for i in range(spec.lines)
+    ]
+    side = 1.0 if spec.side == "right" else -1.0
+    h0 = math.radians(spec.heading_deg)
+    look0 = np.array([math.sin(h0 + side * math.pi / 2), math.cos(h0 + side * math.pi / 2)])
+    t = datetime.fromisoformat(spec.start_time)
+    photos: list[PlannedPhoto] = []
+    index = 0
+    for line, n in enumerate(per_line):
+        heading = spec.heading_deg + (180.0 if line % 2 else 0.0)
+        hr = math.radians(heading)
+        d = np.array([math.sin(hr), math.cos(hr)])
+        gaps = spacing * rng.uniform(
+            1 - spec.spacing_jitter, 1 + spec.spacing_jitter, max(n - 1, 0)
+        )
+        s = np.concatenate([[0.0], np.cumsum(gaps)])
+        s -= s[-1] / 2  # Centre each line on the site.
+        centre = np.array([ox, oy]) + look0 * spec.line_spacing_m * (line - (spec.lines - 1) / 2)
+        wander = np.clip(np.cumsum(rng.normal(0, spec.heading_wander_deg, n)), -6, 6)
+        # Integrate the wandering heading so the track bends gently, anchored at the first photo.
+        pos = [centre + s[0] * d]
+        for i in range(1, n):
+            hi = math.radians(heading + wander[i])
+            pos.append(pos[-1] + (s[i] - s[i - 1]) * np.array([math.sin(hi), math.cos(hi)]))
+        agl = spec.agl_m + _smooth_walk(rng, n, spec.agl_jitter_m)
+        # Tilt drifts smoothly (a photographer sweeps slowly), so neighbours see similar ground.
+        mid = 0.5 * (spec.tilt_min_deg + spec.tilt_max_deg)
+        amp = 0.5 * (spec.tilt_max_deg - spec.tilt_min_deg)
+        period = rng.uniform(8, 16)
+        tilts = (
+            mid
+            + amp * np.sin(2 * np.pi * np.arange(n) / period + rng.uniform(0, 2 * np.pi))
+            + rng.normal(0, 2.0, n)
+        )
+        tilts = np.clip(tilts, spec.tilt_min_deg, spec.tilt_max_deg)
+        yaw = _smooth_walk(rng, n, spec.yaw_jitter_deg, 0.5)
+        roll = _smooth_walk(rng, n, spec.roll_jitter_deg, 0.5)
+        for i in range(n):
+            tilt = float(tilts[i])
+            if rng.random() < spec.horizon_fraction:
+                # Horizon at 15-35 % of the frame height from the top (before roll).
+                rho = rng.uniform(0.15, 0.35)
+                tilt = 90.0 - math.degrees(math.atan((0.5 - rho) * h / f))
+            azimuth = (heading + wander[i] + side * 90.0 + yaw[i]) % 360.0
+            R = look_rotation(azimuth, tilt, float(roll[i]))
+            C = np.array([pos[i][0], pos[i][1], spec.ground_elevation_m + agl[i]])
+            cam = Camera(
+                width=w, height=h, f=f, cx=w / 2.0, cy=h / 2.0, R=R, C=C, k1=spec.k1, k2=spec.k2
+            )
+            gps = C + np.array(
+                [
+                    rng.normal(0, spec.gps_sigma_h_m),
+                    rng.normal(0, spec.gps_sigma_h_m),
+                    rng.normal(0, spec.gps_sigma_v_m),
+                ]
+            )
+            if i > 0:
+                t += timedelta(seconds=float(gaps[i - 1] / spec.speed_mps))
+            index += 1
+            photos.append(
+                PlannedPhoto(
+                    name=f"{spec.image_prefix}{index:04d}.jpg",
+                    # Cameras store capture times to 1/100 s (SubSecTimeOriginal).
+                    time=t.replace(microsecond=(t.microsecond // 10000) * 10000),
+                    camera=cam,
+                    tilt_deg=tilt,
+                    azimuth_deg=azimuth,
+                    roll_deg=float(roll[i]),
+                    line=line,
+                    gps_local=gps,
+                )
+            )
+        # Turn onto the next line: a few minutes later.
+        t += timedelta(seconds=150)
+    return photos
+
+
+@dataclass
+class _Rendered:
+    """What a render thread hands back: encoded files and the truth numbers."""
+
+    jpg: bytes
+    png: bytes
+    footprint: shapely.Geometry
+    horizon: bool
+    ground_share: float
+    flooded_share: float
+
+
+def _write_photo(
+    root: Path,
+    truth_dir: Path,
+    p: PlannedPhoto,
+    rd: _Rendered,
+    spec: FlightSpec,
+    gps: tuple[float, float, float],
+) -> None:
+    """The JPEG with its EXIF (noisy GPS fix) and the truth mask, each written atomically."""
+    exif = build_exif(
+        lat=gps[0],
+        lon=gps[1],
+        alt=gps[2],
+        time=p.time,
+        focal_mm=spec.focal_mm,
+        sensor_width_mm=spec.sensor_width_mm,
+        sensor_height_mm=spec.sensor_height_mm,
+        width=spec.width,
+        height=spec.image_height,
+        make=spec.make,
+        model=spec.model,
+    )
+    write_bytes_atomic(root / "images" / p.name, insert_exif(rd.jpg, exif))
+    write_bytes_atomic(truth_dir / "masks" / f"{Path(p.name).stem}.png", rd.png)
+
+
+def _river_hint(spec: FlightSpec, frame: LocalFrame) -> tuple[tuple[float, float], float]:
+    """The river crosses the flight where the mean-tilt views look, so that the photos range
+    from dry to mostly flooded (the flood spreads from the river)."""
+    rng = np.random.default_rng([spec.seed, 0x21E])
+    ox, oy = (float(v) for v in frame.to_local(spec.lon, spec.lat))
+    side = 1.0 if spec.side == "right" else -1.0
+    look = math.radians(spec.heading_deg + side * 90.0)
+    tilt = math.radians(0.5 * (spec.tilt_min_deg + spec.tilt_max_deg))
+    dist = (
+        spec.agl_m * math.tan(tilt) * rng.uniform(0.9, 1.6)
+        + spec.line_spacing_m * (spec.lines - 1) / 2
+    )
+    point = (ox + dist * math.sin(look), oy + dist * math.cos(look))
+    # Crossing the line at an angle: photos at one end see much flood, at the other end little.
+    return point, spec.heading_deg + rng.choice([-1.0, 1.0]) * rng.uniform(35.0, 60.0)
+
+
+def _flat_ground(spec: FlightSpec) -> Ground:
+    """A texture-less flat ground, for footprints before the landscape exists."""
+    return Ground(
+        x0=0.0,
+        y1=0.0,
+        res=1.0,
+        texture=np.zeros((1, 1, 3), np.uint8),
+        flood_field=np.zeros((1, 1), np.float32),
+        flood_res=1.0,
+        ground_elevation_m=spec.ground_elevation_m,
+    )
+
+
+# ---------------------------------------------------------------------------------------
+# the whole flight
+
+
+def simulate_flight(
+    out_dir: str | Path, spec: FlightSpec | None = None, workers: int | None = None
+) -> SimulatedFlight:
+    """Render a flight into ``out_dir/images`` and its ground truth into ``out_dir/truth``.
+
+    ``workers`` threads render photos side by side (default: up to 2); the output does not
+    depend on it.
+    """
+    spec = spec or FlightSpec()
+    t0 = _time.perf_counter()
+    root = Path(out_dir)
+    frame = LocalFrame(utm_epsg(spec.lon, spec.lat))
+    photos = plan_flight(spec, frame)
+    flat = _flat_ground(spec)
+    fps = [camera_footprint(p.camera, flat, spec.max_range_m) for p in photos]
+    seen = shapely.union_all([g for g in fps if not g.is_empty])
+    if seen.is_empty:
+        raise ConfigError("no photo sees the ground: lower the tilt or the horizon fraction")
+    pad = 60.0 + 3.0 * spec.dem_relief_m
+    boundary = shapely.make_valid(seen.buffer(pad, quad_segs=8))
+    bx0, by0, bx1, by1 = boundary.bounds
+    gspec = GroundSpec(
+        seed=spec.seed,
+        resolution_m=spec.ground_resolution_m,
+        max_texels=spec.max_texels,
+        flood_fraction=spec.flood_fraction,
+        ground_elevation_m=spec.ground_elevation_m,
+        dem_relief_m=spec.dem_relief_m,
+        fine_resolution_m=spec.fine_resolution_m,
+        max_fine_texels=spec.max_fine_texels,
+    )
+    log.info(
+        "simulate: generating %.1f x %.1f km of ground", (bx1 - bx0) / 1000, (by1 - by0) / 1000
+    )
+    ground = generate_ground(
+        gspec,
+        (bx0 - 40, by0 - 40, bx1 + 40, by1 + 40),
+        boundary,
+        _river_hint(spec, frame),
+        cameras=[p.camera for p in photos],
+        max_range_m=spec.max_range_m,
+    )
+    t_ground = _time.perf_counter() - t0
+    flood = shapely.intersection(ground.flood_geometry(simplify_m=0.05), boundary)
+    standing = ground.standing_water if ground.standing_water is not None else shapely.Polygon()
+
+    opts = spec.render_options()
+    truth_dir = root / "truth"
+    images: list[Path] = []
+    cameras: list[TrueCamera] = []
+    footprints: dict[str, shapely.Geometry] = {}
+    fp_features = []
+    gps_lon, gps_lat = frame.to_wgs84(
+        [p.gps_local[0] for p in photos], [p.gps_local[1] for p in photos]
+    )
+    true_lon, true_lat = frame.to_wgs84(
+        [p.camera.C[0] for p in photos], [p.camera.C[1] for p in photos]
+    )
+
+    def produce(i: int) -> _Rendered:
+        # Each photo has its own generator, so threads do not change the result.
+        p = photos[i]
+        prng = np.random.default_rng([spec.seed, 0x9E0, i])
+        r = render(p.camera, ground, opts, prng)
+        photo = finish_photo(r.image, opts, prng)
+        ok, jpg = cv2.imencode(
+            ".jpg",
+            cv2.cvtColor(photo, cv2.COLOR_RGB2BGR),
+            [cv2.IMWRITE_JPEG_QUALITY, spec.jpeg_quality],
+        )
+        ok2, png = cv2.imencode(".png", r.mask)
+        if not (ok and ok2):
+            raise RuntimeError("OpenCV failed to encode a photo or mask")
+        n_ground = int(r.ground.sum())
+        return _Rendered(
+            jpg=jpg.tobytes(),
+            png=png.tobytes(),
+            footprint=r.footprint,
+            horizon=r.horizon,
+            ground_share=n_ground / r.ground.size,
+            flooded_share=float((r.mask > 0).sum()) / max(n_ground, 1),
+        )
+
+    ground.pyramid()  # Built once here rather than lazily inside the render threads.
+    if ground.fine is not None:
+        ground.fine.pyramid()
+    ground.detail_tiles()
+    n_workers = max(1, workers if workers is not None else min(2, os.cpu_count() or 1))
+    with ThreadPoolExecutor(max_workers=n_workers) as pool:
+        rendered = pool.map(produce, range(len(photos)))
+        for i, (p, rd) in enumerate(
+            zip(photos, track(rendered, desc="simulate", total=len(photos)), strict=True)
+        ):
+            _write_photo(
+                root,
+                truth_dir,
+                p,
+                rd,
+                spec,
+                (float(gps_lat[i]), float(gps_lon[i]), float(p.gps_local[2])),
+            )
+            images.append(root / "images" / p.name)
+            fp = rd.footprint
+            footprints[p.name] = fp
+            cameras.append(
+                TrueCamera(
+                    image=p.name,
+                    width=spec.width,
+                    height=spec.image_height,
+                    K=p.camera.K,
+                    k1=spec.k1,
+                    k2=spec.k2,
+                    R=p.camera.R,
+                    center_local=p.camera.C,
+                    center_wgs84=(float(true_lat[i]), float(true_lon[i]), float(p.camera.C[2])),
+                    exif_gps=(float(gps_lat[i]), float(gps_lon[i]), float(p.gps_local[2])),
+                    time=p.time.isoformat(),
+                    tilt_deg=p.tilt_deg,
+                    azimuth_deg=p.azimuth_deg,
+                    roll_deg=p.roll_deg,
+                    horizon=rd.horizon,
+                    focal_mm=spec.focal_mm,
+                    sensor_width_mm=spec.sensor_width_mm,
+                    extra={
+                        "line": p.line,
+                        "agl_m": float(p.camera.C[2] - spec.ground_elevation_m),
+                        "gps_error_local": (p.gps_local - p.camera.C).tolist(),
+                        "pixel_to_ground_homography": p.camera.pixel_to_ground_homography(
+                            spec.ground_elevation_m
+                        ).tolist(),
+                        "ground_pixel_share": rd.ground_share,
+                        "flooded_share_of_ground_pixels": rd.flooded_share,
+                    },
+                )
+            )
+            fp_features.append(
+                feature(
+                    frame.geometry_to_wgs84(fp) if not fp.is_empty else None,
+                    {
+                        "image": p.name,
+                        "area_m2": float(fp.area),
+                        "horizon": rd.horizon,
+                        "max_range_m": spec.max_range_m,
+                    },
+                )
+            )
+
+    write_geojson(truth_dir / "footprints.geojson", fp_features)
+    flood_area = float(flood.area)
+    write_geojson(
+        truth_dir / "flood.geojson",
+        [
+            feature(
+                frame.geometry_to_wgs84(flood) if not flood.is_empty else None,
+                {
+                    "kind": "flood",
+                    "area_m2": flood_area,
+                    "fraction_of_boundary": flood_area / boundary.area,
+                },
+            )
+        ],
+    )
+    write_geojson(
+        truth_dir / "boundary.geojson",
+        [
+            feature(
+                frame.geometry_to_wgs84(boundary),
+                {"kind": "boundary", "area_m2": float(boundary.area)},
+            )
+        ],
+    )
+    write_geojson(
+        truth_dir / "standing_water.geojson",
+        [
+            feature(
+                frame.geometry_to_wgs84(standing) if not standing.is_empty else None,
+                {"kind": "pond", "damage": False},
+            )
+        ],
+    )
+    if ground.dem is not None:
+        _write_dem(truth_dir / "dem.tif", ground, frame)
+    stats = {
+        "images": len(photos),
+        "texture_resolution_m": ground.res,
+        "texture_size_px": [ground.width, ground.height],
+        "fine_texture_resolution_m": ground.fine.res if ground.fine is not None else None,
+        "fine_texture_size_px": list(ground.fine.texture.shape[1::-1])
+        if ground.fine is not None
+        else None,
+        "flood_fraction": flood_area / boundary.area,
+        "spacing_m": auto_spacing(spec),
+    }
+    write_json_atomic(
+        truth_dir / "cameras.json",
+        {
+            "conventions": CONVENTIONS,
+            "epsg": frame.epsg,
+            "crs": frame.crs_name,
+            "ground_elevation_m": spec.ground_elevation_m,
+            "dem": "dem.tif" if ground.dem is not None else None,
+            "max_range_m": spec.max_range_m,
+            "spec": asdict(spec),
+            "stats": stats,
+            "cameras": [c.to_json() for c in cameras],
+        },
+    )
+    # Timings stay out of cameras.json so the truth is byte-identical for a seed.
+    timings = {
+        "seconds_ground": round(t_ground, 2),
+        "seconds_total": round(_time.perf_counter() - t0, 2),
+    }
+    return SimulatedFlight(
+        root=root,
+        spec=spec,
+        frame=frame,
+        images=images,
+        cameras=cameras,
+        footprints=footprints,
+        flood=flood,
+        boundary=boundary,
+        standing_water=standing,
+        ground=ground,
+        stats={**stats, **timings},
+    )
+
+
+def _write_dem(path: Path, ground: Ground, frame: LocalFrame) -> None:
+    """Absolute ground heights (flood grid) as a GeoTIFF in the local UTM CRS."""
+    import rasterio
+    from rasterio.transform import from_origin
+
+    from damagemap.workdir import atomic_path
+
+    assert ground.dem is not None
+    data = (ground.dem + ground.ground_elevation_m).astype(np.float32)
+    with atomic_path(path) as tmp, rasterio.open(
+        tmp, "w", driver="GTiff", width=data.shape[1], height=data.shape[0], count=1, dtype="float32",
+        crs=frame.crs_name, transform=from_origin(ground.x0, ground.y1, ground.flood_res, ground.flood_res),
+    ) as dst:  # fmt: skip
+        dst.write(data, 1)

@@ -1,0 +1,186 @@
+"""The detect stage: detections.json schema, masks, overlays, imports from other detectors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from damagemap import cam as camlib
+from damagemap import detect
+from damagemap.classify.backbones import FloodClassifier
+from damagemap.classify.modelfile import ModelMeta, save_model
+from damagemap.classify.train import choose_threads
+from damagemap.config import DetectSettings
+from damagemap.errors import InputError
+from damagemap.geo import feature, write_geojson
+from damagemap.ingest import PhotoRecord
+from damagemap.workdir import WorkDir
+
+torch.set_num_threads(choose_threads())  # 1 on a busy machine: faster than 2
+SIZES = {"a.jpg": (96, 64), "sub/b.jpg": (96, 64), "c.jpg": (50, 80)}
+
+
+@pytest.fixture(scope="module")
+def model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    model = FloodClassifier("efficientnet_lite0").eval()
+    with torch.no_grad():
+        model.head.weight.normal_(0, 0.05)
+    meta = ModelMeta(
+        "efficientnet_lite0", ["not_flooded", "flooded"], 1, 64, [0.5] * 3, [0.5] * 3, threshold=0.5
+    )
+    return save_model(model, meta, tmp_path_factory.mktemp("model") / "tiny.safetensors", half=True)
+
+
+def make_run(tmp_path: Path) -> tuple[WorkDir, Path]:
+    photos = tmp_path / "photos"
+    rng = np.random.default_rng(1)
+    feats = []
+    for name, (w, h) in SIZES.items():
+        (photos / name).parent.mkdir(parents=True, exist_ok=True)
+        Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)).save(photos / name)
+        feats.append(
+            feature(
+                None, PhotoRecord(name, "ok", lat=30.0, lon=-91.0, width=w, height=h).properties()
+            )
+        )
+    feats.append(feature(None, PhotoRecord("broken.jpg", "unreadable", reason="test").properties()))
+    work = WorkDir(tmp_path / "out")
+    write_geojson(work.images_geojson, feats)
+    return work, photos
+
+
+def test_detect_writes_schema_masks_and_overlays(tmp_path: Path, model_path: Path) -> None:
+    work, photos = make_run(tmp_path)
+    summary = detect.detect(
+        work,
+        photos,
+        DetectSettings(
+            model=str(model_path), long_side=64, threshold=0.0, min_polygon_area_fraction=0.0
+        ),
+    )
+    assert summary["photos"] == 3 and summary["damage"] == 3
+    data = json.loads(work.detections_json.read_text())
+    assert detect.validate_detections(data) == []
+    assert data["model"]["name"] == "tiny.safetensors" and data["model"]["threshold"] == 0.0
+    assert [e["image"] for e in data["images"]] == list(SIZES)
+    for e in data["images"]:
+        w, h = SIZES[e["image"]]
+        assert (
+            (e["width"], e["height"]) == (w, h)
+            and 0.0 <= e["probability"] <= 1.0
+            and e["is_damage"]
+        )
+        mask = np.asarray(Image.open(work.mask_png(e["image"])))
+        assert mask.shape == (h, w) and set(np.unique(mask)) <= {0, 255}
+        # The mask is the raster of the polygons.
+        np.testing.assert_array_equal(mask, camlib.polygons_to_mask(e["polygons"], w, h))
+        assert work.cam_overlay(e["image"]).is_file()
+        # The reported logit is the CAM mean plus the bias (sign = decision at p = 0.5).
+        assert (e["logit"] >= 0) == (e["probability"] >= 0.5)
+
+
+def test_threshold_one_means_no_polygons_and_stale_outputs_go(
+    tmp_path: Path, model_path: Path
+) -> None:
+    work, photos = make_run(tmp_path)
+    work.masks_dir.mkdir(parents=True)
+    (work.masks_dir / "old.png").write_bytes(b"x")
+    detect.detect(
+        work,
+        photos,
+        DetectSettings(model=str(model_path), long_side=64, threshold=1.0, write_overlays=False),
+    )
+    data = json.loads(work.detections_json.read_text())
+    assert all(not e["is_damage"] and e["polygons"] == [] for e in data["images"])
+    assert np.asarray(Image.open(work.mask_png("c.jpg"))).max() == 0
+    assert not (work.masks_dir / "old.png").exists() and not work.cam_dir.exists()
+
+
+def test_import_detections_validates_and_writes_masks(tmp_path: Path) -> None:
+    work, photos = make_run(tmp_path)
+    square = {
+        "exterior": [[10, 10], [40, 10], [40, 40], [10, 40]],
+        "holes": [[[20, 20], [30, 20], [30, 30], [20, 30]]],
+    }
+    doc = {
+        "model": {"name": "human"},
+        "images": [
+            {
+                "image": "a.jpg",
+                "probability": 1.0,
+                "is_damage": True,
+                "width": 96,
+                "height": 64,
+                "polygons": [square],
+            },
+            {
+                "image": "b.jpg",
+                "probability": 0.1,
+                "is_damage": False,
+                "width": 96,
+                "height": 64,
+                "polygons": [],
+            },
+        ],
+    }
+    src = tmp_path / "det.json"
+    src.write_text(json.dumps(doc))
+    summary = detect.import_detections(work, src, photos)
+    assert summary == {"photos": 2, "damage": 1, "polygons": 1, "imported": "det.json"}
+    out = json.loads(work.detections_json.read_text())
+    assert [e["image"] for e in out["images"]] == ["a.jpg", "sub/b.jpg"]  # bare name resolved
+    mask = np.asarray(Image.open(work.mask_png("a.jpg")))
+    assert mask[15, 15] == 255 and mask[25, 25] == 0 and mask[50, 50] == 0
+
+    def bad(change: dict[str, object], match: str) -> None:
+        d = json.loads(json.dumps(doc))
+        d["images"][0].update(change)
+        src.write_text(json.dumps(d))
+        with pytest.raises(InputError, match=match):
+            detect.import_detections(work, src, photos)
+
+    bad({"probability": 1.5}, "probability")
+    bad({"width": 100}, "100x64")
+    bad({"image": "zzz.jpg"}, "not a usable photo")
+    bad({"polygons": [{"exterior": [[0, 0], [1, 1]]}]}, "at least 3")
+    bad({"polygons": [{"exterior": [[0, 0], [500, 0], [0, 5]]}]}, "outside")
+    src.write_text("[1, 2]")
+    with pytest.raises(InputError, match="images"):
+        detect.import_detections(work, src, photos)
+
+
+def test_resolve_model_path(tmp_path: Path, model_path: Path) -> None:
+    assert detect.resolve_model_path(str(model_path.with_suffix(".json"))) == model_path
+    assert detect.resolve_model_path(str(model_path.with_suffix(""))) == model_path
+    with pytest.raises(InputError, match="not found"):
+        detect.resolve_model_path(str(tmp_path / "nope.safetensors"))
+
+
+def test_default_model_is_shipped() -> None:
+    path = detect.models_dir() / detect.DEFAULT_MODEL
+    if not path.is_file():
+        pytest.skip("default model not trained yet")
+    assert detect.resolve_model_path("default") == path
+    assert path.stat().st_size <= 12 * 1024 * 1024
+    meta = json.loads(path.with_suffix(".json").read_text())
+    assert (
+        meta["backbone"] == "efficientnet_lite0" and meta["training"]["data"]["kind"] == "floodnet"
+    )
+    assert (detect.models_dir() / "MODEL_CARD.md").is_file()
+
+
+def test_duplicate_stems_are_refused(tmp_path: Path, model_path: Path) -> None:
+    work, photos = make_run(tmp_path)
+    feats = [
+        feature(None, PhotoRecord(n, "ok", width=96, height=64).properties())
+        for n in ("a.jpg", "x/a.jpg")
+    ]
+    write_geojson(work.images_geojson, feats)
+    with pytest.raises(InputError, match="collide"):
+        detect.detect(work, photos, DetectSettings(model=str(model_path), long_side=64))
