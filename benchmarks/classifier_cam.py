@@ -95,7 +95,7 @@ def main() -> int:
     ds = load_floodnet(args.data)
     samples = [s for s in ds.samples if s.key in keys]
     started = time.perf_counter()
-    probs, cam_rows, gated_rows, base_rows = [], [], [], []
+    probs, cam_rows, gated_rows, base_rows, base_gated_rows = [], [], [], [], []
     for s in samples:
         img = load_rgb(s.path, args.long_side)
         with torch.no_grad():
@@ -113,6 +113,9 @@ def main() -> int:
             pixel_scores(pred if prob >= meta.threshold else np.zeros_like(pred), truth)
         )
         base_rows.append(pixel_scores(np.ones_like(truth), truth))
+        # The paper's "footprint" estimate: the whole photo when it is classified flooded.
+        whole = np.ones_like(truth) if prob >= meta.threshold else np.zeros_like(truth)
+        base_gated_rows.append(pixel_scores(whole, truth))
     seconds = time.perf_counter() - started
     cls = binary_metrics([s.label for s in samples], probs, meta.threshold)
     result = {
@@ -123,6 +126,7 @@ def main() -> int:
         "cam_pixels": summarise(cam_rows),
         "cam_pixels_gated": summarise(gated_rows),
         "whole_photo_baseline": summarise(base_rows),
+        "whole_photo_gated": summarise(base_gated_rows),
         "seconds": round(seconds, 1),
     }
 
@@ -141,9 +145,10 @@ def main() -> int:
         f"  {'':<22} {'precision':>9} {'recall':>7} {'IoU':>5}   (micro = pooled pixels; macro precision/recall = per-photo mean)"
     )
     for name, key in (
-        ("CAM mask (M >= 0)", "cam_pixels"),
+        (f"CAM mask (M >= {args.cam_threshold:g})", "cam_pixels"),
         ("detect output (gated)", "cam_pixels_gated"),
         ("whole photo baseline", "whole_photo_baseline"),
+        ("whole photo (gated)", "whole_photo_gated"),
     ):
         r = result[key]
         print(

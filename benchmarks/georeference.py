@@ -66,7 +66,7 @@ def score(work: WorkDir, sim: Path) -> dict[str, Any]:
     doc = json.loads(work.georeference_json.read_text())
     feats = read_geojson(work.footprints_geojson)
     n = len(truth.cameras)
-    centroid_err, ious, cam_err = [], [], []
+    centroid_err, ious, cam_err, horizon_ious = [], [], [], []
     for f in feats:
         p = f["properties"]
         cam = cams.get(p["image"])
@@ -74,13 +74,17 @@ def score(work: WorkDir, sim: Path) -> dict[str, Any]:
             continue
         if p.get("camera_local") is not None:
             cam_err.append(float(np.linalg.norm(np.asarray(p["camera_local"]) - cam.center_local)))
-        if f["geometry"] is None or cam.horizon or p["image"] not in true_fp:
+        if f["geometry"] is None or p["image"] not in true_fp:
             continue
         ours = frame.geometry_to_local(shape(f["geometry"]))
         ref = true_fp[p["image"]]
-        centroid_err.append(float(ours.centroid.distance(ref.centroid)))
         union = ours.union(ref).area
-        ious.append(float(ours.intersection(ref).area / union) if union > 0 else 0.0)
+        iou = float(ours.intersection(ref).area / union) if union > 0 else 0.0
+        if cam.horizon:  # Only with --horizon clip; the truth is clipped at max_range_m.
+            horizon_ious.append(iou)
+            continue
+        centroid_err.append(float(ours.centroid.distance(ref.centroid)))
+        ious.append(iou)
     used = sum(1 for f in feats if f["properties"]["status"] == "used")
     return {
         "photos": n,
@@ -90,6 +94,9 @@ def score(work: WorkDir, sim: Path) -> dict[str, Any]:
         "centroid_err_m": float(np.median(centroid_err)) if centroid_err else None,
         "iou": float(np.median(ious)) if ious else None,
         "camera_err_m": float(np.median(cam_err)) if cam_err else None,
+        "horizon_photos_truth": sum(1 for c in truth.cameras if c.horizon),
+        "horizon_compared": len(horizon_ious),
+        "horizon_iou": float(np.median(horizon_ious)) if horizon_ious else None,
         "gps_residual_median_m": doc["gps_residual_m"]["median"],
         "tilt_after_deg": doc["plane_tilt_after_deg"],
         "collinearity": doc["collinearity"],
@@ -115,6 +122,9 @@ def run_flight(root: Path, name: str, args: argparse.Namespace) -> dict[str, Any
         "auto": {"registration": "upright", "up_vector": "auto"},
         "plain": {"registration": "plain"},
     }
+    # Beyond the paper: keep horizon photos, clipped like the truth (range <= max_range_m; a
+    # 5 degree depression limit is farther than that from 450 m up).
+    methods["clip"] = {"registration": "upright", "up_vector": "plane", "horizon": "clip", "clip_min_depression_deg": 5.0}
     if args.global_mapper:
         methods["global"] = {"registration": "upright", "up_vector": "plane", "mapper": "global"}
     for method, kw in methods.items():
@@ -178,6 +188,11 @@ def main() -> None:
                 f"{fmt(r['centroid_err_m'], '>10.2f')} {fmt(r['iou'], '>6.3f')} {fmt(r['camera_err_m'], '>8.2f')} "
                 f"{fmt(r['tilt_after_deg'], '>6.2f')} {r['time_per_photo_s']:>7.2f}"
             )
+        clip = per["clip"]
+        print(
+            f"{'':<11} horizon clip: {clip['horizon_compared']}/{clip['horizon_photos_truth']} horizon photos kept, "
+            f"median IoU {fmt(clip['horizon_iou'], '.3f')}"
+        )
         up, pl = per["upright"], per["plain"]
         if "global" in per:
             sp = per["upright"]["time_per_photo_s"] / max(per["global"]["time_per_photo_s"], 1e-9)

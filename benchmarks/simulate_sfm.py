@@ -47,7 +47,9 @@ def register(sim_dir: Path, threads: int, overlap: int = 8) -> dict[str, float]:
         po = pycolmap.SequentialPairingOptions()
         po.overlap = overlap
         po.quadratic_overlap = False
-        pycolmap.match_sequential(db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(
+            db, matching_options=mo, pairing_options=po, device=pycolmap.Device.cpu
+        )
     else:
         pycolmap.match_exhaustive(db, matching_options=mo, device=pycolmap.Device.cpu)
     t2 = time.perf_counter()
@@ -82,7 +84,9 @@ def main() -> None:
     ap.add_argument("sim_dir", nargs="?", type=Path)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--overlap", type=int, default=8, help="sequential pairs per photo; 0 = exhaustive")
+    ap.add_argument(
+        "--overlap", type=int, default=8, help="sequential pairs per photo; 0 = exhaustive"
+    )
     args = ap.parse_args()
     sim_dir = args.sim_dir
     if sim_dir is None:

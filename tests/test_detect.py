@@ -184,3 +184,32 @@ def test_duplicate_stems_are_refused(tmp_path: Path, model_path: Path) -> None:
     write_geojson(work.images_geojson, feats)
     with pytest.raises(InputError, match="collide"):
         detect.detect(work, photos, DetectSettings(model=str(model_path), long_side=64))
+
+
+@pytest.mark.real_data
+def test_default_model_separates_real_floodnet_test_photos(tmp_path: Path) -> None:
+    """The shipped model on its own FloodNet test photos (4 flooded + 4 not flooded)."""
+    root = Path(__file__).resolve().parents[2] / "shared" / "data" / "floodnet"
+    path = detect.models_dir() / detect.DEFAULT_MODEL
+    if not (root / "labels.csv").is_file() or not path.is_file():
+        pytest.skip(f"FloodNet ({root}) or the default model is not available")
+    import csv
+
+    split = json.loads(path.with_suffix(".split.json").read_text())
+    with open(root / "labels.csv", newline="") as fh:
+        flooded = {r["image_id"]: r["flooded"] == "1" for r in csv.DictReader(fh)}
+    pos = [k for k in split["test"] if flooded[k]][:4]
+    neg = [k for k in split["test"] if not flooded[k]][:4]
+    work = WorkDir(tmp_path / "out")
+    write_geojson(
+        work.images_geojson,
+        [feature(None, PhotoRecord(f"{k}.jpg", "ok").properties()) for k in pos + neg],
+    )
+    detect.detect(work, root / "images", DetectSettings(write_overlays=False))
+    probs = {
+        e["image"]: e["probability"] for e in json.loads(work.detections_json.read_text())["images"]
+    }
+    assert (
+        np.mean([probs[f"{k}.jpg"] for k in pos]) > np.mean([probs[f"{k}.jpg"] for k in neg]) + 0.2
+    )
+    assert all(probs[f"{k}.jpg"] < 0.5 for k in neg)

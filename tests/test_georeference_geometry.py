@@ -215,3 +215,42 @@ def test_area_aspect_and_inlier_filters():
     # An oblique view is a trapezoid, longer in the viewing direction.
     _, _, _, h2 = camera(pitch_deg=50, height=300)
     assert fpm.assess(h2, 1600, 1200, 0.8, fpm.FootprintFilters()).aspect_ratio > 1.0
+
+
+# -- SfM helpers (no COLMAP run) -----------------------------------------------------------------
+
+
+def test_intrinsics_from_exif():
+    from damagemap.georeference.sfm import camera_group_key, intrinsics_for
+    from damagemap.ingest import PhotoRecord
+
+    base = {"image": "a.jpg", "status": "ok", "width": 1600, "height": 1200}
+    with_sensor = PhotoRecord(**base, focal_mm=4.3, sensor_width_mm=5.0, focal_35mm=28.0)
+    assert intrinsics_for(with_sensor).focal_px == pytest.approx(4.3 / 5.0 * 1600)
+    eq35 = PhotoRecord(**base, focal_35mm=43.27)
+    assert intrinsics_for(eq35).focal_px == pytest.approx(2000.0, rel=1e-3)  # diagonal 2000 px
+    none = PhotoRecord(**base)
+    intr = intrinsics_for(none)
+    assert intr.source == "default" and not intr.has_prior and intr.focal_px == pytest.approx(1920.0)
+    # Same camera and zoom, slightly different per-file sensor sizes: one camera group.
+    other = PhotoRecord(**{**base, "image": "b.jpg"}, focal_mm=4.3, sensor_width_mm=5.5, focal_35mm=26.0)
+    assert camera_group_key(with_sensor) == camera_group_key(other)
+    zoomed = PhotoRecord(**{**base, "image": "c.jpg"}, focal_mm=8.0, sensor_width_mm=5.0)
+    assert camera_group_key(zoomed) != camera_group_key(with_sensor)
+
+
+def test_pairs_sequential_and_gps_radius():
+    from damagemap.config import GeoreferenceSettings
+    from damagemap.georeference.sfm import gps_pair_radius, select_pairs
+
+    s = GeoreferenceSettings(sequential_overlap=2, gps_max_neighbors=5)
+    # An oblique photo 450 m up reaches far beyond a fixed 100-150 m radius.
+    assert gps_pair_radius(450.0, math.radians(30), s) > 1000
+    # Photos 0..5 along a line 200 m apart, then photo 6 back next to photo 0 (a second pass).
+    pos = np.array([[200.0 * i, 0, 450] for i in range(6)] + [[10.0, 5.0, 450]])
+    pairs = select_pairs(pos, np.full(7, 450.0), np.full(7, math.radians(30)), s)
+    assert (0, 1) in pairs and (0, 2) in pairs  # capture-order window
+    assert (0, 6) in pairs  # GPS proximity across passes
+    assert all(i < j for i, j in pairs)
+    low = select_pairs(pos, np.full(7, 30.0), np.full(7, math.radians(20)), s)
+    assert (0, 5) not in low  # 1000 m apart at 30 m height: beyond the radius

@@ -9,6 +9,7 @@ from __future__ import annotations
 import io
 import json
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -32,7 +33,7 @@ VISIBLE_BY_DEFAULT = ("reference", "boundary", "used_footprints", "damage", "pho
 
 
 @pytest.fixture(scope="module")
-def page(tmp_path_factory: pytest.TempPathFactory) -> Browser:
+def page(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Browser]:
     root = tmp_path_factory.mktemp("browser")
     work = make_run(root)
     write_report(work)
@@ -41,7 +42,6 @@ def page(tmp_path_factory: pytest.TempPathFactory) -> Browser:
     try:
         browser.open_page()
         browser.navigate(work.map_html)
-        browser.send("Runtime.evaluate", {"expression": "0"})
         # Wait for the page script's "ready" flag (it is set synchronously after drawing).
         for _ in range(200):
             if browser.evaluate("document.getElementById('damagemap-status').dataset.ready") == "1":

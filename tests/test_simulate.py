@@ -28,7 +28,7 @@ from damagemap.simulate import (
     look_rotation,
     simulate_flight,
 )
-from damagemap.simulate.ground import Ground
+from damagemap.simulate.ground import Ground, Raster
 from damagemap.simulate.render import RenderOptions, camera_footprint, intersect_ground, render
 
 SMALL = FlightSpec(
@@ -75,9 +75,15 @@ def _dot_ground(res: float = 0.5, size: int = 800) -> tuple[Ground, np.ndarray]:
     return ground, np.array(dots)
 
 
-@pytest.mark.parametrize("k1", [0.0, -0.08])
-def test_projected_ground_points_land_on_their_rendered_pixels(k1: float) -> None:
+@pytest.mark.parametrize(("k1", "fine"), [(0.0, False), (-0.08, False), (0.0, True)])
+def test_projected_ground_points_land_on_their_rendered_pixels(k1: float, fine: bool) -> None:
     ground, dots = _dot_ground()
+    if fine:
+        # The dots as the fine window of a 4x coarser ground: close views must use it.
+        coarse = cv2.resize(ground.texture, (200, 200), interpolation=cv2.INTER_AREA)
+        ground = replace(
+            ground, res=2.0, texture=coarse, fine=Raster(ground.x0, ground.y1, 0.5, ground.texture)
+        )
     # A camera south of the square, 120 m up, looking north 40 deg off nadir.
     C = np.array([1200.0, 5000.0 - 400 * 0.5 - 100.0, 125.0])
     cam = Camera(
@@ -93,6 +99,8 @@ def test_projected_ground_points_land_on_their_rendered_pixels(k1: float) -> Non
     opts = RenderOptions(visibility_m=0.0, detail=0.0)
     r = render(cam, ground, opts, np.random.default_rng(0))
     gray = r.image.mean(axis=2)
+    # Near dots peak at ~220 from a 0.5 m texture; from the 2 m coarse one only at ~165.
+    assert gray[150:].max() > 200
     pts = np.column_stack([dots, np.full(len(dots), 5.0)])
     uv, depth = cam.project(pts)
     checked = 0
@@ -270,6 +278,13 @@ def test_dem_mode_renders_relief_and_writes_it(tmp_path: Path) -> None:
     np.testing.assert_allclose(uv, np.column_stack([u, v]), atol=0.01)
     r = render(cam, ground, RenderOptions(detail=0.0), np.random.default_rng(0))
     assert r.ground.mean() > 0.9
+    # The water rose over this terrain: flooded ground lies lower than dry ground.
+    bx0, by0, bx1, by1 = sim.boundary.bounds
+    px, py = rng.uniform(bx0, bx1, 4000), rng.uniform(by0, by1, 4000)
+    wet = ground.is_flooded(px, py)
+    heights = ground.height_at(px, py)
+    assert wet.any() and (~wet).any()
+    assert heights[wet].mean() < heights[~wet].mean() - 2.0
     fp = camera_footprint(cam, ground, spec.max_range_m)
     assert fp.area > 0
 
@@ -322,3 +337,12 @@ def test_fine_and_coarse_rasters_paint_the_same_landscape() -> None:
     b = cv2.GaussianBlur(coarse, (0, 0), 1.5).mean(axis=2)
     assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9
     assert np.abs(a - b).mean() < 6.0
+
+
+def test_a_shorter_flight_replaces_a_longer_one_in_the_same_folder(tmp_path: Path) -> None:
+    spec = replace(SMALL, images=3, horizon_fraction=0.0, max_texels=300_000, max_fine_texels=0)
+    simulate_flight(tmp_path / "sim", spec)
+    sim = simulate_flight(tmp_path / "sim", replace(spec, images=2))
+    assert sorted(p.name for p in sim.images_dir.glob("*.jpg")) == ["IMG_0001.jpg", "IMG_0002.jpg"]
+    assert len(list(sim.masks_dir.glob("*.png"))) == 2
+    assert len(load_truth(sim.root).cameras) == 2

@@ -140,7 +140,13 @@ def ingest(ctx: click.Context, images_dir: Path, out: Path, ladi_metadata: Path 
 @click.option("--max-area", type=float, help="gamma_area: drop footprints larger than this many km2 (5).")
 @click.option("--max-aspect", type=float, help="gamma_aspect: drop footprints more elongated than this (4).")
 @click.option("--horizon", type=click.Choice(["drop", "clip"]), help="Drop photos that see the horizon, or clip them.")
-@click.option("--dem", type=click.Path(exists=True, dir_okay=False), help="DEM GeoTIFF used instead of a flat ground plane.")
+@click.option("--dem", type=click.Path(exists=True, dir_okay=False), help="DEM GeoTIFF (accepted, not used yet: the ground is the plane fitted to the SfM points).")
+@click.option("--sift-size", type=int, help="SIFT on photos downscaled to this long side in pixels (1600).")
+@click.option(
+    "--registration",
+    type=click.Choice(["upright", "plain"]),
+    help="upright: ground plane + up-vector (default); plain: GPS similarity only (baseline).",
+)
 @force_option
 @click.pass_context
 def georeference(
@@ -154,6 +160,8 @@ def georeference(
     max_aspect: float | None,
     horizon: str | None,
     dem: str | None,
+    sift_size: int | None,
+    registration: str | None,
     force: tuple[str, ...],
 ) -> None:
     """Structure from motion with GPS priors -> footprints.geojson and per-photo homographies."""
@@ -169,6 +177,8 @@ def georeference(
             "georeference.max_footprint_aspect": max_aspect,
             "georeference.horizon": horizon,
             "georeference.dem": dem,
+            "georeference.sift_max_image_size": sift_size,
+            "georeference.registration": registration,
         },
     )
     work = WorkDir(out)
@@ -282,7 +292,7 @@ def evaluate(ctx: click.Context, out: Path, reference: Path, boundary: Path | No
 # Register new ones here, one line each.
 # --- command registry ---
 cli.add_command(__import__("damagemap.classify.command", fromlist=["train_command"]).train_command)
-cli.add_command(__import__("damagemap.classify.command", fromlist=["x"]).evaluate_classifier_command)
+cli.add_command(__import__("damagemap.classify.command", fromlist=["evaluate_classifier_command"]).evaluate_classifier_command)
 cli.add_command(__import__("damagemap.demo", fromlist=["demo_command"]).demo_command)
 from damagemap.simulate.command import simulate_command; cli.add_command(simulate_command)  # noqa: E402, E702, I001
 # --- end command registry ---

@@ -161,12 +161,31 @@ def _map_extent(out: RunOutputs) -> BaseGeometry | None:
 # -- the figures --------------------------------------------------------------------------
 
 
+def _damage_share(det: dict[str, Any]) -> float:
+    """Share of the photo covered by its damage polygons (holes subtracted)."""
+    from shapely.geometry import Polygon
+
+    w, h = float(det.get("width") or 0), float(det.get("height") or 0)
+    if w <= 0 or h <= 0:
+        return 0.0
+    area = 0.0
+    for poly in det.get("polygons") or []:
+        try:
+            area += Polygon(poly.get("exterior") or [], poly.get("holes") or []).area
+        except (ValueError, TypeError):
+            continue
+    return min(1.0, area / (w * h))
+
+
 def _sample_images(out: RunOutputs) -> list[dict[str, Any]]:
-    """Photos classified as damage with polygons, most confident first, then the rest."""
+    """Damage photos whose polygons cover part of the frame (what the figure is meant to
+    show: where in the photo the damage is), most confident first; then the other damage
+    photos; then the rest."""
     dets = sorted(out.detections.values(), key=lambda d: -float(d.get("probability") or 0.0))
-    with_polys = [d for d in dets if d.get("is_damage") and d.get("polygons")]
-    others = [d for d in dets if d not in with_polys]
-    return (with_polys + others)[:SAMPLE_PHOTOS]
+    damage = [d for d in dets if d.get("is_damage") and d.get("polygons")]
+    partial = [d for d in damage if 0.1 <= _damage_share(d) <= 0.85]
+    rest = [d for d in damage if d not in partial] + [d for d in dets if d not in damage]
+    return (partial + rest)[:SAMPLE_PHOTOS]
 
 
 def _polygon_tracing(out: RunOutputs) -> Figure | None:

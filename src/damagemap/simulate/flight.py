@@ -403,6 +403,19 @@ def _write_photo(
     write_bytes_atomic(truth_dir / "masks" / f"{Path(p.name).stem}.png", rd.png)
 
 
+def _remove_stale(root: Path, truth_dir: Path, prefix: str, names: set[str]) -> None:
+    """Photos and masks of an earlier, longer flight in the same folder would be mistaken for
+    part of this one: remove the simulator's own files that this flight did not write."""
+    stems = {Path(n).stem for n in names}
+    for path in sorted((root / "images").glob(f"{prefix}*.jpg")):
+        if path.name not in names:
+            log.info("simulate: removing %s (not part of this flight)", path)
+            path.unlink()
+    for path in sorted((truth_dir / "masks").glob(f"{prefix}*.png")):
+        if path.stem not in stems:
+            path.unlink()
+
+
 def _river_hint(spec: FlightSpec, frame: LocalFrame) -> tuple[tuple[float, float], float]:
     """The river crosses the flight where the mean-tilt views look, so that the photos range
     from dry to mostly flooded (the flood spreads from the river)."""
@@ -478,6 +491,7 @@ def simulate_flight(
         _river_hint(spec, frame),
         cameras=[p.camera for p in photos],
         max_range_m=spec.max_range_m,
+        workers=workers,
     )
     t_ground = _time.perf_counter() - t0
     flood = shapely.intersection(ground.flood_geometry(simplify_m=0.05), boundary)
@@ -584,6 +598,7 @@ def simulate_flight(
                 )
             )
 
+    _remove_stale(root, truth_dir, spec.image_prefix, {p.name for p in photos})
     write_geojson(truth_dir / "footprints.geojson", fp_features)
     flood_area = float(flood.area)
     write_geojson(
@@ -667,7 +682,7 @@ def simulate_flight(
 def _write_dem(path: Path, ground: Ground, frame: LocalFrame) -> None:
     """Absolute ground heights (flood grid) as a GeoTIFF in the local UTM CRS."""
     import rasterio
-    from rasterio.transform import from_origin
+    from rasterio.transform import Affine
 
     from damagemap.workdir import atomic_path
 
@@ -675,6 +690,6 @@ def _write_dem(path: Path, ground: Ground, frame: LocalFrame) -> None:
     data = (ground.dem + ground.ground_elevation_m).astype(np.float32)
     with atomic_path(path) as tmp, rasterio.open(
         tmp, "w", driver="GTiff", width=data.shape[1], height=data.shape[0], count=1, dtype="float32",
-        crs=frame.crs_name, transform=from_origin(ground.x0, ground.y1, ground.flood_res, ground.flood_res),
+        crs=frame.crs_name, transform=Affine(ground.flood_res, 0.0, ground.x0, 0.0, -ground.flood_res, ground.y1),
     ) as dst:  # fmt: skip
         dst.write(data, 1)

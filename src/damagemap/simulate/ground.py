@@ -17,6 +17,7 @@ SIFT finds features at every scale the oblique cameras see.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -343,8 +344,31 @@ class WorldFractal:
     ) -> None:
         self.octaves = [(gain**o, WorldNoise(rng, bounds, cell_m / 2**o)) for o in range(octaves)]
         self.norm = math.sqrt(sum(a * a for a, _ in self.octaves))
+        # All octaves summed on the finest lattice: rasters fine enough for every octave
+        # sample one lattice instead of one per octave (bicubic warps dominate the cost).
+        finest = self.octaves[-1][1]
+        self.composite = finest
+        if len(self.octaves) > 1:
+            gh, gw = finest.grid.shape
+            total = np.zeros((gh, gw), np.float32)
+            for amp, n in self.octaves:
+                total += np.float32(amp) * n.sample(
+                    finest.ox - 0.5 * finest.cell,
+                    finest.oy + 0.5 * finest.cell,
+                    finest.cell,
+                    (gh, gw),
+                )
+            self.composite = WorldNoise.__new__(WorldNoise)
+            self.composite.cell, self.composite.ox, self.composite.oy = (
+                finest.cell,
+                finest.ox,
+                finest.oy,
+            )
+            self.composite.grid = total
 
     def sample(self, x0: float, y1: float, res: float, shape: tuple[int, int]) -> F32:
+        if res <= self.composite.cell:
+            return self.composite.sample(x0, y1, res, shape) / np.float32(self.norm)
         out = np.zeros(shape, np.float32)
         for amp, n in self.octaves:
             if n.cell >= res:
@@ -423,6 +447,7 @@ def generate_ground(
     fine_bounds: tuple[float, float, float, float] | None = None,
     cameras: list[Any] | None = None,
     max_range_m: float = 3000.0,
+    workers: int | None = None,
 ) -> Ground:
     """Generate the landscape covering ``bounds`` (xmin, ymin, xmax, ymax, local metres).
 
@@ -431,6 +456,8 @@ def generate_ground(
     (default: through the centre of the boundary, across the longer side).
     ``fine_bounds``: where to paint the finer raster too; by default the ground that one of
     ``cameras`` sees finer than a coarse texel (see :func:`fine_window`).
+    ``workers``: threads painting bands of rows (default up to 2); the result does not depend
+    on it.
     """
     rng = np.random.default_rng([spec.seed, 0x6D0])
     xmin, ymin, xmax, ymax = bounds
@@ -476,6 +503,13 @@ def generate_ground(
     )  # metres
     noise = fractal_noise(rng, (hf, wf), 400.0 / flood_res, 5, 0.55)
     base = -dist / 350.0 + 0.9 * noise
+    dem = None
+    if spec.dem_relief_m > 0:
+        relief = fractal_noise(rng, (hf, wf), 900.0 / flood_res, 3, 0.5)
+        # Lower ground near the river (gentle: slopes of a few %), and the water rises over
+        # this terrain, so the flood fills the valley and the low ground.
+        dem = (spec.dem_relief_m * (0.6 * relief + 0.4 * np.tanh(dist / 600.0))).astype(np.float32)
+        base = -dem / np.float32(spec.dem_relief_m) * np.float32(2.0) + 0.25 * noise
     inside = _rasterize(boundary, x0, y1, flood_res, (hf, wf))
     target = float(np.clip(spec.flood_fraction, 0.0, 0.95))
     f = _rising_water(base, river_grid.astype(bool), inside, target)
@@ -485,16 +519,10 @@ def generate_ground(
     # Keep the flood off the pond (the pond is water but not damage).
     f = np.where(pond_grid, np.minimum(f, -0.5), f).astype(np.float32)
 
-    dem = None
-    if spec.dem_relief_m > 0:
-        relief = fractal_noise(rng, (hf, wf), 900.0 / flood_res, 3, 0.5)
-        # Lower ground near the river so floods follow the valley (gentle: slopes of a few %).
-        dem = (spec.dem_relief_m * (0.6 * relief + 0.4 * np.tanh(dist / 600.0))).astype(np.float32)
-
     land = _build_landscape(
         rng, spec, full, x0, y1, f, flood_res, river_pts, river_width, pond_geom
     )
-    texture = _paint(land, x0, y1, res, (h, w), np.random.default_rng([spec.seed, 0x7E1, 0]))
+    texture = paint_raster(land, x0, y1, res, (h, w), raster_id=0, workers=workers)
     fine = None
     min_gsd = 0.0
     if fine_bounds is None and cameras:
@@ -514,9 +542,7 @@ def generate_ground(
             fw, fh = int(math.ceil((fx1 - fx0) / fres)), int(math.ceil((fy1 - fy0) / fres))
             # Worth it only when clearly finer than the coarse raster.
             if fres < 0.75 * res and max(fw, fh) < 32767:
-                tex = _paint(
-                    land, fx0, fy1, fres, (fh, fw), np.random.default_rng([spec.seed, 0x7E1, 1])
-                )
+                tex = paint_raster(land, fx0, fy1, fres, (fh, fw), raster_id=1, workers=workers)
                 fine = Raster(x0=fx0, y1=fy1, res=fres, texture=tex)
     return Ground(
         x0=x0,
@@ -705,7 +731,13 @@ def _place_objects(
         [[70, 70, 74], [105, 100, 98], [120, 80, 62], [150, 145, 140], [60, 85, 150], [90, 70, 55]],
         np.float32,
     )
-    sel = house | barn
+    # Nothing is built in the river channel or the pond.
+    water = shapely.union(
+        shapely.LineString(land.river_pts).buffer(land.river_width / 2 + 8.0), land.pond.buffer(8.0)
+    )
+    shapely.prepare(water)
+    dry = ~shapely.contains_xy(water, xs, ys)
+    sel = (house | barn) & dry
     for x, y, is_barn in zip(xs[sel], ys[sel], barn[sel], strict=True):
         if is_barn:
             L, W, height = rng.uniform(20, 32), rng.uniform(12, 18), rng.uniform(6.0, 9.0)
@@ -749,8 +781,15 @@ def _place_objects(
         spots.append(
             (np.array([rng.uniform(xmin, xmax), rng.uniform(ymin, ymax)]), rng.uniform(1.5, 4.0))
         )
-    for p, r in spots:
+    in_water = (
+        shapely.contains_xy(water, *np.array([p for p, _ in spots]).reshape(-1, 2).T)
+        if spots
+        else []
+    )
+    for (p, r), wet in zip(spots, in_water, strict=True):
         th = rng.uniform(6, 15)
+        if wet:
+            continue  # No trees standing in the river channel or the pond.
         land.trees.append(
             _Tree(
                 centre=p,
@@ -760,6 +799,65 @@ def _place_objects(
                 tone=float(rng.uniform(0.75, 1.2)),
             )
         )
+
+
+def paint_raster(
+    land: _Landscape,
+    x0: float,
+    y1: float,
+    res: float,
+    shape: tuple[int, int],
+    raster_id: int,
+    workers: int | None = None,
+    band_texels: int = 2_000_000,
+) -> NDArray[np.uint8]:
+    """Paint a whole raster as bands of rows, side by side in threads.
+
+    Bands keep the temporaries small (about 50 bytes per texel of a band, not of the raster)
+    and numpy releases the GIL, so two threads use two cores. Every band is a window of the
+    same world-anchored landscape with its own grain seed, so the result does not depend on
+    the number of threads.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    h, w = shape
+    band_h = max(16, band_texels // max(w, 1))
+    starts = list(range(0, h, band_h))
+    out = np.empty((h, w, 3), np.uint8)
+
+    def one(i: int) -> None:
+        r0 = starts[i]
+        r1 = min(h, r0 + band_h)
+        grain = np.random.default_rng([land.seed, 0x7E1, raster_id, i])
+        out[r0:r1] = _paint_window(land, x0, y1 - r0 * res, res, (r1 - r0, w), grain)
+
+    n = max(1, workers if workers is not None else min(2, os.cpu_count() or 1))
+    if n == 1:
+        for i in range(len(starts)):
+            one(i)
+    else:
+        with ThreadPoolExecutor(max_workers=n) as pool:
+            list(pool.map(one, range(len(starts))))
+    return out
+
+
+def _paint_window(
+    land: _Landscape,
+    x0: float,
+    y1: float,
+    res: float,
+    shape: tuple[int, int],
+    grain_rng: np.random.Generator,
+) -> NDArray[np.uint8]:
+    """Paint the window with top-left (x0, y1), texel ``res``, ``shape`` = (rows, cols).
+
+    Painted with a margin and cropped, so neighbourhood steps (parcel edges, dilation,
+    anti-aliased objects) agree across the seams of adjacent windows.
+    """
+    m = 4 + max(1, int(round(1.2 / res)))
+    h, w = shape
+    img = _paint(land, x0 - m * res, y1 + m * res, res, (h + 2 * m, w + 2 * m), grain_rng)
+    return np.ascontiguousarray(img[m : m + h, m : m + w])
 
 
 def _paint(
@@ -998,12 +1096,16 @@ def _rasterize(
     geom: shapely.Geometry, x0: float, y1: float, res: float, shape: tuple[int, int]
 ) -> NDArray[np.bool_]:
     from rasterio import features
-    from rasterio.transform import from_origin
+    from rasterio.transform import Affine
 
     if geom.is_empty:
         return np.zeros(shape, bool)
     out = features.rasterize(
-        [(geom, 1)], out_shape=shape, transform=from_origin(x0, y1, res, res), fill=0, dtype="uint8"
+        [(geom, 1)],
+        out_shape=shape,
+        transform=Affine(res, 0.0, x0, 0.0, -res, y1),
+        fill=0,
+        dtype="uint8",
     )
     return np.asarray(out, bool)
 

@@ -112,13 +112,16 @@ def _sample_pyramid(
         wgt = np.clip(1.0 - np.abs(level - lvl), 0.0, 1.0)
         if weight is not None:
             wgt = wgt * weight
-        if not (wgt > 0).any():
+        rows = np.flatnonzero((wgt > 0).any(axis=1))
+        if len(rows) == 0:
             continue
+        # Oblique views use each mip level in a band of rows: sample only that band.
+        band = slice(int(rows[0]), int(rows[-1]) + 1)
         s = 2.0**lvl
-        mx = (col0 / s - 0.5).astype(np.float32)
-        my = (row0 / s - 0.5).astype(np.float32)
+        mx = (col0[band] / s - 0.5).astype(np.float32)
+        my = (row0[band] / s - 0.5).astype(np.float32)
         sampled = cv2.remap(pyr[lvl], mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
-        out += sampled.astype(np.float32) * wgt[..., None]
+        out[band] += sampled.astype(np.float32) * wgt[band][..., None]
     return out
 
 
@@ -279,7 +282,9 @@ def finish_photo(
     if sigma > 0.05:
         img = np.asarray(cv2.GaussianBlur(img, (0, 0), sigma), dtype=np.float32)
     if options.noise_sigma > 0:
-        img = img + rng.normal(0.0, options.noise_sigma, img.shape).astype(np.float32)
+        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.float32(
+            options.noise_sigma
+        )
     return np.clip(img + 0.5, 0, 255).astype(np.uint8)
 
 
