@@ -104,6 +104,21 @@ def test_train_on_simulated_flight_writes_a_loadable_model(tmp_path: Path) -> No
         assert torch.isfinite(model(torch.zeros(1, 3, 64, 64, dtype=torch.uint8))).all()
 
 
+def test_deterministic_training_gives_bitwise_equal_weights(tmp_path: Path) -> None:
+    from safetensors.torch import load_file
+
+    ds = load_simulated(make_sim(tmp_path / "sim", n=8))
+    settings = tiny(epochs=2, warmup_epochs=1, num_threads=1, deterministic=True)
+    a = train_classifier(ds, settings, tmp_path / "a.safetensors")
+    b = train_classifier(ds, settings, tmp_path / "b.safetensors")
+    assert a.history == b.history
+    wa, wb = load_file(str(tmp_path / "a.safetensors")), load_file(str(tmp_path / "b.safetensors"))
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    meta = json.loads((tmp_path / "a.json").read_text())
+    assert meta["training"]["num_threads"] == 1 and meta["training"]["deterministic"] is True
+    assert not torch.are_deterministic_algorithms_enabled()  # restored afterwards
+
+
 def test_resume_after_time_budget(tmp_path: Path) -> None:
     ds = load_simulated(make_sim(tmp_path / "sim", n=8))
     out = tmp_path / "r.safetensors"

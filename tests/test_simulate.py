@@ -168,6 +168,22 @@ def test_flood_polygons_agree_with_the_flood_field(flight: SimulatedFlight) -> N
     assert abs(frac - SMALL.flood_fraction) < 0.05
 
 
+def test_simulated_area_covers_the_flight_track(flight: SimulatedFlight) -> None:
+    """Estimate (a) needs the GPS points inside the boundary, and the flood truth there."""
+    ground = flight.ground
+    assert ground is not None
+    frame = LocalFrame(json.loads(flight.cameras_json.read_text())["epsg"])
+    seen = shapely.union_all(list(flight.footprints.values()))
+    for cam in load_truth(flight.root).cameras:
+        centre = shapely.Point(cam.center_local[:2])
+        assert not seen.contains(centre)  # an oblique camera does not see the ground below it
+        gx, gy = frame.to_local(cam.exif_gps[1], cam.exif_gps[0])
+        for x, y in ((cam.center_local[0], cam.center_local[1]), (gx, gy)):
+            # Inside the boundary by (about) the track buffer, with the flood field defined.
+            assert flight.boundary.contains(shapely.Point(x, y).buffer(0.9 * SMALL.track_buffer_m))
+            assert ground.flood_value(np.array([x]), np.array([y]))[0] != -1.0
+
+
 def test_footprints_are_exactly_the_ground_seen_in_the_frame(flight: SimulatedFlight) -> None:
     truth = load_truth(flight.root)
     fps = truth.footprints()

@@ -6,6 +6,7 @@ User errors (:class:`damagemap.errors.DamagemapError`) become one line on stderr
 
 from __future__ import annotations
 
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -61,7 +62,13 @@ class _Group(click.Group):
     help="Override one setting, e.g. --set georeference.min_inlier_ratio=0.3 (repeatable).",
 )
 @click.pass_context
-def cli(ctx: click.Context, verbose: bool, quiet: bool, config_path: Path | None, overrides: tuple[str, ...]) -> None:
+def cli(
+    ctx: click.Context,
+    verbose: bool,
+    quiet: bool,
+    config_path: Path | None,
+    overrides: tuple[str, ...],
+) -> None:
     """Georeferenced flood-damage polygons from oblique aerial photos.
 
     The method of Garcia Franceschini, Liu & Amin (2021): a CNN classifier and its class
@@ -121,7 +128,13 @@ images_argument = click.argument(
 )
 @force_option
 @click.pass_context
-def ingest(ctx: click.Context, images_dir: Path, out: Path, ladi_metadata: Path | None, force: tuple[str, ...]) -> None:
+def ingest(
+    ctx: click.Context,
+    images_dir: Path,
+    out: Path,
+    ladi_metadata: Path | None,
+    force: tuple[str, ...],
+) -> None:
     """Read GPS, time and optics of every photo in IMAGES_DIR into OUT/images.geojson."""
     from damagemap import pipeline
 
@@ -135,13 +148,33 @@ def ingest(ctx: click.Context, images_dir: Path, out: Path, ladi_metadata: Path 
 @images_argument
 @out_option
 @click.option("--mapper", type=click.Choice(["incremental", "global"]), help="COLMAP mapper.")
-@click.option("--gps-sigma", type=float, help="Horizontal GPS error, 1 sigma in metres (default 4).")
-@click.option("--min-inlier-ratio", type=float, help="Keep photos with at least this homography inlier share (0.2).")
-@click.option("--max-area", type=float, help="gamma_area: drop footprints larger than this many km2 (5).")
-@click.option("--max-aspect", type=float, help="gamma_aspect: drop footprints more elongated than this (4).")
-@click.option("--horizon", type=click.Choice(["drop", "clip"]), help="Drop photos that see the horizon, or clip them.")
-@click.option("--dem", type=click.Path(exists=True, dir_okay=False), help="DEM GeoTIFF (accepted, not used yet: the ground is the plane fitted to the SfM points).")
-@click.option("--sift-size", type=int, help="SIFT on photos downscaled to this long side in pixels (1600).")
+@click.option(
+    "--gps-sigma", type=float, help="Horizontal GPS error, 1 sigma in metres (default 4)."
+)
+@click.option(
+    "--min-inlier-ratio",
+    type=float,
+    help="Keep photos with at least this homography inlier share (0.2).",
+)
+@click.option(
+    "--max-area", type=float, help="gamma_area: drop footprints larger than this many km2 (5)."
+)
+@click.option(
+    "--max-aspect", type=float, help="gamma_aspect: drop footprints more elongated than this (4)."
+)
+@click.option(
+    "--horizon",
+    type=click.Choice(["drop", "clip"]),
+    help="Drop photos that see the horizon, or clip them.",
+)
+@click.option(
+    "--dem",
+    type=click.Path(exists=True, dir_okay=False),
+    help="DEM GeoTIFF (accepted, not used yet: the ground is the plane fitted to the SfM points).",
+)
+@click.option(
+    "--sift-size", type=int, help="SIFT on photos downscaled to this long side in pixels (1600)."
+)
 @click.option(
     "--registration",
     type=click.Choice(["upright", "plain"]),
@@ -190,10 +223,18 @@ def georeference(
 @cli.command()
 @images_argument
 @out_option
-@click.option("--model", help="Model file (.safetensors + .json); default: the shipped FloodNet model.")
-@click.option("--threshold", type=float, help="Decision threshold on the flood probability (default: the model's).")
+@click.option(
+    "--model", help="Model file (.safetensors + .json); default: the shipped FloodNet model."
+)
+@click.option(
+    "--threshold",
+    type=float,
+    help="Decision threshold on the flood probability (default: the model's).",
+)
 @click.option("--long-side", type=int, help="Inference size: long side in pixels (448).")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to run the network.")
+@click.option(
+    "--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to run the network."
+)
 @force_option
 @click.pass_context
 def detect(
@@ -233,9 +274,21 @@ def detect(
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
     help="Use this detections.json (from any detector or a human) instead of running the classifier.",
 )
-@click.option("--ladi-metadata", type=click.Path(exists=True, dir_okay=False, path_type=Path), help="LADI-style GPS CSV.")
-@click.option("--reference", type=click.Path(exists=True, path_type=Path), help="Also evaluate against this flood extent.")
-@click.option("--boundary", type=click.Path(exists=True, path_type=Path), help="Evaluation boundary (area of interest).")
+@click.option(
+    "--ladi-metadata",
+    type=click.Path(exists=True, dir_okay=False, path_type=Path),
+    help="LADI-style GPS CSV.",
+)
+@click.option(
+    "--reference",
+    type=click.Path(exists=True, path_type=Path),
+    help="Also evaluate against this flood extent.",
+)
+@click.option(
+    "--boundary",
+    type=click.Path(exists=True, path_type=Path),
+    help="Evaluation boundary (area of interest).",
+)
 @click.option(
     "--format",
     "formats",
@@ -274,8 +327,17 @@ def run(
 
 @cli.command()
 @click.argument("out", type=click.Path(exists=True, file_okay=False, path_type=Path))
-@click.option("--reference", required=True, type=click.Path(exists=True, path_type=Path), help="Reference flood extent (any GDAL vector format, any CRS).")
-@click.option("--boundary", type=click.Path(exists=True, path_type=Path), help="Area of interest (any GDAL vector format, any CRS); default: none, every estimate counts (recall is always measured within the area the used photos see).")
+@click.option(
+    "--reference",
+    required=True,
+    type=click.Path(exists=True, path_type=Path),
+    help="Reference flood extent (any GDAL vector format, any CRS).",
+)
+@click.option(
+    "--boundary",
+    type=click.Path(exists=True, path_type=Path),
+    help="Area of interest (any GDAL vector format, any CRS); default: none, every estimate counts (recall is always measured within the area the used photos see).",
+)
 @click.pass_context
 def evaluate(ctx: click.Context, out: Path, reference: Path, boundary: Path | None) -> None:
     """Score a finished run in OUT against a reference extent (never redoes SfM)."""
@@ -289,12 +351,15 @@ def evaluate(ctx: click.Context, out: Path, reference: Path, boundary: Path | No
 
 
 # Commands defined beside the code they drive (each keeps its heavy imports inside the function).
-# Register new ones here, one line each.
 # --- command registry ---
-cli.add_command(__import__("damagemap.classify.command", fromlist=["train_command"]).train_command)
-cli.add_command(__import__("damagemap.classify.command", fromlist=["evaluate_classifier_command"]).evaluate_classifier_command)
-cli.add_command(__import__("damagemap.demo", fromlist=["demo_command"]).demo_command)
-from damagemap.simulate.command import simulate_command; cli.add_command(simulate_command)  # noqa: E402, E702, I001
+_REGISTERED_COMMANDS = (
+    ("damagemap.simulate.command", "simulate_command"),
+    ("damagemap.classify.command", "train_command"),
+    ("damagemap.classify.command", "evaluate_classifier_command"),
+    ("damagemap.demo", "demo_command"),
+)
+for _module, _name in _REGISTERED_COMMANDS:
+    cli.add_command(getattr(importlib.import_module(_module), _name))
 # --- end command registry ---
 
 

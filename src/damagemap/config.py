@@ -122,14 +122,25 @@ class GeoreferenceSettings:
     def __post_init__(self) -> None:
         _check(self.sift_max_image_size >= 200, "georeference.sift_max_image_size must be >= 200")
         _check(self.min_model_size >= 2, "georeference.min_model_size must be >= 2")
-        _check(self.registration in ("upright", "plain"), "georeference.registration: upright|plain")
+        _check(
+            self.registration in ("upright", "plain"), "georeference.registration: upright|plain"
+        )
         _check(self.up_vector in ("plane", "auto"), "georeference.up_vector: plane|auto")
-        _check(0 < self.max_plane_tilt_deg < 90, "georeference.max_plane_tilt_deg must be in (0, 90)")
-        _check(self.plane_ransac_threshold_m > 0, "georeference.plane_ransac_threshold_m must be > 0")
+        _check(
+            0 < self.max_plane_tilt_deg < 90, "georeference.max_plane_tilt_deg must be in (0, 90)"
+        )
+        _check(
+            self.plane_ransac_threshold_m > 0, "georeference.plane_ransac_threshold_m must be > 0"
+        )
         _check(self.min_correspondences >= 4, "georeference.min_correspondences must be >= 4")
-        _check(0 < self.clip_min_depression_deg < 90, "georeference.clip_min_depression_deg must be in (0, 90)")
+        _check(
+            0 < self.clip_min_depression_deg < 90,
+            "georeference.clip_min_depression_deg must be in (0, 90)",
+        )
         _check(self.clip_max_range_m > 0, "georeference.clip_max_range_m must be > 0")
-        _check(0.0 <= self.min_inlier_ratio <= 1.0, "georeference.min_inlier_ratio must be in [0, 1]")
+        _check(
+            0.0 <= self.min_inlier_ratio <= 1.0, "georeference.min_inlier_ratio must be in [0, 1]"
+        )
         _check(self.max_footprint_area_km2 > 0, "georeference.max_footprint_area_km2 must be > 0")
         _check(self.max_footprint_aspect >= 1, "georeference.max_footprint_aspect must be >= 1")
         _check(self.homography_ransac_px > 0, "georeference.homography_ransac_px must be > 0")
@@ -227,7 +238,9 @@ class Settings:
 
     # -- loading -----------------------------------------------------------------------------
     @classmethod
-    def load(cls, toml_path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> Settings:
+    def load(
+        cls, toml_path: str | Path | None = None, overrides: dict[str, Any] | None = None
+    ) -> Settings:
         """Defaults, then the TOML file, then ``overrides`` (``{"section.key": value}``)."""
         data: dict[str, Any] = {}
         if toml_path is not None:

@@ -10,8 +10,12 @@
    model: measured on these flights (same survey, same settings), the ImageNet start gave
    SfM + CAM precision 0.83 (IoU 0.66), the FloodNet start 0.40 (IoU 0.32): the FloodNet
    features fire on the whole rendered scene, so its CAM covers dry land too.
-   ``--base-model default`` fine-tunes the shipped model instead. A time budget bounds
-   training (2 CPU cores: about 2 minutes).
+   ``--base-model default`` fine-tunes the shipped model instead. Training is reproducible
+   on a given machine: a fixed number of epochs (early stopping on the validation loss),
+   seeded generators, deterministic kernels and a fixed thread count (``DEMO_THREADS``, also
+   for detection), so two fresh demos give the same model and the same numbers. A time
+   budget far above the expected 1-2 minutes remains only as a safety cap; when it cuts
+   training short the demo says so loudly (the result then depends on the machine's speed).
 3. Runs the pipeline (``damagemap run``) on the survey photos and evaluates it against the
    survey's simulated flood extent inside its boundary.
 4. Prints a summary and the map's path; ``--open`` opens the map in a browser.
@@ -54,6 +58,16 @@ TRAINING = {
 
 #: SIFT features per survey photo for the demo's structure from motion.
 DEMO_SIFT_FEATURES = 4096
+
+#: Torch CPU threads for the demo's fine-tuning and detection. Fixed, because float
+#: reductions (so the trained weights) depend on the thread count, and 1 because on a shared
+#: machine torch's threads spin-wait on each other: 2 threads ran several times slower than 1
+#: when the 2 cores were oversubscribed (docs/notes/report_demo.md has the measurements).
+DEMO_THREADS = 1
+
+#: Safety cap on fine-tuning (seconds): far above the expected time (about 100 s for
+#: 10 epochs on one busy core), so it never decides the number of epochs in a normal run.
+DEMO_TRAIN_CAP_S = 1800.0
 
 
 class DemoLayout:
@@ -147,6 +161,9 @@ def _train(layout: DemoLayout, budget_s: float, epochs: int, base_model: str) ->
         vflip=False,
         rotate90=False,
         time_budget_s=budget_s,
+        # Reproducible: fixed threads and deterministic kernels (the seed is fixed too).
+        num_threads=DEMO_THREADS,
+        deterministic=True,
         # Keep the flight's photos for validation/test; the demo reports their metrics.
         val_fraction=0.15,
         test_fraction=0.15,
@@ -165,7 +182,7 @@ def _train(layout: DemoLayout, budget_s: float, epochs: int, base_model: str) ->
     dataset = load_simulated(layout.training)
     counts = dataset.counts()
     log.info(
-        "demo: fine-tuning %s on %d simulated photos %s (budget %.0f s) ...",
+        "demo: fine-tuning %s on %d simulated photos %s (cap %.0f s) ...",
         base,
         len(dataset.samples),
         counts,
@@ -173,6 +190,14 @@ def _train(layout: DemoLayout, budget_s: float, epochs: int, base_model: str) ->
     )
     layout.model.parent.mkdir(parents=True, exist_ok=True)
     result = train_classifier(dataset, settings, layout.model)
+    if result.stopped_by == "time_budget":
+        log.warning(
+            "demo: the %.0f s training cap stopped fine-tuning after %d of %d epochs: this "
+            "model and the demo's numbers depend on the machine's speed (not reproducible)",
+            budget_s,
+            result.epochs_run,
+            epochs,
+        )
     summary = {
         "base": base,
         "photos": len(dataset.samples),
@@ -265,7 +290,7 @@ def _minutes(seconds: float) -> str:
 
 def run_demo(
     out: Path,
-    train_budget_s: float = 150.0,
+    train_budget_s: float = DEMO_TRAIN_CAP_S,
     epochs: int = 10,
     force: bool = False,
     base_model: str = "imagenet",
@@ -304,6 +329,7 @@ def run_demo(
         overrides={
             "detect.model": str(layout.model),
             "georeference.sift_max_num_features": DEMO_SIFT_FEATURES,
+            "detect.num_threads": DEMO_THREADS,
         }
     )
     work = WorkDir(layout.run)
@@ -365,6 +391,13 @@ def print_summary(result: dict[str, Any]) -> None:
         f"  classifier: {clf.get('base')} fine-tuned on {clf.get('photos')} simulated photos ({trained})"
         + (f", test accuracy {_pct(acc).strip()}" if acc is not None else "")
     )
+    if clf.get("stopped_by") == "time_budget":
+        click.echo(
+            "  WARNING: the training time cap stopped fine-tuning early: the classifier and "
+            "the numbers below depend on this machine's speed and are NOT reproducible "
+            "(raise --train-budget)",
+            err=True,
+        )
     click.echo("  estimate                          precision  recall    IoU")
     for key, label in (
         ("gps", "(a) GPS tags"),
@@ -402,9 +435,10 @@ def print_summary(result: dict[str, Any]) -> None:
 @click.option(
     "--train-budget",
     type=float,
-    default=150.0,
+    default=DEMO_TRAIN_CAP_S,
     show_default=True,
-    help="Seconds of classifier fine-tuning at most.",
+    help="Safety cap on classifier fine-tuning (seconds); far above the expected time. "
+    "If it stops training early the demo warns: the result then depends on the machine.",
 )
 @click.option(
     "--epochs", type=int, default=10, show_default=True, help="Fine-tuning epochs at most."

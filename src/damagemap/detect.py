@@ -121,7 +121,10 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
     images_dir = Path(images_dir)
     photos = usable_photos(work)
     _check_unique_stems(photos)
-    torch.set_num_threads(choose_threads(settings.num_threads))
+    # Float reductions (so probabilities in their last bits) depend on the thread count:
+    # it is recorded in detections.json; set detect.num_threads for reproducible runs.
+    threads = choose_threads(settings.num_threads)
+    torch.set_num_threads(threads)
     device = resolve_device(settings.device)
     model_path = resolve_model_path(settings.model)
     model, meta = load_model(model_path, device)
@@ -238,6 +241,8 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
         "threshold": threshold,
         "cam_threshold": settings.cam_threshold,
         "long_side": settings.long_side,
+        "device": str(device),
+        "num_threads": threads,
         "version": meta.version,
         "training_data": meta.training.get("data", {}).get("kind"),
     }

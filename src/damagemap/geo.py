@@ -71,13 +71,19 @@ class LocalFrame:
         return np.asarray(lon), np.asarray(lat)
 
     def geometry_to_local(self, geom: BaseGeometry) -> BaseGeometry:
-        return shapely.transform(geom, lambda xy: np.column_stack(self.to_local(xy[:, 0], xy[:, 1])))
+        return shapely.transform(
+            geom, lambda xy: np.column_stack(self.to_local(xy[:, 0], xy[:, 1]))
+        )
 
     def geometry_to_wgs84(self, geom: BaseGeometry) -> BaseGeometry:
-        return shapely.transform(geom, lambda xy: np.column_stack(self.to_wgs84(xy[:, 0], xy[:, 1])))
+        return shapely.transform(
+            geom, lambda xy: np.column_stack(self.to_wgs84(xy[:, 0], xy[:, 1]))
+        )
 
 
-def transform_geometry(geom: BaseGeometry, src: CRS | str | int, dst: CRS | str | int) -> BaseGeometry:
+def transform_geometry(
+    geom: BaseGeometry, src: CRS | str | int, dst: CRS | str | int
+) -> BaseGeometry:
     """Reproject a shapely geometry between any two CRSs (x/y = lon/lat order for geographic)."""
     tr = Transformer.from_crs(CRS.from_user_input(src), CRS.from_user_input(dst), always_xy=True)
     return shapely.transform(geom, lambda xy: np.column_stack(tr.transform(xy[:, 0], xy[:, 1])))
@@ -97,7 +103,9 @@ def geometry_to_geojson(geom: BaseGeometry | None) -> dict[str, Any] | None:
     """A WGS84 shapely geometry as an RFC 7946 geometry object (rounded, ring order fixed)."""
     if geom is None or geom.is_empty:
         return None
-    geom = shapely.set_precision(geom, 10.0**-GEOJSON_DECIMALS) if geom.geom_type != "Point" else geom
+    geom = (
+        shapely.set_precision(geom, 10.0**-GEOJSON_DECIMALS) if geom.geom_type != "Point" else geom
+    )
     if geom.is_empty:  # A sliver thinner than the 7-decimal grid collapses: publish null.
         return None
     geom = _orient_rfc7946(geom)

@@ -69,6 +69,9 @@ class PhotoInput:
     height: int | None = None
     #: Georeference status, or None when SfM did not register the photo.
     footprint_status: str | None = None
+    #: Why SfM left the photo out (georeference.json status, e.g. no_overlap) when it has no
+    #: footprint.
+    sfm_status: str | None = None
     #: Footprint in the local frame (None when null, e.g. a dropped horizon photo).
     footprint: BaseGeometry | None = None
     homography: np.ndarray | None = None
@@ -227,6 +230,13 @@ def load_inputs(work: WorkDir) -> LocalizeInputs:
         photo.area_km2 = _float_or_none(props.get("area_km2"))
         photo.aspect_ratio = _float_or_none(props.get("aspect_ratio"))
         photo.inlier_ratio = _float_or_none(props.get("inlier_ratio"))
+    # Photos SfM did not register have no footprint; georeference.json says why.
+    georef = work.read_json(work.georeference_json) if work.georeference_json.exists() else {}
+    entries = georef.get("images") if isinstance(georef, dict) else None
+    for entry in entries if isinstance(entries, list) else []:
+        photo = photos.get(str(entry.get("image"))) if isinstance(entry, dict) else None
+        if photo is not None and photo.footprint_status is None and entry.get("status"):
+            photo.sfm_status = str(entry["status"])
 
     detections = work.read_json(work.detections_json)
     if not isinstance(detections, dict) or not isinstance(detections.get("images"), list):
@@ -648,7 +658,9 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
     fp_union = dissolve_votes(fp_regions, 1)
     seen_union = shapely.union_all(context) if context else EMPTY
     fp_counts = Counter(
-        p.footprint_status or "not_registered" for p in photos if p.ingest_status == "ok"
+        p.footprint_status or p.sfm_status or "not_registered"
+        for p in photos
+        if p.ingest_status == "ok"
     )
     problems = {p.image: p.problems for p in photos if p.problems}
     summary: dict[str, Any] = {
@@ -718,7 +730,7 @@ def _photos_layer(
         geoms.append(frame.geometry_to_local(Point(p.lon, p.lat)) if located else None)
         cols["image"].append(p.image)
         cols["status"].append(p.ingest_status)
-        cols["footprint_status"].append(p.footprint_status)
+        cols["footprint_status"].append(p.footprint_status or p.sfm_status)
         cols["used"].append(p.used)
         cols["probability"].append(p.probability)
         cols["is_damage"].append(p.is_damage)

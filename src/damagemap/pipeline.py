@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from damagemap.config import Settings, hash_jsonable
-from damagemap.errors import InputError
+from damagemap.errors import ConfigError, InputError
 from damagemap.progress import log
 from damagemap.workdir import WorkDir
 
@@ -47,6 +47,9 @@ def run_stage(
         return StageResult(stage, True, marker.get("summary", {}), 0.0)
     # Downstream results are stale once this stage reruns.
     work.invalidate(stage)
+    # A process killed mid-write (SIGKILL, power loss) left its temporaries: remove them.
+    for stale in work.remove_stale_temporaries():
+        log.info("%s: removed %s left by an interrupted run", stage, stale)
     start = time.perf_counter()
     summary = func()
     seconds = time.perf_counter() - start
@@ -97,7 +100,9 @@ def record_inputs(work: WorkDir, settings: Settings, **inputs: Any) -> None:
     """Write ``config.toml`` (settings used) and merge ``run.json`` (input paths)."""
     work.write_text(work.config_toml, settings.to_toml())
     current = work.read_json(work.run_json) if work.run_json.exists() else {}
-    current.update({k: (str(v) if isinstance(v, Path) else v) for k, v in inputs.items() if v is not None})
+    current.update(
+        {k: (str(v) if isinstance(v, Path) else v) for k, v in inputs.items() if v is not None}
+    )
     work.write_json(work.run_json, current)
 
 
@@ -107,7 +112,9 @@ def recorded_images_dir(work: WorkDir) -> Path:
         value = work.read_json(work.run_json).get("images_dir")
         if value:
             return Path(value)
-    raise InputError(f"{work.root} has no recorded photo folder: run 'damagemap run IMAGES_DIR --out {work.root}' first")
+    raise InputError(
+        f"{work.root} has no recorded photo folder: run 'damagemap run IMAGES_DIR --out {work.root}' first"
+    )
 
 
 # -- the stages ---------------------------------------------------------------------------
@@ -131,7 +138,9 @@ def stage_ingest(
         recorded = work.read_json(work.run_json).get("ladi_metadata")
         if recorded:
             if not Path(recorded).is_file():
-                raise InputError(f"this run's LADI metadata {recorded} is gone: give --ladi-metadata")
+                raise InputError(
+                    f"this run's LADI metadata {recorded} is gone: give --ladi-metadata"
+                )
             ladi_metadata = Path(recorded)
     ladi_metadata = Path(ladi_metadata).resolve() if ladi_metadata is not None else None
     record_inputs(work, settings, images_dir=images_dir, ladi_metadata=ladi_metadata)
@@ -152,7 +161,9 @@ def stage_ingest(
     )
 
 
-def stage_georeference(work: WorkDir, images_dir: Path, settings: Settings, force: bool = False) -> StageResult:
+def stage_georeference(
+    work: WorkDir, images_dir: Path, settings: Settings, force: bool = False
+) -> StageResult:
     from damagemap.georeference import georeference
 
     own = {"settings": settings.section_hash("georeference")}
@@ -182,18 +193,26 @@ def stage_detect(
         record_inputs(work, settings, detections=detections)
         own: dict[str, Any] = {"detections": file_digest(detections)}
         return run_stage(
-            work, "detect", own, lambda: detect.import_detections(work, detections, images_dir), force
+            work,
+            "detect",
+            own,
+            lambda: detect.import_detections(work, detections, images_dir),
+            force,
         )
     model_path = detect.resolve_model_path(settings.detect.model)
     own = {"settings": settings.section_hash("detect"), "model": file_digest(model_path)}
-    return run_stage(work, "detect", own, lambda: detect.detect(work, Path(images_dir), settings.detect), force)
+    return run_stage(
+        work, "detect", own, lambda: detect.detect(work, Path(images_dir), settings.detect), force
+    )
 
 
 def stage_localize(work: WorkDir, settings: Settings, force: bool = False) -> StageResult:
     from damagemap import localize
 
     own = {"settings": settings.section_hash("localize")}
-    return run_stage(work, "localize", own, lambda: localize.localize(work, settings.localize), force)
+    return run_stage(
+        work, "localize", own, lambda: localize.localize(work, settings.localize), force
+    )
 
 
 def stage_evaluate(
@@ -205,20 +224,39 @@ def stage_evaluate(
 ) -> StageResult:
     from damagemap import evaluate
 
+    if work.marker("localize") is None:
+        # Checked before anything is written: OUT may be any folder (even the photo folder).
+        raise InputError(
+            f"{work.root} holds no finished run: run 'damagemap run IMAGES_DIR --out {work.root}'"
+            " before evaluating"
+        )
     reference = Path(reference).resolve()
     own = {
         "settings": settings.section_hash("evaluate"),
         "reference": vector_digest(reference),
         "boundary": vector_digest(Path(boundary)) if boundary else None,
     }
-    record_inputs(work, settings, reference=reference, boundary=Path(boundary).resolve() if boundary else None)
-    return run_stage(
-        work,
-        "evaluate",
-        own,
-        lambda: evaluate.evaluate(work, reference, boundary, settings.evaluate),
-        force,
-    )
+    # config.toml records the settings the run's stages used: only evaluate's change here.
+    settings_to_record = settings
+    if work.config_toml.exists():
+        try:
+            settings_to_record = Settings.load(work.config_toml)
+            settings_to_record.evaluate = settings.evaluate
+        except ConfigError:  # A damaged record: replace it with the current settings.
+            settings_to_record = settings
+
+    def evaluate_and_record() -> dict[str, Any]:
+        summary = evaluate.evaluate(work, reference, boundary, settings.evaluate)
+        # Recorded once evaluation.json matches them (a reference that fails is not recorded).
+        record_inputs(
+            work,
+            settings_to_record,
+            reference=reference,
+            boundary=Path(boundary).resolve() if boundary else None,
+        )
+        return summary
+
+    return run_stage(work, "evaluate", own, evaluate_and_record, force)
 
 
 def stage_report(work: WorkDir, settings: Settings, force: bool = False) -> StageResult:
@@ -241,6 +279,15 @@ def run_all(
 ) -> list[StageResult]:
     """ingest -> detect, georeference -> localize -> (evaluate) -> report."""
     force = force or set()
+    if reference is not None:
+        # A reference or boundary evaluate cannot use (unreadable, no CRS, no polygons)
+        # fails now, not after hours of SfM. Any frame will do for the check: WGS84.
+        from damagemap.evaluate import load_extent
+        from damagemap.geo import LocalFrame
+
+        load_extent(reference, LocalFrame(4326), "reference")
+        if boundary is not None:
+            load_extent(boundary, LocalFrame(4326), "boundary")
     results = [stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)]
     results.append(stage_detect(work, images_dir, settings, detections, "detect" in force))
     results.append(stage_georeference(work, images_dir, settings, "georeference" in force))

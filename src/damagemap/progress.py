@@ -20,7 +20,9 @@ def configure(verbose: bool = False, quiet: bool = False) -> None:
     _state["quiet"] = quiet
     level = logging.DEBUG if verbose else (logging.WARNING if quiet else logging.INFO)
     handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter("%(message)s" if not verbose else "%(levelname)s %(name)s: %(message)s"))
+    handler.setFormatter(
+        logging.Formatter("%(message)s" if not verbose else "%(levelname)s %(name)s: %(message)s")
+    )
     root = logging.getLogger("damagemap")
     root.handlers[:] = [handler]
     root.setLevel(level)
@@ -31,6 +33,16 @@ def is_quiet() -> bool:
     return _state["quiet"]
 
 
-def track(items: Iterable[T], desc: str, total: int | None = None, unit: str = "photo") -> Iterator[T]:
+def track(
+    items: Iterable[T], desc: str, total: int | None = None, unit: str = "photo"
+) -> Iterator[T]:
     """Iterate with a progress bar on stderr (hidden with --quiet)."""
-    yield from tqdm(items, desc=desc, total=total, unit=unit, disable=_state["quiet"], leave=False, file=sys.stderr)
+    yield from tqdm(
+        items,
+        desc=desc,
+        total=total,
+        unit=unit,
+        disable=_state["quiet"],
+        leave=False,
+        file=sys.stderr,
+    )

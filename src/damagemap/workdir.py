@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import tempfile
 import time
 from collections.abc import Iterator
@@ -215,6 +216,34 @@ class WorkDir:
             with contextlib.suppress(FileNotFoundError):
                 self.stage_marker(name).unlink()
 
+    def remove_stale_temporaries(self) -> list[Path]:
+        """Delete the temporaries a killed earlier process left (``.NAME.XXXXXXXX.tmp.EXT``).
+
+        Looks in OUT and its direct sub-folders (where every output lives, the SfM cache
+        folders included). A run folder has one writer at a time, so any such file is an
+        orphan; call this only before a stage runs, never while one writes.
+        """
+        if not self.root.is_dir():
+            return []
+        removed = []
+        for pattern in ("*", "*/*"):
+            for stale in self.root.glob(pattern):
+                if not _TEMPORARY.match(stale.name):
+                    continue
+                if stale.is_dir() and not stale.is_symlink():
+                    import shutil
+
+                    shutil.rmtree(stale, ignore_errors=True)
+                else:
+                    stale.unlink(missing_ok=True)
+                removed.append(stale)
+        return removed
+
+
+#: Names made by :func:`_tmp_beside` (``tempfile.mkstemp`` uses 8 of ``[a-z0-9_]``), with the
+#: sidecars GDAL adds (``-journal``, ``-wal``).
+_TEMPORARY = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp(\.[^.]+)?(-[a-z]+)?$")
+
 
 def _tmp_beside(target: Path) -> Path:
     target.parent.mkdir(parents=True, exist_ok=True)
@@ -254,11 +283,10 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
 
 def write_bytes_atomic(target: str | Path, data: bytes) -> Path:
     target = Path(target)
-    with atomic_path(target) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+    with atomic_path(target) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
     return target
 
 

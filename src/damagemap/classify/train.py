@@ -96,8 +96,13 @@ class TrainSettings:
     time_budget_s: float | None = None
     #: "auto" (CUDA when present), "cpu" or "cuda".
     device: str = "auto"
-    #: CPU threads for torch; 0 = automatic (see :func:`choose_threads`).
+    #: CPU threads for torch; 0 = automatic (see :func:`choose_threads`). Float reductions
+    #: depend on the thread count, so a fixed count is needed for reproducible weights.
     num_threads: int = 0
+    #: Deterministic kernels (``torch.use_deterministic_algorithms``) while training: with a
+    #: fixed ``num_threads``, no time budget hit and the same data, two runs on one machine
+    #: give bitwise-equal weights.
+    deterministic: bool = False
     #: Store weights as float16 (halves the file; the shipped model uses it).
     half: bool = False
     #: Resume from the checkpoint beside the output model when its settings match.
@@ -392,11 +397,25 @@ def train_classifier(
     ``NAME.ckpt.pt`` (a weights-only checkpoint after every epoch; removed at the end unless
     the time budget stopped training, so ``resume`` can continue it).
     """
+    was_deterministic = torch.are_deterministic_algorithms_enabled()
+    if settings.deterministic:
+        torch.use_deterministic_algorithms(True)
+    try:
+        return _train_classifier(dataset, settings, Path(out_model_path))
+    finally:
+        torch.use_deterministic_algorithms(was_deterministic)
+
+
+def _train_classifier(
+    dataset: PhotoDataset, settings: TrainSettings, out_model_path: Path
+) -> TrainResult:
     started = time.perf_counter()
-    out_model_path = Path(out_model_path)
     if out_model_path.suffix != ".safetensors":
         raise InputError(f"model file must end in .safetensors: {out_model_path}")
-    torch.set_num_threads(choose_threads(settings.num_threads))
+    threads = choose_threads(settings.num_threads)
+    torch.set_num_threads(threads)
+    # Seeds every generator training draws from: torch's global one (head init,
+    # torchvision's random augmentation) here, and ``rng`` (batch order) below.
     torch.manual_seed(settings.seed)
     rng = random.Random(settings.seed)
     device = resolve_device(settings.device)
@@ -574,6 +593,8 @@ def train_classifier(
             "stopped_by": stopped_by,
             "seconds": round(seconds, 1),
             "device": str(device),
+            "num_threads": threads,
+            "deterministic": settings.deterministic,
             "history": history,
         },
         metrics=metrics,

@@ -116,6 +116,9 @@ class FlightSpec:
     # -- truth --------------------------------------------------------------------------
     #: Footprints and masks stop at this horizontal distance from the camera (metres).
     max_range_m: float = 3000.0
+    #: The simulated area (ground, flood, boundary) also covers the flight track buffered by
+    #: this distance (metres), so the photos' GPS points lie inside the boundary (estimate (a)).
+    track_buffer_m: float = 300.0
     #: File names are PREFIX0001.jpg, ...
     image_prefix: str = "IMG_"
 
@@ -156,6 +159,7 @@ class FlightSpec:
         check(
             abs(self.k1) < 0.5 and abs(self.k2) < 0.5, "distortion k1, k2 must be small (|k| < 0.5)"
         )
+        check(self.track_buffer_m >= 0, "track_buffer_m must be >= 0")
         check(self.side in ("right", "left"), "--side must be right or left")
         check(-90 < self.lat < 90 and -180 <= self.lon <= 180, "--lat/--lon out of range")
         try:
@@ -433,6 +437,21 @@ def _river_hint(spec: FlightSpec, frame: LocalFrame) -> tuple[tuple[float, float
     return point, spec.heading_deg + rng.choice([-1.0, 1.0]) * rng.uniform(35.0, 60.0)
 
 
+def _track_area(photos: list[PlannedPhoto], buffer_m: float) -> shapely.Geometry:
+    """The ground under the flight track (each line through its true camera centres),
+    buffered by ``buffer_m``: an oblique camera never sees it, but the GPS points lie there."""
+    if buffer_m <= 0:
+        return shapely.Polygon()
+    by_line: dict[int, list[tuple[float, float]]] = {}
+    for p in photos:
+        by_line.setdefault(p.line, []).append((float(p.camera.C[0]), float(p.camera.C[1])))
+    parts = [
+        shapely.LineString(pts) if len(pts) > 1 else shapely.Point(pts[0])
+        for _, pts in sorted(by_line.items())
+    ]
+    return shapely.union_all(parts).buffer(buffer_m, quad_segs=8)
+
+
 def _flat_ground(spec: FlightSpec) -> Ground:
     """A texture-less flat ground, for footprints before the landscape exists."""
     return Ground(
@@ -469,7 +488,9 @@ def simulate_flight(
     if seen.is_empty:
         raise ConfigError("no photo sees the ground: lower the tilt or the horizon fraction")
     pad = 60.0 + 3.0 * spec.dem_relief_m
-    boundary = shapely.make_valid(seen.buffer(pad, quad_segs=8))
+    boundary = shapely.make_valid(
+        shapely.union(seen.buffer(pad, quad_segs=8), _track_area(photos, spec.track_buffer_m))
+    )
     bx0, by0, bx1, by1 = boundary.bounds
     gspec = GroundSpec(
         seed=spec.seed,
