@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,15 +23,6 @@ from helpers import make_photo, truncate
 
 LAT, LON = 30.45, -91.19
 FAST = ["--set", "georeference.sift_max_image_size=400", "--set", "georeference.num_threads=2"]
-
-
-@pytest.fixture(autouse=True)
-def _restore_logging() -> Iterator[None]:
-    """The CLI points the damagemap logger at the runner's stderr; put it back afterwards."""
-    logger = logging.getLogger("damagemap")
-    saved = (logger.handlers[:], logger.level, logger.propagate)
-    yield
-    logger.handlers[:], logger.level, logger.propagate = saved[0], saved[1], saved[2]
 
 
 def invoke(*args: str | Path) -> Result:

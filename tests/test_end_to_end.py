@@ -9,9 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import shutil
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,15 +39,6 @@ SPEC = FlightSpec(
 )
 #: Small SIFT images and both cores: keeps the module well under a minute and a half.
 FAST = ["--set", "georeference.sift_max_image_size=600", "--set", "georeference.num_threads=2"]
-
-
-@pytest.fixture(autouse=True)
-def _restore_logging() -> Iterator[None]:
-    """The CLI points the damagemap logger at the runner's stderr; put it back afterwards."""
-    logger = logging.getLogger("damagemap")
-    saved = (logger.handlers[:], logger.level, logger.propagate)
-    yield
-    logger.handlers[:], logger.level, logger.propagate = saved[0], saved[1], saved[2]
 
 
 def tree_digest(root: Path) -> dict[str, str]:
