@@ -124,7 +124,12 @@ def run_flight(root: Path, name: str, args: argparse.Namespace) -> dict[str, Any
     }
     # Beyond the paper: keep horizon photos, clipped like the truth (range <= max_range_m; a
     # 5 degree depression limit is farther than that from 450 m up).
-    methods["clip"] = {"registration": "upright", "up_vector": "plane", "horizon": "clip", "clip_min_depression_deg": 5.0}
+    methods["clip"] = {
+        "registration": "upright",
+        "up_vector": "plane",
+        "horizon": "clip",
+        "clip_min_depression_deg": 5.0,
+    }
     if args.global_mapper:
         methods["global"] = {"registration": "upright", "up_vector": "plane", "mapper": "global"}
     for method, kw in methods.items():
@@ -166,7 +171,11 @@ def main() -> None:
     ap.add_argument("--sift-size", type=int, default=1024, help="SIFT image size (long side, px)")
     ap.add_argument("--features", type=int, default=4096, help="SIFT features per photo")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--global-mapper", action="store_true", help="also: our method on the global (GLOMAP) mapper")
+    ap.add_argument(
+        "--global-mapper",
+        action="store_true",
+        help="also: our method on the global (GLOMAP) mapper",
+    )
     args = ap.parse_args()
     names = (
         ["single-24"] if args.quick else [n.strip() for n in args.flights.split(",") if n.strip()]

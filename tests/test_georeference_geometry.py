@@ -23,7 +23,14 @@ def rot_z(deg: float) -> np.ndarray:
     return np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
 
 
-def camera(pitch_deg: float, height: float, yaw_deg: float = 0.0, f: float = 1000.0, w: int = 1600, h: int = 1200):
+def camera(
+    pitch_deg: float,
+    height: float,
+    yaw_deg: float = 0.0,
+    f: float = 1000.0,
+    w: int = 1600,
+    h: int = 1200,
+):
     """A camera at (0, 0, height) looking down, tilted ``pitch_deg`` from nadir toward +y.
 
     Returns K, R (cam from world), t, and the exact pixel -> ground (z = 0) homography.
@@ -49,8 +56,12 @@ def project(k, r, t, pts):
 
 def test_plane_ransac_finds_ground_despite_outliers():
     rng = np.random.default_rng(1)
-    ground = np.column_stack([rng.uniform(-100, 100, 400), rng.uniform(-100, 100, 400), rng.normal(0, 0.3, 400)])
-    trees = np.column_stack([rng.uniform(-100, 100, 100), rng.uniform(-100, 100, 100), rng.uniform(5, 20, 100)])
+    ground = np.column_stack(
+        [rng.uniform(-100, 100, 400), rng.uniform(-100, 100, 400), rng.normal(0, 0.3, 400)]
+    )
+    trees = np.column_stack(
+        [rng.uniform(-100, 100, 100), rng.uniform(-100, 100, 100), rng.uniform(5, 20, 100)]
+    )
     tilt = rot_x(20.0)
     pts = np.vstack([ground, trees]) @ tilt.T
     plane = upright.fit_plane_ransac(pts, 1.0, rng)
@@ -98,17 +109,33 @@ def synthetic_line_model(roll_deg: float, seed: int = 3, gps_sigma: float = 4.0)
     rng = np.random.default_rng(seed)
     n = 24
     cams_true = np.column_stack([np.linspace(-400, 400, n), np.zeros(n), np.full(n, 100.0)])
-    pts_true = np.column_stack([rng.uniform(-450, 450, 600), rng.uniform(-80, 80, 600), rng.normal(0, 0.2, 600)])
+    pts_true = np.column_stack(
+        [rng.uniform(-450, 450, 600), rng.uniform(-80, 80, 600), rng.normal(0, 0.2, 600)]
+    )
     gps = cams_true + rng.normal(0, gps_sigma, cams_true.shape) * [1, 1, 2]
     # model = inverse of a similarity with a roll about the line (x axis)
-    model_from_true = upright.Similarity(0.05, rot_z(30) @ rot_x(roll_deg), np.array([1.0, 2.0, 3.0]))
-    return model_from_true.apply(cams_true), model_from_true.apply(pts_true), gps, cams_true, pts_true
+    model_from_true = upright.Similarity(
+        0.05, rot_z(30) @ rot_x(roll_deg), np.array([1.0, 2.0, 3.0])
+    )
+    return (
+        model_from_true.apply(cams_true),
+        model_from_true.apply(pts_true),
+        gps,
+        cams_true,
+        pts_true,
+    )
 
 
 def test_georegister_collinear_track_is_upright():
     cams, pts, gps, cams_true, pts_true = synthetic_line_model(roll_deg=60.0)
     reg = upright.georegister(
-        cams, gps, pts, collinearity_ratio=0.1, plane_threshold_m=1.0, max_tilt_deg=10.0, gps_sigma_m=4.0
+        cams,
+        gps,
+        pts,
+        collinearity_ratio=0.1,
+        plane_threshold_m=1.0,
+        max_tilt_deg=10.0,
+        gps_sigma_m=4.0,
     )
     assert reg.method == "upright"
     assert reg.collinearity < 0.1
@@ -123,27 +150,55 @@ def test_georegister_collinear_track_is_upright():
 
 def test_georegister_spread_track_uses_full_similarity():
     rng = np.random.default_rng(4)
-    cams_true = np.array([[x, y, 120.0] for x in np.linspace(-300, 300, 6) for y in np.linspace(-300, 300, 5)])
-    pts_true = np.column_stack([rng.uniform(-350, 350, 500), rng.uniform(-350, 350, 500), rng.normal(0, 0.2, 500)])
+    cams_true = np.array(
+        [[x, y, 120.0] for x in np.linspace(-300, 300, 6) for y in np.linspace(-300, 300, 5)]
+    )
+    pts_true = np.column_stack(
+        [rng.uniform(-350, 350, 500), rng.uniform(-350, 350, 500), rng.normal(0, 0.2, 500)]
+    )
     gps = cams_true + rng.normal(0, 2.0, cams_true.shape)
     sim = upright.Similarity(2.0, rot_z(-70) @ rot_x(25), np.array([5.0, 0.0, -3.0]))
     reg = upright.georegister(
-        sim.apply(cams_true), gps, sim.apply(pts_true), collinearity_ratio=0.1, plane_threshold_m=1.0, max_tilt_deg=10.0, gps_sigma_m=2.0
+        sim.apply(cams_true),
+        gps,
+        sim.apply(pts_true),
+        collinearity_ratio=0.1,
+        plane_threshold_m=1.0,
+        max_tilt_deg=10.0,
+        gps_sigma_m=2.0,
     )
     assert reg.method == "similarity"
     assert reg.tilt_after_deg is not None and reg.tilt_after_deg < 1.0
     forced = upright.georegister(
-        sim.apply(cams_true), gps, sim.apply(pts_true), collinearity_ratio=0.1, plane_threshold_m=1.0,
-        max_tilt_deg=10.0, gps_sigma_m=2.0, always_upright=True,
+        sim.apply(cams_true),
+        gps,
+        sim.apply(pts_true),
+        collinearity_ratio=0.1,
+        plane_threshold_m=1.0,
+        max_tilt_deg=10.0,
+        gps_sigma_m=2.0,
+        always_upright=True,
     )
-    assert forced.method == "upright" and forced.tilt_after_deg is not None and forced.tilt_after_deg < 0.05
+    assert (
+        forced.method == "upright"
+        and forced.tilt_after_deg is not None
+        and forced.tilt_after_deg < 0.05
+    )
 
 
 def test_georegister_rejects_single_position():
     cams = np.random.default_rng(0).normal(size=(5, 3))
     gps = np.zeros((5, 3))
     with pytest.raises(upright.RegistrationError, match="one position"):
-        upright.georegister(cams, gps, cams, collinearity_ratio=0.1, plane_threshold_m=1, max_tilt_deg=10, gps_sigma_m=4)
+        upright.georegister(
+            cams,
+            gps,
+            cams,
+            collinearity_ratio=0.1,
+            plane_threshold_m=1,
+            max_tilt_deg=10,
+            gps_sigma_m=4,
+        )
 
 
 # -- homography --------------------------------------------------------------------------------
@@ -152,14 +207,21 @@ def test_georegister_rejects_single_position():
 def test_fit_homography_recovers_camera_homography_with_outliers():
     rng = np.random.default_rng(5)
     k, r, t, h_true = camera(pitch_deg=30, height=300)
-    ground = np.column_stack([rng.uniform(-300, 300, 2000), rng.uniform(-100, 900, 2000), np.zeros(2000)])
+    ground = np.column_stack(
+        [rng.uniform(-300, 300, 2000), rng.uniform(-100, 900, 2000), np.zeros(2000)]
+    )
     pix, depth = project(k, r, t, ground)
     ok = (depth > 0) & (pix[:, 0] >= 0) & (pix[:, 0] < 1600) & (pix[:, 1] >= 0) & (pix[:, 1] < 1200)
     pix, g = pix[ok][:300], ground[ok][:300, :2]
     g_noisy = g.copy()
     g_noisy[:90] += rng.normal(0, 60, (90, 2))  # 30% outliers (trees, mismatches)
     offset = np.array([500000.0, 4000000.0])  # absolute UTM numbers must not hurt conditioning
-    fit = fit_homography(pix + rng.normal(0, 0.5, pix.shape), g_noisy + offset, threshold_px=4.0, min_correspondences=12)
+    fit = fit_homography(
+        pix + rng.normal(0, 0.5, pix.shape),
+        g_noisy + offset,
+        threshold_px=4.0,
+        min_correspondences=12,
+    )
     assert fit.homography is not None
     assert 0.6 < fit.inlier_ratio < 0.75
     test = np.array([[0, 0], [1600, 1200], [800, 600], [100, 1100]], float)
@@ -193,7 +255,9 @@ def test_horizon_photo_dropped_or_clipped():
     assert fpm.crosses_horizon(h, 1600, 1200)
     dropped = fpm.assess(h, 1600, 1200, 0.9, fpm.FootprintFilters())
     assert dropped.status == fpm.STATUS_HORIZON and dropped.geometry is None
-    filters = fpm.FootprintFilters(horizon="clip", clip_min_depression_deg=10.0, clip_max_range_m=1500.0)
+    filters = fpm.FootprintFilters(
+        horizon="clip", clip_min_depression_deg=10.0, clip_max_range_m=1500.0
+    )
     clipped = fpm.assess(h, 1600, 1200, 0.9, filters, nadir_xy=np.zeros(2), camera_height_m=300.0)
     assert clipped.clipped and clipped.geometry is not None
     dist = np.hypot(*np.asarray(clipped.geometry.exterior.coords).T)
@@ -208,10 +272,20 @@ def test_oblique_below_horizon_not_flagged():
 
 def test_area_aspect_and_inlier_filters():
     _, _, _, h = camera(pitch_deg=0, height=200)
-    assert fpm.assess(h, 1600, 1200, 0.8, fpm.FootprintFilters(max_area_km2=0.05)).status == fpm.STATUS_TOO_LARGE
-    assert fpm.assess(h, 1600, 1200, 0.8, fpm.FootprintFilters(max_aspect=1.2)).status == fpm.STATUS_TOO_ELONGATED
+    assert (
+        fpm.assess(h, 1600, 1200, 0.8, fpm.FootprintFilters(max_area_km2=0.05)).status
+        == fpm.STATUS_TOO_LARGE
+    )
+    assert (
+        fpm.assess(h, 1600, 1200, 0.8, fpm.FootprintFilters(max_aspect=1.2)).status
+        == fpm.STATUS_TOO_ELONGATED
+    )
     low = fpm.assess(h, 1600, 1200, 0.1, fpm.FootprintFilters())
-    assert low.status == fpm.STATUS_LOW_INLIERS and low.geometry is not None and low.area_km2 is not None
+    assert (
+        low.status == fpm.STATUS_LOW_INLIERS
+        and low.geometry is not None
+        and low.area_km2 is not None
+    )
     # An oblique view is a trapezoid, longer in the viewing direction.
     _, _, _, h2 = camera(pitch_deg=50, height=300)
     assert fpm.assess(h2, 1600, 1200, 0.8, fpm.FootprintFilters()).aspect_ratio > 1.0
@@ -231,9 +305,13 @@ def test_intrinsics_from_exif():
     assert intrinsics_for(eq35).focal_px == pytest.approx(2000.0, rel=1e-3)  # diagonal 2000 px
     none = PhotoRecord(**base)
     intr = intrinsics_for(none)
-    assert intr.source == "default" and not intr.has_prior and intr.focal_px == pytest.approx(1920.0)
+    assert (
+        intr.source == "default" and not intr.has_prior and intr.focal_px == pytest.approx(1920.0)
+    )
     # Same camera and zoom, slightly different per-file sensor sizes: one camera group.
-    other = PhotoRecord(**{**base, "image": "b.jpg"}, focal_mm=4.3, sensor_width_mm=5.5, focal_35mm=26.0)
+    other = PhotoRecord(
+        **{**base, "image": "b.jpg"}, focal_mm=4.3, sensor_width_mm=5.5, focal_35mm=26.0
+    )
     assert camera_group_key(with_sensor) == camera_group_key(other)
     zoomed = PhotoRecord(**{**base, "image": "c.jpg"}, focal_mm=8.0, sensor_width_mm=5.0)
     assert camera_group_key(zoomed) != camera_group_key(with_sensor)

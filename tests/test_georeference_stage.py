@@ -25,11 +25,15 @@ FAST = {"sift_max_image_size": 800, "sift_max_num_features": 2048, "num_threads"
 
 
 def write_records(work: WorkDir, records: list[PhotoRecord]) -> None:
-    feats = [feature(Point(r.lon, r.lat) if r.lon is not None else None, r.properties()) for r in records]
+    feats = [
+        feature(Point(r.lon, r.lat) if r.lon is not None else None, r.properties()) for r in records
+    ]
     write_geojson(work.images_geojson, feats)
 
 
-def noise_photos(folder: Path, n: int, seed: int = 0, size: tuple[int, int] = (320, 240)) -> list[str]:
+def noise_photos(
+    folder: Path, n: int, seed: int = 0, size: tuple[int, int] = (320, 240)
+) -> list[str]:
     """Independent random-texture photos: plenty of SIFT features, nothing in common."""
     rng = np.random.default_rng(seed)
     folder.mkdir(parents=True, exist_ok=True)
@@ -42,10 +46,22 @@ def noise_photos(folder: Path, n: int, seed: int = 0, size: tuple[int, int] = (3
     return names
 
 
-def record(name: str, lat: float, lon: float, *, focal: float | None = 4.3, w: int = 320, h: int = 240) -> PhotoRecord:
+def record(
+    name: str, lat: float, lon: float, *, focal: float | None = 4.3, w: int = 320, h: int = 240
+) -> PhotoRecord:
     return PhotoRecord(
-        image=name, status="ok", lat=lat, lon=lon, alt=300.0, time=None,
-        focal_mm=focal, sensor_width_mm=5.0 if focal else None, make="Test", model="Cam", width=w, height=h,
+        image=name,
+        status="ok",
+        lat=lat,
+        lon=lon,
+        alt=300.0,
+        time=None,
+        focal_mm=focal,
+        sensor_width_mm=5.0 if focal else None,
+        make="Test",
+        model="Cam",
+        width=w,
+        height=h,
     )
 
 
@@ -139,7 +155,9 @@ def test_seneca_subset_end_to_end(tmp_path):
     assert doc["collinearity"] is not None and doc["collinearity"] < 0.1
     assert doc["plane_tilt_after_deg"] < 1.0
     assert doc["gps_residual_horizontal_m"]["median"] < 10.0
-    gps = {f["properties"]["image"]: shape(f["geometry"]) for f in read_geojson(work.images_geojson)}
+    gps = {
+        f["properties"]["image"]: shape(f["geometry"]) for f in read_geojson(work.images_geojson)
+    }
     for f in feats:
         p = f["properties"]
         h = np.asarray(p["homography"])
@@ -149,7 +167,9 @@ def test_seneca_subset_end_to_end(tmp_path):
             # Near-nadir frames: the footprint contains the photo's own GPS nadir point.
             assert shape(f["geometry"]).contains(gps[p["image"]])
     # Changing only a footprint filter reuses the SfM cache and re-filters.
-    summary2 = georeference(work, images, GeoreferenceSettings(**{**FAST, "max_footprint_area_km2": 1e-4}))
+    summary2 = georeference(
+        work, images, GeoreferenceSettings(**{**FAST, "max_footprint_area_km2": 1e-4})
+    )
     assert summary2["sfm_cached"]
     assert summary2["statuses"].get("too_large", 0) == summary["used"]
     # The plain GPS-similarity baseline runs on the same cached SfM.

@@ -147,7 +147,9 @@ def clip_below_horizon(
         return None
     # Densify so the polygon follows the region exactly after the disk intersection.
     ring = np.vstack([region, region[:1]])
-    dense = np.vstack([np.linspace(ring[i], ring[i + 1], 16, endpoint=False) for i in range(len(region))])
+    dense = np.vstack(
+        [np.linspace(ring[i], ring[i + 1], 16, endpoint=False) for i in range(len(region))]
+    )
     pts, w = apply_homography(h, dense)
     if (w <= 0).any():
         return None
@@ -173,25 +175,42 @@ def assess(
     clipped = False
     if horizon:
         if filters.horizon != "clip" or nadir_xy is None or camera_height_m is None:
-            return Footprint(None, STATUS_HORIZON, "the photo's border crosses the horizon", None, None, True)
+            return Footprint(
+                None, STATUS_HORIZON, "the photo's border crosses the horizon", None, None, True
+            )
         geom = clip_below_horizon(h, width, height, nadir_xy, camera_height_m, filters)
         if geom is None:
-            return Footprint(None, STATUS_HORIZON, "horizon photo: nothing left after clipping", None, None, True)
+            return Footprint(
+                None, STATUS_HORIZON, "horizon photo: nothing left after clipping", None, None, True
+            )
         clipped = True
     else:
         geom = footprint_polygon(h, width, height)
         if geom is None:
-            return Footprint(None, STATUS_HORIZON, "degenerate footprint (border maps to a line)", None, None, True)
+            return Footprint(
+                None,
+                STATUS_HORIZON,
+                "degenerate footprint (border maps to a line)",
+                None,
+                None,
+                True,
+            )
     area = float(geom.area) / 1e6
     aspect = aspect_ratio(geom)
     status: str
     reason: str | None
     if inlier_ratio < filters.min_inlier_ratio:
-        status, reason = STATUS_LOW_INLIERS, f"inlier ratio {inlier_ratio:.2f} < {filters.min_inlier_ratio}"
+        status, reason = (
+            STATUS_LOW_INLIERS,
+            f"inlier ratio {inlier_ratio:.2f} < {filters.min_inlier_ratio}",
+        )
     elif area > filters.max_area_km2:
         status, reason = STATUS_TOO_LARGE, f"footprint {area:.2f} km2 > {filters.max_area_km2} km2"
     elif aspect > filters.max_aspect:
-        status, reason = STATUS_TOO_ELONGATED, f"footprint aspect {aspect:.2f} > {filters.max_aspect}"
+        status, reason = (
+            STATUS_TOO_ELONGATED,
+            f"footprint aspect {aspect:.2f} > {filters.max_aspect}",
+        )
     else:
         status, reason = STATUS_USED, ("clipped below the horizon" if clipped else None)
     return Footprint(geom, status, reason, area, aspect, horizon, clipped)

@@ -48,13 +48,26 @@ def fit_homography(
     ground = np.asarray(ground, np.float64).reshape(-1, 2)
     n = len(pixels)
     if n < max(4, min_correspondences):
-        return HomographyFit(None, n, 0, None, f"only {n} keypoints with 3D points (need {max(4, min_correspondences)})")
+        return HomographyFit(
+            None,
+            n,
+            0,
+            None,
+            f"only {n} keypoints with 3D points (need {max(4, min_correspondences)})",
+        )
     # Condition the ground side: subtract its centroid (absolute UTM numbers lose precision).
     centre = ground.mean(axis=0)
     g = ground - centre
     cv2.setRNGSeed(seed)
-    h_g2p, mask = cv2.findHomography(g, pixels, cv2.RANSAC, threshold_px, maxIters=5000, confidence=0.999)
-    if h_g2p is None or mask is None or not np.isfinite(h_g2p).all() or abs(np.linalg.det(h_g2p)) < 1e-18:
+    h_g2p, mask = cv2.findHomography(
+        g, pixels, cv2.RANSAC, threshold_px, maxIters=5000, confidence=0.999
+    )
+    if (
+        h_g2p is None
+        or mask is None
+        or not np.isfinite(h_g2p).all()
+        or abs(np.linalg.det(h_g2p)) < 1e-18
+    ):
         return HomographyFit(None, n, 0, None, "homography RANSAC found no consistent model")
     inl = mask.ravel().astype(bool)
     if inl.sum() >= 8:

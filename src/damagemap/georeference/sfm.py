@@ -23,6 +23,7 @@ import json
 import logging
 import math
 import shutil
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,11 +32,12 @@ from typing import Any
 import numpy as np
 import pycolmap
 from scipy.spatial import cKDTree
+from tqdm import tqdm
 
 from damagemap.config import GeoreferenceSettings, hash_jsonable
 from damagemap.geo import LocalFrame
 from damagemap.ingest import PhotoRecord
-from damagemap.progress import log
+from damagemap.progress import is_quiet, log
 from damagemap.workdir import WorkDir, atomic_path
 
 #: Bump when the cache layout or the SfM recipe changes, so old caches are not reused.
@@ -83,12 +85,21 @@ def intrinsics_for(photo: PhotoRecord) -> Intrinsics:
     width = int(photo.width or 0)
     height = int(photo.height or 0)
     long_side = max(width, height)
-    if photo.focal_mm and photo.sensor_width_mm and photo.focal_mm > 0 and photo.sensor_width_mm > 0:
+    if (
+        photo.focal_mm
+        and photo.sensor_width_mm
+        and photo.focal_mm > 0
+        and photo.sensor_width_mm > 0
+    ):
         # The sensor width matches the stored image width (focal-plane resolution of that axis).
-        return Intrinsics(width, height, photo.focal_mm / photo.sensor_width_mm * width, "focal_mm+sensor")
+        return Intrinsics(
+            width, height, photo.focal_mm / photo.sensor_width_mm * width, "focal_mm+sensor"
+        )
     if photo.focal_35mm and photo.focal_35mm > 0:
         diag = math.hypot(width, height)
-        return Intrinsics(width, height, photo.focal_35mm / FULL_FRAME_DIAGONAL_MM * diag, "focal_35mm")
+        return Intrinsics(
+            width, height, photo.focal_35mm / FULL_FRAME_DIAGONAL_MM * diag, "focal_35mm"
+        )
     return Intrinsics(width, height, DEFAULT_FOCAL_FACTOR * long_side, "default")
 
 
@@ -96,7 +107,11 @@ def camera_group_key(photo: PhotoRecord) -> tuple[Any, ...]:
     """One camera model per make / model / focal length / image size (zoom lenses change f)."""
     # The focal length in mm identifies the zoom setting; the 35 mm equivalent only when the
     # mm value is missing (it is derived from a focal-plane resolution that varies per file).
-    focal = ("mm", round(photo.focal_mm, 2)) if photo.focal_mm else ("35mm", round(photo.focal_35mm or 0.0, 1))
+    focal = (
+        ("mm", round(photo.focal_mm, 2))
+        if photo.focal_mm
+        else ("35mm", round(photo.focal_35mm or 0.0, 1))
+    )
     return (photo.make or "", photo.model or "", focal, photo.width, photo.height)
 
 
@@ -107,7 +122,18 @@ def sfm_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> str:
             "version": SFM_VERSION,
             "settings": {name: getattr(settings, name) for name in SFM_FIELDS},
             "photos": [
-                [p.image, p.sha256, p.lat, p.lon, p.alt, p.focal_mm, p.focal_35mm, p.sensor_width_mm, p.width, p.height]
+                [
+                    p.image,
+                    p.sha256,
+                    p.lat,
+                    p.lon,
+                    p.alt,
+                    p.focal_mm,
+                    p.focal_35mm,
+                    p.sensor_width_mm,
+                    p.width,
+                    p.height,
+                ]
                 for p in photos
             ],
         }
@@ -123,8 +149,22 @@ def matching_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> s
     return hash_jsonable(
         {
             "version": SFM_VERSION,
-            "settings": {name: getattr(settings, name) for name in SFM_FIELDS if name not in MAPPER_FIELDS},
-            "photos": [[p.image, p.sha256, p.lat, p.lon, p.alt, p.focal_mm, p.focal_35mm, p.sensor_width_mm] for p in photos],
+            "settings": {
+                name: getattr(settings, name) for name in SFM_FIELDS if name not in MAPPER_FIELDS
+            },
+            "photos": [
+                [
+                    p.image,
+                    p.sha256,
+                    p.lat,
+                    p.lon,
+                    p.alt,
+                    p.focal_mm,
+                    p.focal_35mm,
+                    p.sensor_width_mm,
+                ]
+                for p in photos
+            ],
         }
     )
 
@@ -144,7 +184,9 @@ def gps_pair_radius(height_m: float, half_fov: float, settings: GeoreferenceSett
     up to about ``h tan(45 deg + fov/2)`` for a 45 degree tilt, so the radius adds that reach.
     Two photos overlap when their views meet, hence the factor (1.5 by default) on one reach.
     """
-    reach = height_m * (math.tan(half_fov) + math.tan(min(math.radians(45.0) + half_fov, math.radians(80.0))))
+    reach = height_m * (
+        math.tan(half_fov) + math.tan(min(math.radians(45.0) + half_fov, math.radians(80.0)))
+    )
     return float(min(settings.gps_radius_max_m, settings.gps_radius_factor * reach))
 
 
@@ -344,6 +386,13 @@ def _database(
     extraction.use_gpu = False
     intr_by_image: dict[str, Intrinsics] = {}
     default_focal_cams: list[str] = []
+    # COLMAP extracts a whole camera group per call, so progress is logged per step.
+    log.info(
+        "georeference: SIFT features on %d photos (%d camera group(s), long side <= %d px)",
+        len(photos),
+        len(groups),
+        settings.sift_max_image_size,
+    )
     for members in groups.values():
         # The group's median focal length (per-file EXIF sensor sizes can disagree slightly).
         candidates = [intrinsics_for(m) for m in members]
@@ -376,12 +425,18 @@ def _database(
         if default_focal_cams:
             # A guessed focal length must be free to move: no prior on it.
             for cam in db.read_all_cameras():
-                if any(images[n].camera_id == cam.camera_id for n in default_focal_cams if n in images):
+                if any(
+                    images[n].camera_id == cam.camera_id for n in default_focal_cams if n in images
+                ):
                     cam.has_prior_focal_length = False
                     db.update_camera(cam)
         db.clear_pose_priors()
         cov = np.diag(
-            [settings.gps_sigma_horizontal_m**2, settings.gps_sigma_horizontal_m**2, settings.gps_sigma_vertical_m**2]
+            [
+                settings.gps_sigma_horizontal_m**2,
+                settings.gps_sigma_horizontal_m**2,
+                settings.gps_sigma_vertical_m**2,
+            ]
         )
         for p, xyz in zip(photos, rel, strict=True):
             im = images.get(p.image)
@@ -405,16 +460,28 @@ def _database(
         # the side of a larger radius (more pairs), which the neighbour cap keeps bounded.
         heights = positions[:, 2]
     heights = np.clip(np.nan_to_num(heights, nan=100.0), 30.0, None)
-    half_fovs = np.array([half_fov_rad(intr_by_image[p.image]) if intr_by_image[p.image].focal_px > 0 else 0.6 for p in photos])
+    half_fovs = np.array(
+        [
+            half_fov_rad(intr_by_image[p.image]) if intr_by_image[p.image].focal_px > 0 else 0.6
+            for p in photos
+        ]
+    )
     pair_idx = select_pairs(positions, heights, half_fovs, settings)
     pairs_path = folder / "pairs.txt"
     pairs_path.write_text(
-        "".join(f"{photos[i].image} {photos[j].image}\n" for i, j in pair_idx if photos[i].image in images and photos[j].image in images),
+        "".join(
+            f"{photos[i].image} {photos[j].image}\n"
+            for i, j in pair_idx
+            if photos[i].image in images and photos[j].image in images
+        ),
         encoding="utf-8",
     )
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = settings.num_threads
     matching.use_gpu = False
+    log.info(
+        "georeference: matching %d photo pairs (capture order + GPS neighbours)", len(pair_idx)
+    )
     if pair_idx:
         pycolmap.match_image_pairs(
             db_path,
@@ -486,6 +553,7 @@ def _map(
     out.mkdir(parents=True, exist_ok=True)
     min_size = max(2, min(settings.min_model_size, n_photos))
     try:
+        log.info("georeference: %s mapping of %d photos", settings.mapper, n_photos)
         if settings.mapper == "global":
             gopts = pycolmap.GlobalPipelineOptions()
             gopts.min_model_size = min_size
@@ -503,7 +571,22 @@ def _map(
             opts.random_seed = settings.seed
             opts.extract_colors = False
             opts.mapper.init_min_num_inliers = 50 if n_photos < 10 else 100
-            recs = pycolmap.incremental_mapping(db_path, images_dir, out, options=opts)
+            # The mapper calls back once per registered photo: drive a progress bar with it.
+            with tqdm(
+                total=n_photos,
+                desc="registering photos",
+                unit="photo",
+                disable=is_quiet(),
+                leave=False,
+                file=sys.stderr,
+            ) as bar:
+                recs = pycolmap.incremental_mapping(
+                    db_path,
+                    images_dir,
+                    out,
+                    options=opts,
+                    next_image_callback=lambda: bar.update(1),
+                )
     except RuntimeError as exc:  # COLMAP raises on degenerate input (e.g. no initial pair).
         log.warning("georeference: mapper failed: %s", exc)
         return []

@@ -81,18 +81,28 @@ def _filters(settings: GeoreferenceSettings) -> FootprintFilters:
 
 
 def _sim3d(sim: upright.Similarity) -> pycolmap.Sim3d:
-    return pycolmap.Sim3d(float(sim.scale), pycolmap.Rotation3d(sim.rotation), sim.translation.reshape(3, 1))
+    return pycolmap.Sim3d(
+        float(sim.scale), pycolmap.Rotation3d(sim.rotation), sim.translation.reshape(3, 1)
+    )
 
 
-def _model_arrays(rec: pycolmap.Reconstruction, names: list[str], gps: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _model_arrays(
+    rec: pycolmap.Reconstruction, names: list[str], gps: dict[str, np.ndarray]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     by_name = {im.name: im for im in rec.images.values() if im.has_pose}
     cams = np.array([by_name[n].projection_center() for n in names])
     g = np.array([gps[n] for n in names])
-    pts = np.array([p.xyz for p in rec.points3D.values() if p.track.length() >= 2]) if rec.num_points3D() else np.zeros((0, 3))
+    pts = (
+        np.array([p.xyz for p in rec.points3D.values() if p.track.length() >= 2])
+        if rec.num_points3D()
+        else np.zeros((0, 3))
+    )
     return cams, g, pts
 
 
-def _refine_ba(rec: pycolmap.Reconstruction, gps: dict[str, np.ndarray], settings: GeoreferenceSettings) -> str:
+def _refine_ba(
+    rec: pycolmap.Reconstruction, gps: dict[str, np.ndarray], settings: GeoreferenceSettings
+) -> str:
     """Pose-prior bundle adjustment keeping the GPS priors (the up-vector is re-imposed after)."""
     priors = []
     config = pycolmap.BundleAdjustmentConfig()
@@ -115,7 +125,9 @@ def _refine_ba(rec: pycolmap.Reconstruction, gps: dict[str, np.ndarray], setting
     options.ceres.solver_options.num_threads = settings.num_threads
     prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
     try:
-        adjuster = pycolmap.create_pose_prior_bundle_adjuster(options, prior_options, config, priors, rec)
+        adjuster = pycolmap.create_pose_prior_bundle_adjuster(
+            options, prior_options, config, priors, rec
+        )
         summary = adjuster.solve()
     except (RuntimeError, ValueError) as exc:
         return f"skipped: {exc}"
@@ -170,7 +182,9 @@ def _register_plain(
     try:
         sim = pycolmap.align_reconstruction_to_locations(rec, names, locations, 3, ransac)
     except ValueError as exc:  # COLMAP's checks (degenerate input) surface as ValueError.
-        raise upright.RegistrationError(f"align_reconstruction_to_locations failed: {exc}") from None
+        raise upright.RegistrationError(
+            f"align_reconstruction_to_locations failed: {exc}"
+        ) from None
     if sim is None:
         raise upright.RegistrationError("align_reconstruction_to_locations found no similarity")
     rec.transform(sim)
@@ -205,7 +219,9 @@ def _register_upright(
         report.method = reg.method
 
 
-def _photo_correspondences(rec: pycolmap.Reconstruction, im: pycolmap.Image) -> tuple[np.ndarray, np.ndarray]:
+def _photo_correspondences(
+    rec: pycolmap.Reconstruction, im: pycolmap.Image
+) -> tuple[np.ndarray, np.ndarray]:
     pix, xyz = [], []
     points3d = rec.points3D
     for p2d in im.points2D:
@@ -243,7 +259,10 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
         for r in results.values():
             if r.status == MISSING_FILE:
                 continue
-            r.status, r.reason = NOT_ENOUGH_PHOTOS, "structure from motion needs at least 2 overlapping photos"
+            r.status, r.reason = (
+                NOT_ENOUGH_PHOTOS,
+                "structure from motion needs at least 2 overlapping photos",
+            )
     elif frame is not None:
         x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
         spread = float(np.hypot(np.ptp(np.atleast_1d(x)), np.ptp(np.atleast_1d(y))))
@@ -257,7 +276,9 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
             sfm = run_sfm(work, Path(images_dir), photos, frame, settings)
             _process_models(sfm, photos, results, models, settings, rng)
 
-    _write_outputs(work, frame, sfm, all_records, results, models, settings, time.perf_counter() - start)
+    _write_outputs(
+        work, frame, sfm, all_records, results, models, settings, time.perf_counter() - start
+    )
     counts: dict[str, int] = {}
     for r in results.values():
         counts[r.status] = counts.get(r.status, 0) + 1
@@ -266,7 +287,9 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
     return {
         "photos": len(photos),
         "registered": registered,
-        "footprints": sum(1 for r in results.values() if r.fit is not None and r.fit.homography is not None),
+        "footprints": sum(
+            1 for r in results.values() if r.fit is not None and r.fit.homography is not None
+        ),
         "used": counts.get("used", 0),
         "statuses": counts,
         "gps_residual_median_m": round(float(np.median(res)), 2) if res else None,
@@ -286,13 +309,20 @@ def _process_models(
     x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
     alts = np.array([np.nan if p.alt is None else p.alt for p in photos], float)
     alts = np.where(np.isnan(alts), np.nanmedian(alts) if np.isfinite(alts).any() else 0.0, alts)
-    gps = {p.image: np.array([xi, yi, zi]) - sfm.origin for p, xi, yi, zi in zip(photos, np.atleast_1d(x), np.atleast_1d(y), alts, strict=True)}
+    gps = {
+        p.image: np.array([xi, yi, zi]) - sfm.origin
+        for p, xi, yi, zi in zip(photos, np.atleast_1d(x), np.atleast_1d(y), alts, strict=True)
+    }
     filters = _filters(settings)
     shift = np.array([[1.0, 0.0, sfm.origin[0]], [0.0, 1.0, sfm.origin[1]], [0.0, 0.0, 1.0]])
 
     for k, rec in enumerate(sfm.reconstructions):
         # A photo in several overlapping models belongs to the largest (models are sorted).
-        names = [im.name for im in rec.images.values() if im.has_pose and im.name in results and results[im.name].model is None]
+        names = [
+            im.name
+            for im in rec.images.values()
+            if im.has_pose and im.name in results and results[im.name].model is None
+        ]
         report = ModelReport(index=k, registered=len(names))
         models.append(report)
         if len(names) < 2:
@@ -316,7 +346,13 @@ def _process_models(
             r.gps_residual_m = float(np.linalg.norm(d))
             r.gps_residual_horizontal_m = float(np.linalg.norm(d[:2]))
             pix, xyz = _photo_correspondences(rec, im)
-            fit = fit_homography(pix, xyz[:, :2], settings.homography_ransac_px, settings.min_correspondences, settings.seed)
+            fit = fit_homography(
+                pix,
+                xyz[:, :2],
+                settings.homography_ransac_px,
+                settings.min_correspondences,
+                settings.seed,
+            )
             r.fit = fit
             if fit.homography is None:
                 r.status, r.reason = NO_HOMOGRAPHY, fit.reason
@@ -342,11 +378,16 @@ def _process_models(
             continue
         pi = info.get(r.photo.image, {})
         if pi.get("keypoints", 0) == 0:
-            r.status, r.reason = NO_FEATURES, "no SIFT features (blank, blurred or unreadable photo)"
+            r.status, r.reason = (
+                NO_FEATURES,
+                "no SIFT features (blank, blurred or unreadable photo)",
+            )
         elif pi.get("verified_pairs", 0) == 0:
             r.status, r.reason = NO_OVERLAP, "no verified matches with any other photo (no overlap)"
         else:
-            r.reason = f"matched {pi.get('verified_pairs')} photos but the mapper could not register it"
+            r.reason = (
+                f"matched {pi.get('verified_pairs')} photos but the mapper could not register it"
+            )
 
 
 def _rounded(h: np.ndarray) -> list[list[float]]:
@@ -383,7 +424,13 @@ def _write_outputs(
                     (tmp / str(k)).mkdir()
                     rec.write(str(tmp / str(k)))
             (tmp / "frame.json").write_text(
-                json.dumps({"crs": f"EPSG:{sfm.epsg}", "origin": sfm.origin.tolist(), "note": "model coordinates = local - origin"}),
+                json.dumps(
+                    {
+                        "crs": f"EPSG:{sfm.epsg}",
+                        "origin": sfm.origin.tolist(),
+                        "note": "model coordinates = local - origin",
+                    }
+                ),
                 encoding="utf-8",
             )
 
@@ -403,8 +450,12 @@ def _write_outputs(
             "n_correspondences": r.fit.n_correspondences,
             "n_inliers": r.fit.n_inliers,
             "area_km2": None if fp.area_km2 is None else round(fp.area_km2, 6),
-            "aspect_ratio": None if fp.aspect_ratio is None or not np.isfinite(fp.aspect_ratio) else round(fp.aspect_ratio, 4),
-            "reprojection_error_px": None if r.fit.reprojection_error_px is None else round(r.fit.reprojection_error_px, 3),
+            "aspect_ratio": None
+            if fp.aspect_ratio is None or not np.isfinite(fp.aspect_ratio)
+            else round(fp.aspect_ratio, 4),
+            "reprojection_error_px": None
+            if r.fit.reprojection_error_px is None
+            else round(r.fit.reprojection_error_px, 3),
             "homography": _rounded(r.fit.homography),
             "crs": crs,
             "width": r.photo.width,
@@ -412,7 +463,9 @@ def _write_outputs(
             "crosses_horizon": fp.crosses_horizon,
             "clipped": fp.clipped,
             "model": r.model,
-            "camera_local": None if r.camera_local is None else [round(float(v), 3) for v in r.camera_local],
+            "camera_local": None
+            if r.camera_local is None
+            else [round(float(v), 3) for v in r.camera_local],
             "gps_residual_m": None if r.gps_residual_m is None else round(r.gps_residual_m, 3),
         }
         features.append(feature(geom, props))
@@ -432,22 +485,35 @@ def _write_outputs(
         "registered": len(registered),
         "with_homography": len(features),
         "statuses": status_counts,
-        "gps_residual_m": _stats([r.gps_residual_m for r in registered if r.gps_residual_m is not None]),
-        "gps_residual_horizontal_m": _stats([r.gps_residual_horizontal_m for r in registered if r.gps_residual_horizontal_m is not None]),
+        "gps_residual_m": _stats(
+            [r.gps_residual_m for r in registered if r.gps_residual_m is not None]
+        ),
+        "gps_residual_horizontal_m": _stats(
+            [
+                r.gps_residual_horizontal_m
+                for r in registered
+                if r.gps_residual_horizontal_m is not None
+            ]
+        ),
         "collinearity": main.collinearity if main else None,
         "plane_tilt_before_deg": tilts_b[0] if tilts_b else None,
         "plane_tilt_after_deg": tilts_a[0] if tilts_a else None,
         "models": [m.__dict__ for m in models],
-        "sfm": None if sfm is None else {"key": sfm.key, "cached": sfm.cached, "folder": sfm.cache_dir.name, **sfm.stats},
+        "sfm": None
+        if sfm is None
+        else {"key": sfm.key, "cached": sfm.cached, "folder": sfm.cache_dir.name, **sfm.stats},
         "seconds": round(seconds, 2),
-        "ground": "plane fitted to the 3D points (RANSAC)" + ("; DEM given but not supported yet" if settings.dem else ""),
+        "ground": "plane fitted to the 3D points (RANSAC)"
+        + ("; DEM given but not supported yet" if settings.dem else ""),
         "images": [
             {
                 "image": r.photo.image,
                 "status": r.status,
                 "reason": r.reason,
                 "model": r.model,
-                "focal_source": (sfm.photo_info.get(r.photo.image, {}).get("focal_source") if sfm else None),
+                "focal_source": (
+                    sfm.photo_info.get(r.photo.image, {}).get("focal_source") if sfm else None
+                ),
             }
             for r in results.values()
         ],
@@ -458,7 +524,9 @@ def _write_outputs(
     _update_images_geojson(work, all_records, results)
 
 
-def _update_images_geojson(work: WorkDir, all_records: list[PhotoRecord], results: dict[str, PhotoResult]) -> None:
+def _update_images_geojson(
+    work: WorkDir, all_records: list[PhotoRecord], results: dict[str, PhotoResult]
+) -> None:
     path = work.images_geojson
     try:
         data = json.loads(path.read_text(encoding="utf-8"))

@@ -191,7 +191,9 @@ def umeyama(src: np.ndarray, dst: np.ndarray, dims: int = 3) -> Similarity:
     return Similarity(scale, rot, t)
 
 
-def robust_fit(src: np.ndarray, dst: np.ndarray, dims: int, sigma: float, rounds: int = 3) -> tuple[Similarity, np.ndarray]:
+def robust_fit(
+    src: np.ndarray, dst: np.ndarray, dims: int, sigma: float, rounds: int = 3
+) -> tuple[Similarity, np.ndarray]:
     """Similarity with iterative rejection of GPS blunders (> max(3 sigma, 3 x robust spread))."""
     keep = np.ones(len(src), bool)
     sim = umeyama(src, dst, dims)
@@ -289,16 +291,24 @@ def georegister(
         gps_inliers=keep,
         info={
             "upright_reason": (
-                "collinear" if ratio < collinearity_ratio
-                else "always" if always_upright
-                else "tilt" if method == "upright"
+                "collinear"
+                if ratio < collinearity_ratio
+                else "always"
+                if always_upright
+                else "tilt"
+                if method == "upright"
                 else None
             )
         },
     )
 
 
-def ground_plane(points: np.ndarray, cameras: np.ndarray, threshold_m: float, rng: np.random.Generator | None = None) -> Plane | None:
+def ground_plane(
+    points: np.ndarray,
+    cameras: np.ndarray,
+    threshold_m: float,
+    rng: np.random.Generator | None = None,
+) -> Plane | None:
     """The ground plane in the registered (metric, z-up) frame, normal pointing up."""
     plane = fit_plane_ransac(points, threshold_m, rng)
     return orient_toward(plane, cameras) if plane is not None else None
