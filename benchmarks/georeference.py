@@ -4,7 +4,8 @@ For each simulated flight (rendered once, then reused from ``--work``), the geor
 runs three times on the same cached SfM: ``upright`` (our default: up from the ground plane,
 then yaw + scale + translation to GPS, the paper's method), ``auto`` (the plane only for
 near-collinear tracks, else the full 7-DOF GPS similarity) and ``plain`` (only pycolmap's
-``align_reconstruction_to_locations``). Printed side by side per flight:
+``align_reconstruction_to_locations``); flights with relief (``truth/dem.tif``) also run
+``dem`` (ours with that DEM as the ground). Printed side by side per flight:
 
 - photos georeferenced (with a homography) and used (passed the filters), in % of photos;
 - median footprint centroid error (m) and median IoU against the true footprints, over the
@@ -17,6 +18,7 @@ Usage::
     .venv/bin/python benchmarks/georeference.py                  # + two lines, 48 photos
     .venv/bin/python benchmarks/georeference.py --flights single-24,two-48,single-100,two-200
     .venv/bin/python benchmarks/georeference.py --quick --global-mapper   # + GLOMAP mapper
+    .venv/bin/python benchmarks/georeference.py --flights dem-24   # relief: + ours on the DEM
 
 Rendering and SfM are CPU-heavy: on 2 shared cores, 24 photos take minutes; 200 photos may
 take an hour or more.
@@ -47,6 +49,8 @@ FLIGHTS: dict[str, dict[str, Any]] = {
     "two-48": {"images": 48, "lines": 2},
     "single-100": {"images": 100, "lines": 1},
     "two-200": {"images": 200, "lines": 2},
+    # Relief for the DEM benchmark (truth/dem.tif): 30 m amplitude, lower near the river.
+    "dem-24": {"images": 24, "lines": 1, "dem_relief_m": 30.0},
 }
 
 
@@ -117,7 +121,7 @@ def run_flight(root: Path, name: str, args: argparse.Namespace) -> dict[str, Any
     )
     stage_ingest(work, sim / "images", base)
     out: dict[str, Any] = {}
-    methods = {
+    methods: dict[str, dict[str, Any]] = {
         "upright": {"registration": "upright", "up_vector": "plane"},
         "auto": {"registration": "upright", "up_vector": "auto"},
         "plain": {"registration": "plain"},
@@ -130,6 +134,11 @@ def run_flight(root: Path, name: str, args: argparse.Namespace) -> dict[str, Any
         "horizon": "clip",
         "clip_min_depression_deg": 5.0,
     }
+    dem = sim / "truth" / "dem.tif"
+    if dem.is_file():
+        # Flights with relief: ours again with the true DEM as the ground (ray-cast footprints).
+        methods["dem"] = {"registration": "upright", "up_vector": "plane", "dem": str(dem)}
+        methods["dem-clip"] = {**methods["clip"], "dem": str(dem)}
     if args.global_mapper:
         methods["global"] = {"registration": "upright", "up_vector": "plane", "mapper": "global"}
     for method, kw in methods.items():
@@ -202,6 +211,12 @@ def main() -> None:
             f"{'':<11} horizon clip: {clip['horizon_compared']}/{clip['horizon_photos_truth']} horizon photos kept, "
             f"median IoU {fmt(clip['horizon_iou'], '.3f')}"
         )
+        if "dem-clip" in per:
+            dc = per["dem-clip"]
+            print(
+                f"{'':<11} horizon clip on the DEM: {dc['horizon_compared']}/{dc['horizon_photos_truth']} kept, "
+                f"median IoU {fmt(dc['horizon_iou'], '.3f')}"
+            )
         up, pl = per["upright"], per["plain"]
         if "global" in per:
             sp = per["upright"]["time_per_photo_s"] / max(per["global"]["time_per_photo_s"], 1e-9)

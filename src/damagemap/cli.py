@@ -170,7 +170,7 @@ def ingest(
 @click.option(
     "--dem",
     type=click.Path(exists=True, dir_okay=False),
-    help="DEM GeoTIFF (accepted, not used yet: the ground is the plane fitted to the SfM points).",
+    help="DEM GeoTIFF (any CRS, heights in metres): footprints and damage polygons are ray-cast onto it.",
 )
 @click.option(
     "--sift-size", type=int, help="SIFT on photos downscaled to this long side in pixels (1600)."

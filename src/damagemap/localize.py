@@ -8,7 +8,8 @@ detector), and writes the paper's three estimates:
 (b) **footprints** (``damage_footprints.geojson``): the whole footprints of the *used*
     photos classified as damage (SfM + binary classification);
 (c) **SfM + CAM** (``damage.geojson``): the damage polygons of those photos mapped through
-    their homographies and clipped to their footprints.
+    their homographies and clipped to their footprints (with a DEM run: ray-cast onto the
+    DEM through each photo's stored camera, :func:`project_dem`).
 
 Overlapping photos are evidence. (b) and (c) are written as a partition of their union
 (a planar overlay of all polygon and footprint boundaries): every region carries ``votes``
@@ -37,6 +38,7 @@ from shapely.geometry import Point, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
 from damagemap.config import LocalizeSettings
+from damagemap.dem import CameraModel, Dem, Surface, project_pixels
 from damagemap.errors import InputError
 from damagemap.geo import LocalFrame, feature, read_geojson, write_geojson
 from damagemap.gis import Layer, write_layers
@@ -85,6 +87,10 @@ class PhotoInput:
     pixel_polygons: list[Polygon] = field(default_factory=list)
     #: Why a detection or footprint could not be used (recorded, never raised).
     problems: list[str] = field(default_factory=list)
+    #: The registered camera (local frame) and the DEM as its ground, when the run used a
+    #: DEM: damage polygons are then ray-cast onto the terrain instead of the homography.
+    camera: CameraModel | None = None
+    surface: Surface | None = None
 
     @property
     def used(self) -> bool:
@@ -232,6 +238,7 @@ def load_inputs(work: WorkDir) -> LocalizeInputs:
         photo.inlier_ratio = _float_or_none(props.get("inlier_ratio"))
     # Photos SfM did not register have no footprint; georeference.json says why.
     georef = work.read_json(work.georeference_json) if work.georeference_json.exists() else {}
+    _attach_dem(photos, fp_features, georef, frame)
     entries = georef.get("images") if isinstance(georef, dict) else None
     for entry in entries if isinstance(entries, list) else []:
         photo = photos.get(str(entry.get("image"))) if isinstance(entry, dict) else None
@@ -293,6 +300,35 @@ def load_inputs(work: WorkDir) -> LocalizeInputs:
     )
 
 
+def _attach_dem(
+    photos: dict[str, PhotoInput],
+    fp_features: list[dict[str, Any]],
+    georef: Any,
+    frame: LocalFrame,
+) -> None:
+    """With a DEM run (georeference.json ``dem``), give each photo its camera and terrain."""
+    info = georef.get("dem") if isinstance(georef, dict) else None
+    if not isinstance(info, dict) or not info.get("path"):
+        return
+    dem: Dem | None = None
+    for feat in fp_features:
+        props = feat.get("properties") or {}
+        photo = photos.get(str(props.get("image")))
+        offset = _float_or_none(props.get("dem_offset_m"))
+        if photo is None or not isinstance(props.get("camera"), dict) or offset is None:
+            continue
+        try:
+            camera = CameraModel.from_json(props["camera"])
+        except (KeyError, TypeError, ValueError) as exc:
+            photo.problems.append(f"unreadable camera ({exc}); homography used")
+            continue
+        if dem is None:
+            # The georeference stage read this file; gone or changed since is the user's to fix.
+            dem = Dem(str(info["path"]), frame.epsg)
+        photo.camera = camera
+        photo.surface = Surface.from_dem(dem, offset_z=offset)
+
+
 def _float_or_none(value: Any) -> float | None:
     if isinstance(value, bool) or not isinstance(value, int | float):
         return None
@@ -314,6 +350,48 @@ def apply_homography(h: np.ndarray, geom: BaseGeometry) -> BaseGeometry:
         return hom[:, :2] / hom[:, 2:3]
 
     return shapely.transform(geom, fn)
+
+
+#: Longest polygon edge (pixels) before ray casting: between vertices the ground image of a
+#: straight pixel edge is curved by the relief (and the lens), so edges are densified first.
+DEM_EDGE_PX = 4.0
+
+
+def project_dem(
+    camera: CameraModel,
+    surface: Surface,
+    pixel: BaseGeometry,
+    footprint: BaseGeometry | None,
+) -> BaseGeometry:
+    """Map a pixel-space geometry onto the DEM by casting a ray through every (densified) vertex.
+
+    Rays that miss the terrain (sky above the horizon, beyond the range) are sent to a point
+    far along their horizontal direction, past the footprint: the footprint clip that follows
+    then cuts the polygon where the visible ground ends, as with the homography.
+    """
+    dense = shapely.segmentize(pixel, DEM_EDGE_PX)
+    centre = camera.center
+    if footprint is not None and not footprint.is_empty:
+        xy = shapely.get_coordinates(footprint)
+        reach = float(np.max(np.hypot(xy[:, 0] - centre[0], xy[:, 1] - centre[1])))
+    else:
+        reach = 3000.0
+    far = 2.0 * reach + 100.0
+
+    def fn(px: np.ndarray) -> np.ndarray:
+        origin, dirs = camera.rays(px)
+        pts, hit = project_pixels(
+            camera, surface, px, float(np.hypot(far, centre[2] - surface.min_height))
+        )
+        out = pts[:, :2].copy()
+        if not hit.all():
+            horiz = dirs[~hit, :2]
+            norm = np.linalg.norm(horiz, axis=1, keepdims=True)
+            horiz = np.divide(horiz, norm, out=np.zeros_like(horiz), where=norm > 0)
+            out[~hit] = origin[:2] + far * horiz
+        return out
+
+    return shapely.transform(dense, fn)
 
 
 def _inverse(h: np.ndarray) -> np.ndarray:
@@ -381,10 +459,18 @@ def project_cam_damage(photo: PhotoInput, clip_to_footprint: bool = True) -> Bas
     if photo.homography is None or not photo.pixel_polygons:
         return EMPTY
     pixel = shapely.union_all(photo.pixel_polygons)
-    pixel = _polygonal(shapely.intersection(pixel, visible_region(photo)))
-    if pixel.is_empty:
-        return EMPTY
-    ground = apply_homography(photo.homography, pixel)
+    if photo.camera is not None and photo.surface is not None:
+        pixel = _polygonal(
+            shapely.intersection(pixel, box(0, 0, photo.camera.width, photo.camera.height))
+        )
+        if pixel.is_empty:
+            return EMPTY
+        ground = project_dem(photo.camera, photo.surface, pixel, photo.footprint)
+    else:
+        pixel = _polygonal(shapely.intersection(pixel, visible_region(photo)))
+        if pixel.is_empty:
+            return EMPTY
+        ground = apply_homography(photo.homography, pixel)
     if not ground.is_valid:
         ground = repair(ground)
     ground = _polygonal(ground)

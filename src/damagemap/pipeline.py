@@ -167,6 +167,10 @@ def stage_georeference(
     from damagemap.georeference import georeference
 
     own = {"settings": settings.section_hash("georeference")}
+    dem = settings.georeference.dem
+    if dem and Path(dem).is_file():
+        # A DEM edited in place changes the footprints: its content keys the stage, not its path.
+        own["dem"] = file_digest(Path(dem))
     return run_stage(
         work,
         "georeference",

@@ -18,6 +18,7 @@ import shapely
 from shapely.geometry import Point, Polygon
 from shapely.geometry.base import BaseGeometry
 
+from damagemap.dem import CameraModel, Surface, project_pixels
 from damagemap.georeference.homography import apply_homography
 
 STATUS_USED = "used"
@@ -25,6 +26,9 @@ STATUS_LOW_INLIERS = "low_inliers"
 STATUS_HORIZON = "horizon"
 STATUS_TOO_LARGE = "too_large"
 STATUS_TOO_ELONGATED = "too_elongated"
+
+#: Longest ray (m) cast for a DEM footprint border: effectively unlimited, like the homography.
+DEM_MAX_RANGE_M = 50_000.0
 
 
 @dataclass
@@ -195,6 +199,17 @@ def assess(
                 None,
                 True,
             )
+    return verdict(geom, inlier_ratio, filters, horizon, clipped)
+
+
+def verdict(
+    geom: BaseGeometry,
+    inlier_ratio: float,
+    filters: FootprintFilters,
+    crosses: bool,
+    clipped: bool,
+) -> Footprint:
+    """The filters on a footprint polygon (shared by the homography and the DEM footprints)."""
     area = float(geom.area) / 1e6
     aspect = aspect_ratio(geom)
     status: str
@@ -213,4 +228,100 @@ def assess(
         )
     else:
         status, reason = STATUS_USED, ("clipped below the horizon" if clipped else None)
-    return Footprint(geom, status, reason, area, aspect, horizon, clipped)
+    return Footprint(geom, status, reason, area, aspect, crosses, clipped)
+
+
+def clip_radius(filters: FootprintFilters, camera_height_m: float) -> float:
+    """Horizontal clip range (m) around the nadir point for ``horizon = "clip"``."""
+    depression = np.radians(filters.clip_min_depression_deg)
+    return float(min(filters.clip_max_range_m, max(camera_height_m, 1.0) / np.tan(depression)))
+
+
+def assess_dem(
+    camera: CameraModel,
+    surface: Surface,
+    inlier_ratio: float,
+    filters: FootprintFilters,
+    camera_height_m: float,
+    per_side: int = 32,
+    rows: int = 64,
+) -> Footprint:
+    """Footprint by casting the (densified) image border onto a DEM surface, and its verdict.
+
+    Horizon rules as with the homography: a border ray that misses the terrain (up into the
+    sky, beyond the range, or off the DEM) makes the photo a ``horizon`` photo. With
+    ``horizon = "clip"`` the part of the photo whose rays hit within the clip range is kept:
+    per image column, rays are cast from the bottom row up and the lowest run of hits is
+    kept (oblique photos see farther toward the top); that region's ground outline is then
+    cut to the clip disk around the nadir point.
+    """
+    w, h = camera.width, camera.height
+    radius = clip_radius(filters, camera_height_m)
+    # Like the homography (no range limit), the whole border must reach the terrain; the
+    # DEM's extent is the practical limit (a ray leaving it misses).
+    border = border_pixels(w, h, per_side)
+    pts, hit = project_pixels(camera, surface, border, DEM_MAX_RANGE_M)
+    if hit.all():
+        geom = _polygon(pts[:, :2])
+        if geom is None:
+            return Footprint(
+                None,
+                STATUS_HORIZON,
+                "degenerate footprint (border maps to a line)",
+                None,
+                None,
+                True,
+            )
+        return verdict(geom, inlier_ratio, filters, False, False)
+    if filters.horizon != "clip":
+        return Footprint(
+            None,
+            STATUS_HORIZON,
+            "part of the photo's border does not reach the terrain (sky, range or DEM edge)",
+            None,
+            None,
+            True,
+        )
+    # Rays that hit beyond the clip disk are cut by it anyway; casting half as far again
+    # keeps the outline's far edge outside the disk (the disk, not the row spacing, shapes it).
+    clip_range = 1.5 * float(np.hypot(radius, camera_height_m)) + 3.0 * surface.step
+    geom = _clip_dem(camera, surface, clip_range, radius, per_side, rows)
+    if geom is None:
+        return Footprint(
+            None, STATUS_HORIZON, "horizon photo: nothing left after clipping", None, None, True
+        )
+    return verdict(geom, inlier_ratio, filters, True, True)
+
+
+def _clip_dem(
+    camera: CameraModel,
+    surface: Surface,
+    max_range: float,
+    radius: float,
+    per_side: int,
+    rows: int,
+) -> BaseGeometry | None:
+    w, h = float(camera.width), float(camera.height)
+    xs = np.linspace(0.0, w, per_side + 1)
+    ys = np.linspace(h, 0.0, rows + 1)  # Bottom (near) to top (far).
+    grid = np.array([(x, y) for x in xs for y in ys])
+    pts, hit = project_pixels(camera, surface, grid, max_range)
+    pts = pts.reshape(len(xs), len(ys), 3)
+    hit = hit.reshape(len(xs), len(ys))
+    lower, upper = [], []
+    for i in range(len(xs)):
+        # Number of consecutive hits from the bottom row up.
+        run = int(np.argmin(hit[i])) if not hit[i].all() else len(ys)
+        if run < 2:
+            continue
+        lower.append(pts[i, 0, :2])
+        upper.append(pts[i, run - 1, :2])
+    if len(lower) < 2:
+        return None
+    poly = _polygon(np.vstack([np.asarray(lower), np.asarray(upper)[::-1]]))
+    if poly is None:
+        return None
+    nadir = camera.center
+    disk = Point(float(nadir[0]), float(nadir[1])).buffer(radius, quad_segs=32)
+    clipped = poly.intersection(disk)
+    return clipped if not clipped.is_empty and clipped.area > 0 else None

@@ -18,9 +18,10 @@ import numpy as np
 import pycolmap
 
 from damagemap.config import GeoreferenceSettings
+from damagemap.dem import CameraModel, Dem, DemTie, Surface, tie_to_dem
 from damagemap.geo import LocalFrame, feature, write_geojson
 from damagemap.georeference import upright
-from damagemap.georeference.footprint import Footprint, FootprintFilters, assess
+from damagemap.georeference.footprint import Footprint, FootprintFilters, assess, assess_dem
 from damagemap.georeference.homography import HomographyFit, fit_homography
 from damagemap.georeference.sfm import SfmResult, run_sfm
 from damagemap.ingest import PhotoRecord, load_photos
@@ -52,6 +53,10 @@ class PhotoResult:
     camera_local: np.ndarray | None = None
     gps_residual_m: float | None = None
     gps_residual_horizontal_m: float | None = None
+    #: The registered camera in the local frame (stored so the projection can be recomputed).
+    camera: CameraModel | None = None
+    #: Height offset from the DEM to this photo's model (local z = DEM + offset), DEM runs only.
+    dem_offset_m: float | None = None
 
 
 @dataclass
@@ -251,9 +256,14 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
     lats = [float(p.lat) for p in photos if p.lat is not None]
     frame = LocalFrame.for_points(lons, lats) if photos else None
     rng = np.random.default_rng(settings.seed)
-    if settings.dem:
-        # Not implemented yet: say so instead of silently pretending the relief was used.
-        log.warning("georeference: --dem is not supported yet; the fitted ground plane is used")
+    # Loaded up front so that a missing, unreadable or CRS-less DEM fails before the SfM.
+    dem = Dem(settings.dem, frame.epsg) if (settings.dem and frame is not None) else None
+    if dem is not None and dem.units_assumed_metres:
+        log.warning(
+            "georeference: DEM %s says its vertical unit is %r; heights are used as metres",
+            dem.path,
+            dem.units,
+        )
 
     if frame is not None and len(photos) < 2:
         for r in results.values():
@@ -274,10 +284,10 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
                 r.reason = f"all photos within {spread:.1f} m of each other: GPS cannot fix scale and orientation"
         else:
             sfm = run_sfm(work, Path(images_dir), photos, frame, settings)
-            _process_models(sfm, photos, results, models, settings, rng)
+            _process_models(sfm, photos, results, models, settings, rng, dem)
 
     _write_outputs(
-        work, frame, sfm, all_records, results, models, settings, time.perf_counter() - start
+        work, frame, sfm, all_records, results, models, settings, time.perf_counter() - start, dem
     )
     counts: dict[str, int] = {}
     for r in results.values():
@@ -304,6 +314,7 @@ def _process_models(
     models: list[ModelReport],
     settings: GeoreferenceSettings,
     rng: np.random.Generator,
+    dem: Dem | None = None,
 ) -> None:
     frame = LocalFrame(sfm.epsg)
     x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
@@ -335,6 +346,7 @@ def _process_models(
             for n in names:
                 results[n].status, results[n].reason = NOT_GEOREGISTERED, f"model {k}: {exc}"
             continue
+        surface = _dem_surface(rec, names, gps, sfm.origin, dem, report, settings) if dem else None
         by_name = {im.name: im for im in rec.images.values()}
         for name in track(names, desc=f"homographies (model {k})"):
             im = by_name[name]
@@ -345,6 +357,8 @@ def _process_models(
             d = centre - gps[name]
             r.gps_residual_m = float(np.linalg.norm(d))
             r.gps_residual_horizontal_m = float(np.linalg.norm(d[:2]))
+            r.camera = _camera_model(im, sfm.origin)
+            r.dem_offset_m = report.extra.get("dem_offset_m") if surface else None
             pix, xyz = _photo_correspondences(rec, im)
             fit = fit_homography(
                 pix,
@@ -360,15 +374,27 @@ def _process_models(
             fit.homography = shift @ fit.homography
             cam = im.camera
             height = float(centre[2] - plane.z_at(float(centre[0]), float(centre[1])))
-            fp = assess(
-                fit.homography,
-                int(cam.width),
-                int(cam.height),
-                fit.inlier_ratio,
-                filters,
-                nadir_xy=r.camera_local[:2],
-                camera_height_m=height,
-            )
+            if surface is not None:
+                # The homography stays (file contract), but the DEM gives the footprint.
+                cx, cy, cz = r.camera_local
+                ground = float(surface.height(np.array([cx]), np.array([cy]))[0])
+                fp = assess_dem(
+                    r.camera,
+                    surface,
+                    fit.inlier_ratio,
+                    filters,
+                    camera_height_m=float(cz - ground) if np.isfinite(ground) else height,
+                )
+            else:
+                fp = assess(
+                    fit.homography,
+                    int(cam.width),
+                    int(cam.height),
+                    fit.inlier_ratio,
+                    filters,
+                    nadir_xy=r.camera_local[:2],
+                    camera_height_m=height,
+                )
             r.footprint = fp
             r.status, r.reason = fp.status, fp.reason
 
@@ -388,6 +414,74 @@ def _process_models(
             r.reason = (
                 f"matched {pi.get('verified_pairs')} photos but the mapper could not register it"
             )
+
+
+def _camera_model(im: pycolmap.Image, origin: np.ndarray) -> CameraModel:
+    """The photo's camera and pose with the model origin folded in (local-frame coordinates)."""
+    pose = im.cam_from_world()
+    rot = np.asarray(pose.rotation.matrix(), float)
+    # x_cam = R (X_local - origin) + t  =>  translation in the local frame = t - R origin.
+    t_local = np.asarray(pose.translation, float).reshape(3) - rot @ np.asarray(origin, float)
+    cam = im.camera
+    if cam is None:  # A registered image always has one; guard for the type checker.
+        raise upright.RegistrationError(f"{im.name}: registered image without a camera")
+    return CameraModel(
+        int(cam.width),
+        int(cam.height),
+        cam.model.name,
+        [float(v) for v in cam.params],
+        rot,
+        t_local,
+    )
+
+
+def _dem_surface(
+    rec: pycolmap.Reconstruction,
+    names: list[str],
+    gps: dict[str, np.ndarray],
+    origin: np.ndarray,
+    dem: Dem,
+    report: ModelReport,
+    settings: GeoreferenceSettings,
+) -> Surface:
+    """Make the DEM this model's vertical reference (in place) and return it as the ground.
+
+    Over relief the RANSAC plane that gave the up-vector is not level (it fits one slope or a
+    compromise), which tilts the whole model by degrees; and the model's heights come from
+    noisy GPS altitudes, maybe in another vertical datum. The height residuals of the 3D
+    points against the DEM, fitted robustly by a plane (:func:`damagemap.dem.tie_to_dem`),
+    give both: the model is rotated about the points' centre to remove the residual
+    gradient, yaw + scale + horizontal translation are refitted to GPS (a few iterations),
+    and the remaining offset moves the DEM onto the model.
+    """
+    o = np.asarray(origin, float)
+    first: DemTie | None = None
+    tie: DemTie | None = None
+    for _ in range(4):
+        _, _, pts = _model_arrays(rec, names, gps)
+        tie = tie_to_dem(dem, pts + o)
+        first = first or tie
+        if tie.tilt_deg < 1e-3:
+            break
+        gx, gy = tie.gradient
+        # Rotate the residual plane's normal (-gx, -gy, 1) onto vertical, about the centre.
+        normal = np.array([-gx, -gy, 1.0]) / np.sqrt(gx * gx + gy * gy + 1.0)
+        rot = upright.rotation_between(normal, np.array([0.0, 0.0, 1.0]))
+        c = np.array([tie.centre[0] - o[0], tie.centre[1] - o[1], 0.0])
+        c[2] = float(np.median(pts[:, 2]))
+        rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(rot), (c - rot @ c).reshape(3, 1)))
+        # The tilt moved the cameras sideways (they are far above the points' centre): fit
+        # yaw, scale and horizontal translation to GPS again, keeping the new vertical.
+        cams, g, _ = _model_arrays(rec, names, gps)
+        yaw, _ = upright.robust_fit(cams, g, 2, settings.gps_sigma_horizontal_m)
+        rec.transform(_sim3d(yaw))
+    assert tie is not None and first is not None
+    report.extra["dem_tilt_corrected_deg"] = round(first.tilt_deg, 3)
+    report.extra["dem_tilt_residual_deg"] = round(tie.tilt_deg, 4)
+    report.extra["dem_offset_m"] = round(tie.offset, 3)
+    report.extra["dem_rms_m"] = round(tie.rms, 3)
+    report.extra["dem_points"] = tie.points
+    return Surface.from_dem(dem, offset_z=tie.offset)
 
 
 def _rounded(h: np.ndarray) -> list[list[float]]:
@@ -414,6 +508,7 @@ def _write_outputs(
     models: list[ModelReport],
     settings: GeoreferenceSettings,
     seconds: float,
+    dem: Dem | None = None,
 ) -> None:
     # 1. Georegistered COLMAP models (a new folder replaces the old one atomically).
     if sfm is not None and sfm.reconstructions:
@@ -467,6 +562,8 @@ def _write_outputs(
             if r.camera_local is None
             else [round(float(v), 3) for v in r.camera_local],
             "gps_residual_m": None if r.gps_residual_m is None else round(r.gps_residual_m, 3),
+            "camera": None if r.camera is None else r.camera.to_json(),
+            "dem_offset_m": r.dem_offset_m,
         }
         features.append(feature(geom, props))
     write_geojson(work.footprints_geojson, features, extra={"crs_local": crs})
@@ -504,7 +601,18 @@ def _write_outputs(
         else {"key": sfm.key, "cached": sfm.cached, "folder": sfm.cache_dir.name, **sfm.stats},
         "seconds": round(seconds, 2),
         "ground": "plane fitted to the 3D points (RANSAC)"
-        + ("; DEM given but not supported yet" if settings.dem else ""),
+        if dem is None
+        else "DEM (footprints ray-cast onto it; up-vector from the fitted plane)",
+        "dem": None
+        if dem is None
+        else {
+            **dem.describe(),
+            "vertical_offset_m": {
+                str(m.index): m.extra.get("dem_offset_m")
+                for m in models
+                if m.extra.get("dem_offset_m") is not None
+            },
+        },
         "images": [
             {
                 "image": r.photo.image,
