@@ -121,23 +121,14 @@ def sfm_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> str:
         {
             "version": SFM_VERSION,
             "settings": {name: getattr(settings, name) for name in SFM_FIELDS},
-            "photos": [
-                [
-                    p.image,
-                    p.sha256,
-                    p.lat,
-                    p.lon,
-                    p.alt,
-                    p.focal_mm,
-                    p.focal_35mm,
-                    p.sensor_width_mm,
-                    p.width,
-                    p.height,
-                ]
-                for p in photos
-            ],
+            "photos": [[*_photo_fingerprint(p), p.width, p.height] for p in photos],
         }
     )
+
+
+def _photo_fingerprint(p: PhotoRecord) -> list[Any]:
+    """What the features and pose priors of one photo depend on (its bytes, GPS and optics)."""
+    return [p.image, p.sha256, p.lat, p.lon, p.alt, p.focal_mm, p.focal_35mm, p.sensor_width_mm]
 
 
 #: SfM fields that only affect mapping: the features and matches can be reused across them.
@@ -152,19 +143,7 @@ def matching_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> s
             "settings": {
                 name: getattr(settings, name) for name in SFM_FIELDS if name not in MAPPER_FIELDS
             },
-            "photos": [
-                [
-                    p.image,
-                    p.sha256,
-                    p.lat,
-                    p.lon,
-                    p.alt,
-                    p.focal_mm,
-                    p.focal_35mm,
-                    p.sensor_width_mm,
-                ]
-                for p in photos
-            ],
+            "photos": [_photo_fingerprint(p) for p in photos],
         }
     )
 
