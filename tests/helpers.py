@@ -134,3 +134,21 @@ def truncate(path: str | Path, keep: float = 0.5) -> Path:
     data = path.read_bytes()
     path.write_bytes(data[: int(len(data) * keep)])
     return path
+
+
+#: A small, fast simulated flight for end-to-end tests with real SfM (8 photos of 600 px, flat
+#: ground, no horizon frames); tests override single fields, e.g. ``dem_relief_m``.
+SMALL_FLIGHT: dict[str, object] = {
+    "images": 8,
+    "width": 600,
+    "agl_m": 250.0,
+    "ground_resolution_m": 1.0,
+    "max_texels": 1_500_000,
+    "fine_resolution_m": 1.0,
+    "max_fine_texels": 0,
+    "max_range_m": 1500.0,
+    "horizon_fraction": 0.0,
+    "seed": 3,
+}
+#: CLI settings that keep SfM on SMALL_FLIGHT quick: small SIFT images and both cores.
+FAST_SFM = ["--set", "georeference.sift_max_image_size=600", "--set", "georeference.num_threads=2"]

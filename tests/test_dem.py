@@ -21,7 +21,7 @@ from damagemap.errors import InputError
 from damagemap.geo import LocalFrame
 from damagemap.localize import project_dem
 from damagemap.simulate import FlightSpec, load_truth, simulate_flight
-from helpers import make_photo
+from helpers import FAST_SFM, SMALL_FLIGHT, make_photo
 from test_end_to_end import truth_detections
 
 UTM = 32615  # Zone 15N, as the simulator's default flight.
@@ -225,20 +225,8 @@ def test_project_dem_polygon_follows_the_terrain() -> None:
 
 # -- end to end on the simulator's DEM mode ---------------------------------------------------
 
-SPEC = FlightSpec(
-    images=9,
-    width=600,
-    agl_m=250.0,
-    ground_resolution_m=1.0,
-    max_texels=1_500_000,
-    fine_resolution_m=1.0,
-    max_fine_texels=0,
-    max_range_m=1500.0,
-    horizon_fraction=0.0,
-    dem_relief_m=40.0,
-    seed=3,
-)
-FAST = ["--set", "georeference.sift_max_image_size=600", "--set", "georeference.num_threads=2"]
+SPEC = FlightSpec(**{**SMALL_FLIGHT, "images": 9, "dem_relief_m": 40.0})  # type: ignore[arg-type]
+FAST = FAST_SFM
 
 
 def footprint_ious(out: Path, sim: Path) -> dict[str, float]:

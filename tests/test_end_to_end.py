@@ -24,21 +24,10 @@ from click.testing import CliRunner, Result
 from damagemap.cli import cli
 from damagemap.detect import validate_detections
 from damagemap.simulate import FlightSpec, simulate_flight
+from helpers import FAST_SFM, SMALL_FLIGHT
 
-SPEC = FlightSpec(
-    images=8,
-    width=600,
-    agl_m=250.0,
-    ground_resolution_m=1.0,
-    max_texels=1_500_000,
-    fine_resolution_m=1.0,
-    max_fine_texels=0,
-    max_range_m=1500.0,
-    horizon_fraction=0.0,
-    seed=3,
-)
-#: Small SIFT images and both cores: keeps the module well under a minute and a half.
-FAST = ["--set", "georeference.sift_max_image_size=600", "--set", "georeference.num_threads=2"]
+SPEC = FlightSpec(**SMALL_FLIGHT)  # type: ignore[arg-type]
+FAST = FAST_SFM
 
 
 def tree_digest(root: Path) -> dict[str, str]:
