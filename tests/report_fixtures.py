@@ -202,6 +202,8 @@ def _write_reference(root: Path, work: WorkDir, frame: LocalFrame, x0: float, y0
     ]
     grid = {"max_area_km2": [1.0, 2.5, 5.0], "max_aspect": [2.0, 3.0, 4.0], "cells": cells}
     work.write_json(work.evaluation_json, {**metrics, "grid": grid, "settings": {}})
+    # The report shows an evaluation only once the evaluate stage has finished.
+    work.mark_done("evaluate", "fixture")
     run = json.loads(work.run_json.read_text())
     run.update({"reference": str(ref_path), "boundary": str(bnd_path)})
     work.write_json(work.run_json, run)

@@ -184,6 +184,9 @@ def test_default_model_detections_are_valid(flight: Flight, tmp_path: Path) -> N
     doc = json.loads((out / "detections.json").read_text())
     assert validate_detections(doc) == []
     assert doc["model"]["name"] != "truth masks"
+    assert "detections" in json.loads((flight.out / "run.json").read_text())
+    # The imported detections file no longer describes this run: it is not recorded any more.
+    assert "detections" not in json.loads((out / "run.json").read_text())
     names = sorted(p.name for p in (flight.sim / "images").glob("*.jpg"))
     assert sorted(e["image"] for e in doc["images"]) == names
     for e in doc["images"]:

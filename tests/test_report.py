@@ -133,6 +133,16 @@ def test_report_without_evaluation(tmp_path: Path) -> None:
     assert "SfM + CAM (ours)" not in summary
 
 
+def test_stale_evaluation_after_a_failed_reevaluation_is_not_shown(tmp_path: Path) -> None:
+    """A failed re-evaluation removes the marker; the old evaluation.json must not be reported."""
+    work = make_run(tmp_path)
+    work.invalidate("evaluate")
+    assert work.evaluation_json.exists()
+    result = write_report(work)
+    assert result["evaluated"] is False
+    assert "reference" not in result["layers"]
+
+
 def test_report_with_only_images(tmp_path: Path) -> None:
     """A run whose later stages wrote nothing still gets a (sparse) map, never a crash."""
     work = WorkDir(tmp_path / "out")

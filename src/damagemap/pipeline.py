@@ -106,6 +106,15 @@ def record_inputs(work: WorkDir, settings: Settings, **inputs: Any) -> None:
     work.write_json(work.run_json, current)
 
 
+def forget_inputs(work: WorkDir, *keys: str) -> None:
+    """Remove inputs from ``run.json`` that no longer describe the run."""
+    if not work.run_json.exists():
+        return
+    current = work.read_json(work.run_json)
+    if any(k in current for k in keys):
+        work.write_json(work.run_json, {k: v for k, v in current.items() if k not in keys})
+
+
 def recorded_images_dir(work: WorkDir) -> Path:
     """The photo folder a previous stage of this run used."""
     if work.run_json.exists():
@@ -205,6 +214,8 @@ def stage_detect(
         )
     model_path = detect.resolve_model_path(settings.detect.model)
     own = {"settings": settings.section_hash("detect"), "model": file_digest(model_path)}
+    # The classifier replaces any detections file an earlier run of this folder imported.
+    forget_inputs(work, "detections")
     return run_stage(
         work, "detect", own, lambda: detect.detect(work, Path(images_dir), settings.detect), force
     )

@@ -104,7 +104,9 @@ def load_outputs(work: WorkDir) -> RunOutputs:
     out.report = _json(work.report_json) or {}
     out.georeference = _json(work.georeference_json) or {}
     out.run = _json(work.run_json) or {}
-    evaluation = _json(work.evaluation_json)
+    # Only a finished evaluation counts: after a failed re-evaluation the marker is gone and
+    # the evaluation.json left behind scores an older reference or older polygons.
+    evaluation = _json(work.evaluation_json) if work.marker("evaluate") is not None else None
     out.evaluation = evaluation if isinstance(evaluation, dict) else None
     if out.evaluation is not None:
         # The reference is drawn only for an evaluated run: then it is known to be readable and
