@@ -279,16 +279,7 @@ def _photos_map(out: RunOutputs, frame: LocalFrame) -> Figure | None:
     if not pts:
         return None
     fig, ax = plt.subplots(figsize=(7, 6))
-    _draw_geometry(ax, out.reference, frame, **REFERENCE_STYLE)
-    _draw_geometry(
-        ax,
-        out.boundary,
-        frame,
-        facecolor="none",
-        edgecolor="#222222",
-        linewidth=1.2,
-        linestyle="--",
-    )
+    _draw_context(ax, out, frame, boundary_width=1.2)
     xs, ys, cs = [], [], []
     for f, g in pts:
         x, y = frame.to_local(g.x, g.y)
@@ -321,6 +312,20 @@ def _photos_map(out: RunOutputs, frame: LocalFrame) -> Figure | None:
     return fig
 
 
+def _draw_context(ax: Axes, out: RunOutputs, frame: LocalFrame, boundary_width: float) -> None:
+    """The reference extent (filled) and the evaluation boundary (dashed) under a map."""
+    _draw_geometry(ax, out.reference, frame, **REFERENCE_STYLE)
+    _draw_geometry(
+        ax,
+        out.boundary,
+        frame,
+        facecolor="none",
+        edgecolor="#222222",
+        linewidth=boundary_width,
+        linestyle="--",
+    )
+
+
 def _estimates(out: RunOutputs, frame: LocalFrame) -> Figure | None:
     layers = {"gps": out.damage_points, "footprints": out.damage_footprints, "cam": out.damage}
     if not any(layers.values()):
@@ -328,16 +333,7 @@ def _estimates(out: RunOutputs, frame: LocalFrame) -> Figure | None:
     fig, axes = plt.subplots(1, 3, figsize=(15, 5.2))
     extent = _map_extent(out)
     for ax, (key, label) in zip(axes, ESTIMATES, strict=True):
-        _draw_geometry(ax, out.reference, frame, **REFERENCE_STYLE)
-        _draw_geometry(
-            ax,
-            out.boundary,
-            frame,
-            facecolor="none",
-            edgecolor="#222222",
-            linewidth=1.0,
-            linestyle="--",
-        )
+        _draw_context(ax, out, frame, boundary_width=1.0)
         # The union, not each region: the vote regions partition it, and their shared edges
         # would hide the fill.
         _draw_geometry(ax, union_of(layers[key]), frame, **ESTIMATE_STYLE)
