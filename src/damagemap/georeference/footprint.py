@@ -55,6 +55,11 @@ class Footprint:
     crosses_horizon: bool
     clipped: bool = False
 
+    @classmethod
+    def horizon_only(cls, reason: str) -> Footprint:
+        """A horizon photo with no usable footprint (no geometry, area or aspect)."""
+        return cls(None, STATUS_HORIZON, reason, None, None, True)
+
 
 def border_pixels(width: int, height: int, per_side: int = 32) -> np.ndarray:
     """Points along the photo border, counter-clockwise in pixel space, not closed."""
@@ -179,26 +184,15 @@ def assess(
     clipped = False
     if horizon:
         if filters.horizon != "clip" or nadir_xy is None or camera_height_m is None:
-            return Footprint(
-                None, STATUS_HORIZON, "the photo's border crosses the horizon", None, None, True
-            )
+            return Footprint.horizon_only("the photo's border crosses the horizon")
         geom = clip_below_horizon(h, width, height, nadir_xy, camera_height_m, filters)
         if geom is None:
-            return Footprint(
-                None, STATUS_HORIZON, "horizon photo: nothing left after clipping", None, None, True
-            )
+            return Footprint.horizon_only("horizon photo: nothing left after clipping")
         clipped = True
     else:
         geom = footprint_polygon(h, width, height)
         if geom is None:
-            return Footprint(
-                None,
-                STATUS_HORIZON,
-                "degenerate footprint (border maps to a line)",
-                None,
-                None,
-                True,
-            )
+            return Footprint.horizon_only("degenerate footprint (border maps to a line)")
     return verdict(geom, inlier_ratio, filters, horizon, clipped)
 
 
@@ -264,32 +258,18 @@ def assess_dem(
     if hit.all():
         geom = _polygon(pts[:, :2])
         if geom is None:
-            return Footprint(
-                None,
-                STATUS_HORIZON,
-                "degenerate footprint (border maps to a line)",
-                None,
-                None,
-                True,
-            )
+            return Footprint.horizon_only("degenerate footprint (border maps to a line)")
         return verdict(geom, inlier_ratio, filters, False, False)
     if filters.horizon != "clip":
-        return Footprint(
-            None,
-            STATUS_HORIZON,
-            "part of the photo's border does not reach the terrain (sky, range or DEM edge)",
-            None,
-            None,
-            True,
+        return Footprint.horizon_only(
+            "part of the photo's border does not reach the terrain (sky, range or DEM edge)"
         )
     # Rays that hit beyond the clip disk are cut by it anyway; casting half as far again
     # keeps the outline's far edge outside the disk (the disk, not the row spacing, shapes it).
     clip_range = 1.5 * float(np.hypot(radius, camera_height_m)) + 3.0 * surface.step
     geom = _clip_dem(camera, surface, clip_range, radius, per_side, rows)
     if geom is None:
-        return Footprint(
-            None, STATUS_HORIZON, "horizon photo: nothing left after clipping", None, None, True
-        )
+        return Footprint.horizon_only("horizon photo: nothing left after clipping")
     return verdict(geom, inlier_ratio, filters, True, True)
 
 
