@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -17,6 +18,37 @@ from helpers import SHARED_DATA, make_photo  # noqa: E402
 
 #: A small flight over Baton Rouge: (lat, lon, alt) of three photos about 30 m apart.
 BATON_ROUGE = [(30.4515, -91.1871, 300.0), (30.4518, -91.1868, 301.0), (30.4521, -91.1865, 302.5)]
+
+
+# -- fuzzing (tests/test_fuzz.py, tests/test_faults.py) ----------------------------------------
+# The default profile is the fixed-seed fast subset `make test` runs; the long run is
+# `HYPOTHESIS_PROFILE=long .venv/bin/python -m pytest tests/test_fuzz.py` (more examples per
+# test, and the `fuzz_long` tests; see docs/notes/robustness.md). Budgets: fuzz_helpers.budget().
+try:
+    from hypothesis import HealthCheck
+    from hypothesis import settings as _hyp_settings
+
+    _SLOW_OK = [HealthCheck.too_slow, HealthCheck.function_scoped_fixture]
+    _hyp_settings.register_profile(
+        "fast", derandomize=True, deadline=None, max_examples=20, suppress_health_check=_SLOW_OK
+    )
+    _hyp_settings.register_profile(
+        "long", derandomize=False, deadline=None, max_examples=400, suppress_health_check=_SLOW_OK
+    )
+    _hyp_settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "fast"))
+except ImportError:  # hypothesis is a dev extra; the fuzz modules skip without it
+    pass
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """``fuzz_long`` tests run only when asked for (``-m fuzz_long`` or HYPOTHESIS_PROFILE=long)."""
+    asked = "fuzz_long" in (config.getoption("markexpr") or "")
+    if asked or os.environ.get("HYPOTHESIS_PROFILE") == "long":
+        return
+    skip = pytest.mark.skip(reason="long fuzz run: use -m fuzz_long (docs/notes/robustness.md)")
+    for item in items:
+        if "fuzz_long" in item.keywords:
+            item.add_marker(skip)
 
 
 @pytest.fixture

@@ -118,3 +118,93 @@ def test_help_works_for_every_command() -> None:
 def test_version() -> None:
     result = _runner().invoke(cli, ["--version"])
     assert result.exit_code == 0 and "damagemap" in result.output
+
+
+def test_every_command_help_has_an_example() -> None:
+    for path in _all_commands(cli):
+        result = _runner().invoke(cli, [*path, "--help"])
+        assert result.exit_code == 0
+        text = result.output
+        assert "Examples:" in text, f"{' '.join(path)} --help has no examples"
+        examples = text.split("Examples:", 1)[1]
+        assert f"damagemap {' '.join(path)}" in examples or f" {path[-1]} " in examples, path
+    top = _runner().invoke(cli, ["--help"]).output
+    assert "_DAMAGEMAP_COMPLETE=bash_source" in top  # shell completion documented
+
+
+def test_help_defaults_come_from_the_settings(monkeypatch) -> None:
+    from damagemap.config import DetectSettings, GeoreferenceSettings
+
+    text = _runner().invoke(cli, ["georeference", "--help"], terminal_width=400).output
+    g = GeoreferenceSettings()
+    for dotted, value in (
+        ("georeference.gps_sigma_horizontal_m", g.gps_sigma_horizontal_m),
+        ("georeference.min_inlier_ratio", g.min_inlier_ratio),
+        ("georeference.max_footprint_area_km2", g.max_footprint_area_km2),
+        ("georeference.sift_max_image_size", g.sift_max_image_size),
+    ):
+        shown = f"{value:g}" if isinstance(value, float) else str(value)
+        assert f"[setting {dotted}, default: {shown}]" in " ".join(text.split()), dotted
+    # Change a default in config.py: the help text follows without editing cli.py.
+    import damagemap.cli as cli_module
+
+    monkeypatch.setattr(
+        cli_module, "Settings", lambda: type("S", (), {"detect": DetectSettings(long_side=512)})()
+    )
+    assert (
+        cli_module.with_default("x", "detect.long_side")
+        == "x [setting detect.long_side, default: 512]"
+    )
+
+
+def test_config_prints_the_effective_settings(tmp_path: Path) -> None:
+    import tomllib
+
+    from damagemap.config import Settings
+
+    plain = _runner().invoke(cli, ["config"])
+    assert plain.exit_code == 0, plain.stderr
+    assert Settings.load(overrides=None).to_dict() == _load_toml(tmp_path, plain.stdout).to_dict()
+    assert "# crs = (unset)" in plain.stdout  # None values as comments (TOML has no null)
+    cfg = tmp_path / "my.toml"
+    cfg.write_text("[georeference]\nmin_inlier_ratio = 0.35\n")
+    result = _runner().invoke(
+        cli,
+        [
+            "--config",
+            str(cfg),
+            "--set",
+            "localize.min_region_area_m2=100",
+            "config",
+            "--section",
+            "localize",
+        ],
+    )
+    assert result.exit_code == 0, result.stderr
+    data = tomllib.loads(result.stdout)
+    assert list(data) == ["localize"] and data["localize"]["min_region_area_m2"] == 100.0
+    full = _runner().invoke(cli, ["--config", str(cfg), "config"])
+    assert tomllib.loads(full.stdout)["georeference"]["min_inlier_ratio"] == 0.35
+    bad = _runner().invoke(cli, ["--set", "localize.crs=EPSG:999999", "config"])
+    _assert_one_line_error(bad, "localize.crs")
+
+
+def _load_toml(tmp_path: Path, text: str):
+    from damagemap.config import Settings
+
+    path = tmp_path / "printed.toml"
+    path.write_text(text)
+    return Settings.load(path)
+
+
+def test_quiet_and_verbose_after_the_command(photo_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    quiet = _runner().invoke(cli, ["ingest", str(photo_dir), "--out", str(out), "-q"])
+    assert quiet.exit_code == 0, quiet.stderr
+    assert quiet.stdout == ""
+    loud = _runner().invoke(
+        cli, ["ingest", str(photo_dir), "--out", str(out), "--force", "ingest", "--verbose"]
+    )
+    assert loud.exit_code == 0 and "ingest:" in loud.stdout
+    # The verbose log format names the level and the logger.
+    assert "INFO damagemap" in loud.stderr or "DEBUG damagemap" in loud.stderr, loud.stderr

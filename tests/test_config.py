@@ -20,7 +20,7 @@ def test_defaults_are_the_papers_choices() -> None:
     s = Settings()
     assert s.georeference.max_footprint_area_km2 == 5.0
     assert s.detect.cam_threshold == 0.0
-    assert s.ingest.extensions == [".jpg", ".jpeg", ".tif", ".tiff"]
+    assert s.ingest.extensions == [".jpg", ".jpeg", ".png", ".tif", ".tiff"]
     assert Settings.load() == s
 
 
@@ -44,7 +44,7 @@ recursive = false
     assert s.georeference.mapper == "global"
     assert s.ingest.recursive is False
     assert s.detect.device == "cpu"
-    assert s.georeference.sift_max_image_size == 1600  # untouched default
+    assert s.georeference.sift_max_image_size == 1024  # untouched default
 
 
 @pytest.mark.parametrize(

@@ -319,16 +319,70 @@ def test_intrinsics_from_exif():
 
 def test_pairs_sequential_and_gps_radius():
     from damagemap.config import GeoreferenceSettings
-    from damagemap.georeference.sfm import gps_pair_radius, select_pairs
+    from damagemap.georeference.sfm import gps_pair_radius, select_pairs, sequential_pairs
 
-    s = GeoreferenceSettings(sequential_overlap=2, gps_max_neighbors=5)
-    # An oblique photo 450 m up reaches far beyond a fixed 100-150 m radius.
-    assert gps_pair_radius(450.0, math.radians(30), s) > 1000
+    s = GeoreferenceSettings(sequential_overlap=2, gps_max_neighbors=2)
+    assert sequential_pairs(4, 2) == [(0, 1), (0, 2), (1, 2), (1, 3), (2, 3)]
+    # Two views can only overlap when closer than the sum of their ranges.
+    assert gps_pair_radius(100.0, 150.0, s) == pytest.approx(250.0)
     # Photos 0..5 along a line 200 m apart, then photo 6 back next to photo 0 (a second pass).
     pos = np.array([[200.0 * i, 0, 450] for i in range(6)] + [[10.0, 5.0, 450]])
-    pairs = select_pairs(pos, np.full(7, 450.0), np.full(7, math.radians(30)), s)
-    assert (0, 1) in pairs and (0, 2) in pairs  # capture-order window
+    seq = set(sequential_pairs(7, 2))
+    pairs = select_pairs(pos, np.full(7, 300.0), s, exclude=seq)
     assert (0, 6) in pairs  # GPS proximity across passes
-    assert all(i < j for i, j in pairs)
-    low = select_pairs(pos, np.full(7, 30.0), np.full(7, math.radians(20)), s)
-    assert (0, 5) not in low  # 1000 m apart at 30 m height: beyond the radius
+    assert all(i < j for i, j in pairs) and not (set(pairs) & seq)
+    # Ranked by view overlap, capped per photo: photo 6 picks 0 and 1, not the far ones.
+    assert {j for i, j in pairs if i == 0} | {i for i, j in pairs if j == 0} >= {6}
+    assert (5, 6) not in pairs
+    short = select_pairs(pos, np.full(7, 60.0), s, exclude=seq)
+    assert short == [(0, 6)]  # 200 m apart with 60 m ranges: only the second pass overlaps
+    # "only" restricts which photos pick more candidates.
+    extra = select_pairs(pos, np.full(7, 300.0), s, exclude=seq, per_photo=1, only={3})
+    assert len(extra) == 1 and 3 in extra[0]
+
+
+def test_view_overlap_of_view_disks():
+    from damagemap.georeference.sfm import view_overlap
+
+    d = np.array([0.0, 50.0, 100.0, 199.0, 200.0, 500.0])
+    ov = view_overlap(d, 100.0, 100.0)
+    assert ov[0] == pytest.approx(1.0) and ov[-1] == 0.0 and ov[-2] == 0.0
+    assert np.all(np.diff(ov) <= 0)  # farther = less overlap
+    # Equal disks at one radius apart: lens area / disk area = 2/3 - sqrt(3)/(2 pi).
+    assert ov[2] == pytest.approx(2 / 3 - np.sqrt(3) / (2 * np.pi), rel=1e-6)
+    assert view_overlap(np.array([10.0]), 100.0, 20.0)[0] == pytest.approx(1.0)  # inside
+
+
+def test_pair_depths_recover_metric_distance():
+    """Two nadir cameras 40 m apart (GPS), 80 m above flat ground: depths come out metric."""
+    from types import SimpleNamespace
+
+    import pycolmap
+
+    from damagemap.georeference.sfm import Intrinsics, pair_depths
+
+    rng = np.random.default_rng(0)
+    intr = Intrinsics(1600, 1200, 1400.0, "focal_mm+sensor")
+    ground = np.column_stack([rng.uniform(-40, 80, 300), rng.uniform(-40, 40, 300), np.zeros(300)])
+    k = np.array([[1400.0, 0, 800], [0, 1400.0, 600], [0, 0, 1]])
+
+    def proj(center):
+        # Camera looking straight down: x_cam = x, y_cam = -y, z_cam = h - z.
+        cam = np.column_stack(
+            [ground[:, 0] - center[0], -(ground[:, 1] - center[1]), center[2] - ground[:, 2]]
+        )
+        uv = (k @ cam.T).T
+        return uv[:, :2] / uv[:, 2:]
+
+    kp1, kp2 = proj((0.0, 0.0, 80.0)), proj((40.0, 0.0, 80.0))
+    # cam2_from_cam1: same rotation, camera 2 is +40 m in x => t = -40 x (unit length here).
+    pose = pycolmap.Rigid3d(pycolmap.Rotation3d(np.eye(3)), np.array([-1.0, 0.0, 0.0]))
+    tvg = SimpleNamespace(
+        inlier_matches=np.column_stack([np.arange(300), np.arange(300)]), cam2_from_cam1=pose
+    )
+    depths = pair_depths(tvg, kp1, kp2, intr, intr, baseline_m=40.0)
+    true = np.linalg.norm(ground - np.array([0.0, 0.0, 80.0]), axis=1)
+    assert len(depths) == 300
+    np.testing.assert_allclose(np.sort(depths), np.sort(true), rtol=1e-6)
+    empty = SimpleNamespace(inlier_matches=np.zeros((0, 2), int), cam2_from_cam1=pose)
+    assert len(pair_depths(empty, kp1, kp2, intr, intr, 40.0)) == 0

@@ -21,7 +21,7 @@ from damagemap.workdir import WorkDir
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 SENECA = DATA / "seneca" / "images"
 
-FAST = {"sift_max_image_size": 800, "sift_max_num_features": 2048, "num_threads": 2}
+FAST = {"num_threads": 2}
 
 
 def write_records(work: WorkDir, records: list[PhotoRecord]) -> None:
@@ -177,3 +177,126 @@ def test_seneca_subset_end_to_end(tmp_path):
     assert summary3["sfm_cached"] and 3 <= summary3["registered"] <= summary["registered"]
     doc3 = json.loads(work.georeference_json.read_text())
     assert {m["method"] for m in doc3["models"] if m["error"] is None} == {"plain"}
+
+
+# -- the three cache levels and a failing mapper --------------------------------------------------
+
+
+def overlapping_photos(folder: Path, n: int, seed: int = 1) -> list[str]:
+    """Crops of one random texture, shifted along a line: real matches between neighbours."""
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    big = cv2.GaussianBlur((rng.random((300, 320 + 40 * n)) * 255).astype(np.uint8), (5, 5), 0)
+    names = []
+    for i in range(n):
+        name = f"crop_{i:02d}.jpg"
+        cv2.imwrite(str(folder / name), big[30:270, 40 * i : 40 * i + 320])
+        names.append(name)
+    return names
+
+
+def levels(work: WorkDir) -> dict[str, set[str]]:
+    return {
+        level: {p.name for p in work.sfm_dir.glob(f"{level}-*")}
+        for level in ("features", "matches", "cache")
+    }
+
+
+def test_cache_levels_pairing_change_keeps_features_mapper_change_keeps_matches(tmp_path):
+    images = tmp_path / "images"
+    names = overlapping_photos(images, 5)
+    work = WorkDir(tmp_path / "out")
+    write_records(work, [record(n, 41.0 + i * 0.0003, -83.3) for i, n in enumerate(names)])
+    first = georeference(work, images, GeoreferenceSettings(**FAST))
+    assert {k: len(v) for k, v in levels(work).items()} == {"features": 1, "matches": 1, "cache": 1}
+    assert not first["timings"]["extract"]["cached"]
+    assert set(first["timings"]) == {"extract", "match", "map", "register"}
+    assert all(t["wall_s"] >= 0 and t["cpu_s"] >= 0 for t in first["timings"].values())
+    before = levels(work)
+
+    # A pairing change: new matches and mapping, the same features (not extracted again).
+    second = georeference(work, images, GeoreferenceSettings(**FAST, gps_max_neighbors=1))
+    after = levels(work)
+    assert after["features"] == before["features"]
+    assert len(after["matches"]) == 2 and len(after["cache"]) == 2
+    assert second["timings"]["extract"]["cached"] and not second["timings"]["match"]["cached"]
+    doc = json.loads(work.georeference_json.read_text())
+    assert doc["sfm"]["reused_features"] and not doc["sfm"]["reused_matches"]
+
+    # A mapper change: a new mapping on the same matches.
+    third = georeference(work, images, GeoreferenceSettings(**FAST, mapper_ba_ratio=1.1))
+    final = levels(work)
+    assert final["features"] == after["features"] and final["matches"] == after["matches"]
+    assert len(final["cache"]) == 3
+    assert third["timings"]["match"]["cached"] and not third["timings"]["map"]["cached"]
+    # Same settings again: everything cached.
+    fourth = georeference(work, images, GeoreferenceSettings(**FAST))
+    assert fourth["sfm_cached"] and all(
+        fourth["timings"][s]["cached"] for s in ("extract", "match", "map")
+    )
+    assert fourth["registered"] == first["registered"]
+
+
+def test_failing_mapper_is_recorded_not_cached_and_retried(tmp_path, monkeypatch):
+    import pycolmap
+
+    from damagemap.config import Settings
+    from damagemap.errors import InputError
+    from damagemap.pipeline import stage_georeference
+
+    images = tmp_path / "images"
+    names = overlapping_photos(images, 5)
+    work = WorkDir(tmp_path / "out")
+    write_records(work, [record(n, 41.0 + i * 0.0003, -83.3) for i, n in enumerate(names)])
+    settings = Settings.load(overrides={f"georeference.{k}": v for k, v in FAST.items()})
+    real = pycolmap.incremental_mapping
+    calls = []
+
+    def failing(*args, **kwargs):
+        calls.append("fail")
+        raise RuntimeError("Check failed: simulated COLMAP failure")
+
+    monkeypatch.setattr(pycolmap, "incremental_mapping", failing)
+    with pytest.raises(InputError, match="simulated COLMAP failure"):
+        stage_georeference(work, images, settings)
+    doc = json.loads(work.georeference_json.read_text())
+    assert "simulated COLMAP failure" in doc["mapper_error"]
+    assert all("simulated COLMAP failure" in i["reason"] for i in doc["images"])
+    assert work.marker("georeference") is None  # no completion marker
+    # The mapping level was not cached; the features and matches were.
+    assert {k: len(v) for k, v in levels(work).items()} == {"features": 1, "matches": 1, "cache": 0}
+
+    def counting(*args, **kwargs):
+        calls.append("ok")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pycolmap, "incremental_mapping", counting)
+    result = stage_georeference(work, images, settings)  # a plain rerun retries the mapper
+    assert calls == ["fail", "ok"]
+    assert not result.skipped
+    assert result.summary["registered"] >= 3
+    doc = json.loads(work.georeference_json.read_text())
+    assert doc["mapper_error"] is None
+    assert len(levels(work)["cache"]) == 1
+
+
+def test_report_json_gets_georeference_substep_timings(tmp_path):
+    from damagemap.localize import write_report_json
+    from damagemap.pipeline import stage_georeference
+
+    images = tmp_path / "images"
+    names = overlapping_photos(images, 4)
+    work = WorkDir(tmp_path / "out")
+    write_records(work, [record(n, 41.0 + i * 0.0003, -83.3) for i, n in enumerate(names)])
+    from damagemap.config import Settings
+
+    settings = Settings.load(overrides={f"georeference.{k}": v for k, v in FAST.items()})
+    result = stage_georeference(work, images, settings)
+    report = write_report_json(work)
+    sub = report["substeps_s"]["georeference"]
+    assert set(sub) == {"extract", "match", "map", "register"}
+    assert sub == result.summary["timings"]
+    doc = json.loads(work.georeference_json.read_text())
+    assert {k: {"wall_s": v["wall_s"], "cpu_s": v["cpu_s"]} for k, v in sub.items()} == {
+        k: {"wall_s": v["wall_s"], "cpu_s": v["cpu_s"]} for k, v in doc["timings"].items()
+    }

@@ -5,10 +5,15 @@ from __future__ import annotations
 import json
 import math
 import shutil
+import struct
 from pathlib import Path
+from typing import Any
 
 import piexif
 import pytest
+from hypothesis import HealthCheck, given
+from hypothesis import settings as hyp_settings
+from hypothesis import strategies as st
 
 from damagemap import ingest as ingest_mod
 from damagemap import pipeline
@@ -16,7 +21,9 @@ from damagemap.config import IngestSettings, Settings
 from damagemap.errors import InputError
 from damagemap.ingest import PhotoRecord, ingest, load_photos, usable_photos
 from damagemap.workdir import WorkDir
+from fuzz_helpers import long_run
 from helpers import gps_ifd, make_photo, rational, truncate
+from test_ingest_hostile import GOOD, TYPE_SIZE, raw_exif, write_with_exif
 
 
 def _by_name(work: WorkDir) -> dict[str, PhotoRecord]:
@@ -225,11 +232,18 @@ def test_tiff_and_case_insensitive_extensions_recursive(tmp_path: Path, work: Wo
     make_photo(folder / ".hidden" / "e.jpg", 1.0, 1.4, seed=5)
     summary = _run(folder, work)
     recs = _by_name(work)
-    assert set(recs) == {"A.JPG", "sub/deeper/b.JpEg", "c.TIF", "d.tiff"}
-    assert summary["ok"] == 4
+    # The text file is listed (ignored, with a reason), the hidden folder is left out.
+    assert set(recs) == {"A.JPG", "sub/deeper/b.JpEg", "c.TIF", "d.tiff", "notes.txt"}
+    assert recs["notes.txt"].status == "ignored" and "not a photo (.txt" in (
+        recs["notes.txt"].reason or ""
+    )
+    assert summary["ok"] == 4 and summary["photos"] == 4 and summary["ignored"] == 1
+    assert summary["entries"] == 5
     assert recs["c.TIF"].lat == pytest.approx(1.0) and recs["c.TIF"].lon == pytest.approx(1.2)
     flat = ingest(folder, WorkDir(tmp_path / "flat"), IngestSettings(recursive=False))
     assert flat["photos"] == 3
+    # The sub-folder not searched is accounted for too.
+    assert flat["ignored"] == 2
 
 
 def test_corrupt_truncated_and_empty_files(tmp_path: Path, work: WorkDir) -> None:
@@ -393,11 +407,11 @@ def test_resume_after_crash(
     real_read = ingest_mod._read_photo
     calls = {"n": 0}
 
-    def crashing(path: Path, rel: str):  # type: ignore[no-untyped-def]
+    def crashing(path: Path, rel: str, *args: object):  # type: ignore[no-untyped-def]
         calls["n"] += 1
         if calls["n"] == 2:
             raise KeyboardInterrupt  # The user pressed Ctrl-C on the second photo.
-        return real_read(path, rel)
+        return real_read(path, rel, *args)  # type: ignore[arg-type]
 
     monkeypatch.setattr(ingest_mod, "_read_photo", crashing)
     with pytest.raises(KeyboardInterrupt):
@@ -521,3 +535,181 @@ def test_damaged_bytes_never_raise(tmp_path: Path, work: WorkDir) -> None:
     assert all(r.status in ingest_mod.STATUSES for r in recs)
     assert all(r.reason for r in recs if not r.ok)
     assert summary["unreadable"] > 0
+
+
+# -- property-based fuzzing (Hypothesis): photo bytes and EXIF GPS IFDs ----------------------
+# Fixed seed and small budgets in `make test` (the "fast" profile of conftest.py: derandomize,
+# no deadline); HYPOTHESIS_PROFILE=long runs 20x the examples with random seeds.
+
+# hypothesis is in the dev extra with pytest itself: imported at the top, never skipped.
+
+
+def fuzz_budget(fast: int) -> Any:
+    return hyp_settings(
+        max_examples=20 * fast if long_run() else fast,
+        deadline=None,
+        derandomize=not long_run(),
+        suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+    )
+
+
+def _check_listing(folder: Path, settings: IngestSettings | None = None) -> list[PhotoRecord]:
+    """Run ingest: only InputError may escape; every file is listed once with a valid status."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as out:
+        work = WorkDir(Path(out) / "run")
+        try:
+            summary = ingest(folder, work, settings or IngestSettings())
+        except InputError as exc:
+            assert "no usable photos" in str(exc), exc
+            summary = None
+        recs = load_photos(work)
+    names = sorted(p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file())
+    assert sorted(r.image for r in recs) == names
+    for r in recs:
+        assert r.status in ingest_mod.STATUSES
+        assert r.ok or r.reason, r
+        if r.ok:
+            assert r.lat is not None and r.lon is not None
+            assert math.isfinite(r.lat) and -90 <= r.lat <= 90
+            assert math.isfinite(r.lon) and -180 <= r.lon <= 180
+            assert r.alt is None or math.isfinite(r.alt)
+    if summary is not None:
+        assert summary["photos"] == len(recs)
+    return recs
+
+
+_BASES: dict[str, bytes] = {}
+
+
+def _base(fmt: str) -> bytes:
+    if fmt not in _BASES:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = make_photo(Path(tmp) / f"b.{fmt.lower()}", 30.5, -91.2, 12.0, fmt=fmt)
+            _BASES[fmt] = path.read_bytes()
+    return _BASES[fmt]
+
+
+@st.composite
+def damaged_photo(draw: st.DrawFn) -> tuple[str, bytes]:
+    fmt = draw(st.sampled_from(["JPEG", "PNG", "TIFF"]))
+    data = bytearray(_base(fmt))
+    kind = draw(st.sampled_from(["flip", "truncate", "splice", "noise"]))
+    if kind == "noise":
+        data = bytearray(draw(st.binary(min_size=0, max_size=600)))
+    else:
+        for _ in range(draw(st.integers(1, 8))):
+            at = draw(st.integers(0, len(data) - 1))
+            if kind == "splice":
+                chunk = draw(st.binary(min_size=1, max_size=16))
+                data[at:at] = chunk
+            else:
+                data[at] = draw(st.integers(0, 255))
+        if kind == "truncate":
+            data = data[: draw(st.integers(0, len(data)))]
+    ext = {"JPEG": ".jpg", "PNG": ".png", "TIFF": ".tif"}[fmt]
+    return ext, bytes(data)
+
+
+@fuzz_budget(120)
+@given(photos=st.lists(damaged_photo(), min_size=1, max_size=3))
+def test_fuzzed_photo_bytes_are_listed_never_raise(photos: list[tuple[str, bytes]]) -> None:
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "images"
+        folder.mkdir()
+        for i, (ext, data) in enumerate(photos):
+            (folder / f"p{i}{ext}").write_bytes(data)
+        before = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.iterdir()}
+        _check_listing(folder, IngestSettings(max_pixels=4_000_000))
+        after = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.iterdir()}
+        assert after == before  # input photos are only read
+
+
+def _value(typ: int, draw: st.DrawFn, count: int) -> bytes:
+    """``count`` values of TIFF type ``typ``, from the awkward corners (0/0, negative, inf)."""
+    out = b""
+    for _ in range(count):
+        if typ in (5, 10):  # RATIONAL / SRATIONAL
+            lo, hi = (-(2**31), 2**31 - 1) if typ == 10 else (0, 2**32 - 1)
+            num = draw(st.sampled_from([0, 1, 30, 59, 89, 180, 10**6, hi]) | st.integers(lo, hi))
+            den = draw(st.sampled_from([0, 1, 60, 3600, 10**6]) | st.integers(lo, hi))
+            out += struct.pack("<ii" if typ == 10 else "<II", num, den)
+        elif typ in (11, 12):  # FLOAT / DOUBLE
+            x = draw(st.floats(allow_nan=True, allow_infinity=True, width=32 if typ == 11 else 64))
+            out += struct.pack("<f" if typ == 11 else "<d", x)
+        else:
+            out += draw(st.binary(min_size=TYPE_SIZE.get(typ, 1), max_size=TYPE_SIZE.get(typ, 1)))
+    return out
+
+
+@st.composite
+def gps_entry(draw: st.DrawFn) -> tuple[int, int, int, bytes]:
+    tag = draw(st.sampled_from([1, 2, 3, 4, 5, 6, 7, 29]) | st.integers(0, 40))
+    typ = draw(st.sampled_from([2, 5, 10, 12]) | st.integers(0, 14))
+    count = draw(st.integers(0, 5))
+    if draw(st.booleans()):
+        payload = _value(typ, draw, count)
+    else:  # a count that does not match the payload, or one far past the end
+        payload = draw(st.binary(max_size=40))
+        count = draw(st.sampled_from([count, 2**16, 2**32 - 1]))
+    return tag, typ, count, payload
+
+
+#: IFD0 / EXIF IFD tags ingest reads: make, model, orientation, times, optics.
+_OTHER_TAGS = [0x010F, 0x0110, 0x0112, 0x0132, 0x9003, 0x9010, 0x9011, 0x9291, 0x920A, 0xA405]
+_OTHER_TAGS += [0xA002, 0xA20E, 0xA210]
+
+
+@st.composite
+def other_entry(draw: st.DrawFn) -> tuple[int, int, int, bytes]:
+    tag = draw(st.sampled_from(_OTHER_TAGS))
+    _, typ, count, payload = draw(gps_entry())
+    return tag, typ, count, payload
+
+
+@fuzz_budget(150)
+@given(
+    entries=st.lists(gps_entry(), max_size=8),
+    keep_good=st.booleans(),
+    fmt=st.sampled_from(["JPEG", "PNG"]),
+    ifd0=st.lists(other_entry(), max_size=4),
+    exif=st.none() | st.lists(other_entry(), max_size=6),
+)
+def test_fuzzed_gps_ifds_give_a_status_never_raise(
+    entries: list[tuple[int, int, int, bytes]],
+    keep_good: bool,
+    fmt: str,
+    ifd0: list[tuple[int, int, int, bytes]],
+    exif: list[tuple[int, int, int, bytes]] | None,
+) -> None:
+    """GPS IFDs with 0/0, negative, infinite values, wrong types and counts (and damaged
+    IFD0 / EXIF tags beside them) give ok or no_gps with a reason, never an exception."""
+    import tempfile
+
+    gps = ([*GOOD, *entries] if keep_good else entries)[:12]
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "images"
+        write_with_exif(folder / f"p.{fmt.lower()}", raw_exif(gps, ifd0=ifd0, exif=exif), fmt)
+        (rec,) = _check_listing(folder)
+        assert rec.status in ("ok", "no_gps"), rec.reason  # the pixels are fine
+        if not entries and keep_good and not ifd0 and not exif:
+            assert rec.ok and rec.lat == pytest.approx(30.5) and rec.lon == pytest.approx(-91.25)
+
+
+@fuzz_budget(200)
+@given(names=st.lists(st.text(min_size=1, max_size=40).filter(lambda s: s != "."), max_size=6))
+def test_output_names_never_collide(names: list[str]) -> None:
+    """Two photos share a mask or overlay name only when their paths are equal up to case
+    (which ingest flags as name_conflict); every name is one safe path component."""
+    for form in (WorkDir.mask_name, WorkDir.cam_overlay_name):
+        seen: dict[str, str] = {}
+        for name in names:
+            out = form(name)
+            assert "/" not in out and not out.startswith(".") and len(out.encode()) <= 255
+            other = seen.setdefault(out.casefold(), name)
+            assert other.casefold() == name.casefold(), (other, name, out)

@@ -133,10 +133,47 @@ def test_gpkg_and_filegdb_layers(run: tuple[WorkDir, dict]) -> None:
         photos = read_vector(path, layer="photos")
         assert len(photos.geometries) == 5
     report = json.loads(work.report_json.read_text())
-    assert report["counts"]["ingest"] == {"ok": 5}
+    assert report["counts"]["ingest"] == {"ok": 5, "photos": 5}
     assert report["counts"]["georeference"] == {"too_large": 1, "used": 4}
     assert report["counts"]["detect"]["damage"] == 4
     assert report["areas_km2"]["cam"] > 0 and "localize" in report["timings_s"]
+
+
+def _add_entries(work: WorkDir, entries: list[tuple[str, str, str]]) -> None:
+    """Append (image, status, reason) entries without geometry to images.geojson."""
+    from damagemap.geo import feature, write_geojson
+    from damagemap.ingest import PhotoRecord
+
+    feats = _features(work.images_geojson)
+    for image, status, reason in entries:
+        feats.append(
+            feature(None, PhotoRecord(image=image, status=status, reason=reason).properties())
+        )
+    write_geojson(work.images_geojson, feats)
+
+
+#: Folder entries ingest lists besides the photos: two not photos, one unreadable photo.
+NOT_PHOTOS = [
+    ("notes.txt", "ignored", "not a photo (.txt; see ingest.extensions)"),
+    ("raw/", "ignored", "a sub-folder, not searched (ingest.recursive = false)"),
+    ("pipe.jpg", "unreadable", "not a regular file: a named pipe (FIFO); not opened"),
+]
+
+
+def test_ignored_entries_are_not_counted_as_photos(tmp_path) -> None:
+    """ignored entries (not photos) are counted apart; unreadable photos stay photos."""
+    work = WorkDir(tmp_path / "out")
+    write_synthetic_run(work, _photos())
+    _add_entries(work, NOT_PHOTOS)
+    summary = localize(work, LocalizeSettings())
+    assert summary["photos"] == 6 and summary["ignored"] == 2 and summary["usable"] == 5
+    report = json.loads(work.report_json.read_text())
+    assert report["counts"]["ingest"] == {"ignored": 2, "ok": 5, "unreadable": 1, "photos": 6}
+    assert report["localize"]["photos"] == 6 and report["localize"]["ignored"] == 2
+    assert "unknown_images" not in summary
+    # The estimates are those of the five photos alone.
+    points = _features(work.damage_points_geojson)
+    assert sorted(p["properties"]["image"] for p in points) == ["a.jpg", "b.jpg", "c.jpg", "e.jpg"]
 
 
 def test_rerun_is_byte_identical(run: tuple[WorkDir, dict]) -> None:

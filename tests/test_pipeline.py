@@ -108,10 +108,22 @@ def test_stage_ingest_records_inputs_and_reacts_to_settings(
     assert not pipeline.stage_ingest(work, photo_dir, changed, force=True).skipped
 
 
-def test_stage_ingest_ignores_its_own_output_inside_the_photo_folder(tmp_path: Path) -> None:
+def test_stage_ingest_refuses_a_new_output_inside_the_photo_folder(tmp_path: Path) -> None:
     folder = tmp_path / "images"
     make_photo(folder / "a.jpg", 1.0, 1.0, seed=1)
     work = WorkDir(folder / "out")
+    with pytest.raises(InputError, match="inside the photo folder"):
+        pipeline.stage_ingest(work, folder, Settings())
+    assert list(work.root.iterdir()) == []
+
+
+def test_stage_ingest_resumes_an_old_run_inside_the_photo_folder(tmp_path: Path) -> None:
+    """Older versions allowed OUT inside the photos: such a run still resumes (ingest leaves
+    it out of its scan), new ones are refused."""
+    folder = tmp_path / "images"
+    make_photo(folder / "a.jpg", 1.0, 1.0, seed=1)
+    work = WorkDir(folder / "out")
+    work.stages_dir.mkdir()  # what an older damagemap left there
     assert not pipeline.stage_ingest(work, folder, Settings()).skipped
     make_photo(work.cam_dir / "a.jpg.jpg", 1.0, 1.0, seed=2)  # a later stage's overlay
     again = pipeline.stage_ingest(work, folder, Settings())

@@ -124,5 +124,6 @@ def test_invalidate_cascades(work: WorkDir) -> None:
 
 def test_paths_are_inside_the_root(work: WorkDir) -> None:
     assert work.images_geojson == work.root / "images.geojson"
-    assert work.mask_png("sub/IMG_1.jpg") == work.masks_dir / "IMG_1.png"
+    assert work.mask_png("IMG_1.jpg") == work.masks_dir / "IMG_1.png"
+    assert work.mask_png("sub/IMG_1.jpg").parent == work.masks_dir  # unique: see mask_name
     assert work.cam_overlay("sub/IMG_1.jpg").parent == work.cam_dir

@@ -12,6 +12,15 @@ full resolution. Polygons: ``cv2.findContours`` (Suzuki-Abe border following) wi
 two-level hierarchy (outer borders and their holes; islands inside holes come out as outer
 borders again), specks below a minimum area dropped, each ring simplified by Douglas-Peucker.
 
+Finer variants (:func:`cam_score_maps`, settings ``detect.cam_*``): the backbone at output
+stride 16 or 8 (dilated last stage(s), same weights: a test-time change for a model trained
+at stride 32), multi-scale and horizontal-flip averaging (each pass's CAM mapped back onto
+the photo and averaged; the probability is the softmax of the passes' mean logits, and the
+mean of each pass's CAM plus the bias is that pass's logit difference), and a refinement of
+the averaged map: ``superpixel`` (the mean score within each SLIC superpixel, so boundaries
+follow image edges) or ``crf`` (a fully connected CRF, Kraehenbuehl and Koltun 2011, through
+``pydensecrf2``, on the per-pixel probability ``sigmoid(M - threshold)``).
+
 Pixel convention (``detections.json``): x right, y down, origin at the top-left *corner* of
 the stored image as PIL loads it without applying the EXIF orientation; pixel (col, row)
 covers [col, col+1) x [row, row+1). Traced vertices are the centres of boundary pixels, i.e.
@@ -20,12 +29,20 @@ covers [col, col+1) x [row, row+1). Traced vertices are the centres of boundary 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 import numpy.typing as npt
+
+from damagemap.errors import ConfigError
+
+if TYPE_CHECKING:
+    import torch
+
+    from damagemap.classify.backbones import FloodClassifier
+    from damagemap.config import DetectSettings
 
 FloatArray = npt.NDArray[np.floating[Any]]
 Ring = list[list[float]]
@@ -83,6 +100,267 @@ def cam_mask(
 ) -> npt.NDArray[np.uint8]:
     """Binary mask (0/1, uint8) of ``M >= threshold`` at full resolution."""
     return (upsample(cam, width, height) >= threshold).astype(np.uint8)
+
+
+@dataclass
+class CamPass:
+    """One forward pass of :func:`cam_score_maps`: its CAM grid and logit difference.
+
+    ``grid`` is in the photo's orientation (un-flipped), at the pass's own feature-map size;
+    ``mean(grid) + bias == logit`` (the CAM identity, per pass).
+    """
+
+    scale: float
+    flipped: bool
+    grid: npt.NDArray[np.float64]
+    #: The network's logit difference for this pass (what ``mean(grid) + bias`` equals).
+    logit: float
+    #: The network's logits (float32) and the CAM bias (``cam_weights``).
+    logits: npt.NDArray[np.float32]
+    bias: float
+
+
+@dataclass
+class CamScore:
+    """What :func:`cam_score_maps` returns per photo.
+
+    ``score_map`` is the CAM to threshold at ``detect.cam_threshold`` after bilinear
+    upsampling to the photo's resolution (:func:`cam_polygons`): the raw feature grid when a
+    single pass and no refinement are asked (the paper's CAM, exactly as before), else a map
+    at inference size (the averaged passes, refined).
+    """
+
+    probability: float
+    #: Mean over the passes of ``mean(grid) + bias``: the logit difference the CAM
+    #: decomposes (equal to the network's, up to float rounding, by the CAM identity).
+    logit: float
+    score_map: npt.NDArray[np.float32]
+    #: (width, height) of the feature grid at scale 1 (cells of ``output_stride`` pixels).
+    grid: tuple[int, int]
+    output_stride: int
+    passes: list[CamPass] = field(default_factory=list)
+
+
+def _resize_batch(images: torch.Tensor, scale: float) -> torch.Tensor:
+    """uint8 (N, 3, H, W) scaled by ``scale`` (bilinear, antialiased when shrinking) to float
+    RGB in [0, 1] (what :meth:`FloodClassifier.normalize` takes). Not rounded back to uint8,
+    which would break the mirror symmetry of the resampling at rounding ties."""
+    import torch
+
+    h, w = images.shape[-2:]
+    size = (max(32, round(h * scale)), max(32, round(w * scale)))
+    out = torch.nn.functional.interpolate(
+        images.float() / 255.0, size=size, mode="bilinear", align_corners=False, antialias=scale < 1
+    )
+    return out.clamp(0.0, 1.0)
+
+
+def superpixel_refine(
+    score: FloatArray, rgb: npt.NDArray[np.uint8], n_segments: int, compactness: float = 10.0
+) -> npt.NDArray[np.float32]:
+    """Mean of ``score`` (H, W) within each SLIC superpixel of ``rgb`` (H, W, 3).
+
+    Superpixels entirely on one side of the threshold keep their side; those straddling a
+    boundary take the side of their mean, so the boundary moves onto image edges.
+    """
+    from skimage.segmentation import slic
+
+    score = np.asarray(score, dtype=np.float64)
+    if score.shape != rgb.shape[:2]:
+        raise ValueError(f"score map {score.shape} and image {rgb.shape[:2]} differ in size")
+    labels = slic(
+        rgb, n_segments=n_segments, compactness=compactness, start_label=0, channel_axis=-1
+    )
+    sums = np.bincount(labels.ravel(), weights=score.ravel())
+    counts = np.bincount(labels.ravel())
+    means = sums / np.maximum(counts, 1)
+    return np.asarray(means[labels], dtype=np.float32)
+
+
+def crf_refine(
+    score: FloatArray,
+    rgb: npt.NDArray[np.uint8],
+    threshold: float = 0.0,
+    iterations: int = 5,
+) -> npt.NDArray[np.float32]:
+    """Dense CRF (``pydensecrf2``) on ``p = sigmoid(score - threshold)``; returns
+    ``threshold + log(Q_fg / Q_bg)``, so ``>= threshold`` is the CRF's MAP foreground.
+
+    Kernels at inference size (the DeepLab defaults scaled to a ~450 px image): a smoothness
+    Gaussian (3 px, weight 3) and an appearance kernel (60 px, 10 RGB levels, weight 5).
+    """
+    try:
+        import pydensecrf.densecrf as dcrf
+        from pydensecrf.utils import unary_from_softmax
+    except ImportError:
+        raise ConfigError(
+            "detect.cam_refine = crf needs the pydensecrf2 package "
+            "(pip install 'damagemap[crf]', or pip install pydensecrf2; it compiles C++)"
+        ) from None
+    score = np.asarray(score, dtype=np.float64)
+    h, w = score.shape
+    if rgb.shape[:2] != (h, w):
+        raise ValueError(f"score map {score.shape} and image {rgb.shape[:2]} differ in size")
+    p = 1.0 / (1.0 + np.exp(-np.clip(score - threshold, -30, 30)))
+    p = np.clip(p, 1e-4, 1 - 1e-4)
+    probs = np.stack([1 - p, p]).astype(np.float32)
+    crf = dcrf.DenseCRF2D(w, h, 2)
+    crf.setUnaryEnergy(np.ascontiguousarray(unary_from_softmax(probs)))
+    crf.addPairwiseGaussian(sxy=3, compat=3)
+    crf.addPairwiseBilateral(sxy=60, srgb=10, rgbim=np.ascontiguousarray(rgb), compat=5)
+    q = np.asarray(crf.inference(iterations), dtype=np.float64).reshape(2, h, w)
+    q = np.clip(q, 1e-6, None)
+    return np.asarray(threshold + np.log(q[1] / q[0]), dtype=np.float32)
+
+
+def cam_passes(
+    model: FloodClassifier,
+    images: torch.Tensor,
+    output_stride: int,
+    scales: list[float],
+    flip: bool,
+    positive_index: int,
+) -> list[list[CamPass]]:
+    """The forward passes of :func:`cam_score_maps` (per photo: one per scale, and per flip).
+
+    ``images``: uint8 RGB (N, 3, H, W) at inference size, on the model's device. The model is
+    switched to ``output_stride`` in place (cheap, reversible).
+    """
+    import torch
+
+    if images.ndim != 4 or images.shape[1] != 3 or images.dtype != torch.uint8:
+        raise ValueError("images must be uint8 (N, 3, H, W)")
+    model.set_output_stride(output_stride)
+    w_cam, b_cam = cam_weights(
+        model.head.weight.detach().float().cpu().numpy(),
+        model.head.bias.detach().float().cpu().numpy(),
+        positive_index,
+    )
+    n = images.shape[0]
+    passes: list[list[CamPass]] = [[] for _ in range(n)]
+    with torch.no_grad():
+        for scale in scales:
+            x = images if scale == 1.0 else _resize_batch(images, scale)
+            for flipped in (False, True) if flip else (False,):
+                xi = torch.flip(x, dims=[3]) if flipped else x
+                logits, feats = model.forward_with_features(xi)
+                logits = logits.float()
+                diff = _logit_difference(logits, positive_index)
+                logits_np = logits.cpu().numpy()
+                feats_np = feats.float().cpu().numpy()
+                for i in range(n):
+                    g = np.asarray(class_activation_map(feats_np[i], w_cam), np.float64)
+                    if flipped:
+                        g = np.ascontiguousarray(g[:, ::-1])
+                    passes[i].append(
+                        CamPass(float(scale), flipped, g, float(diff[i]), logits_np[i], b_cam)
+                    )
+    return passes
+
+
+def combine_passes(
+    passes: list[CamPass],
+    rgb: npt.NDArray[np.uint8],
+    refine: str,
+    positive_index: int,
+    output_stride: int,
+    superpixels: int = 300,
+    threshold: float = 0.0,
+) -> CamScore:
+    """Average one photo's passes into a :class:`CamScore` and refine it.
+
+    ``rgb``: the photo (H, W, 3) at inference size (the refinement follows its edges). One
+    grid size (one scale, with or without flip) and no refinement: averaged on the feature
+    grid (a single pass is the paper's CAM unchanged); otherwise each pass is upsampled to
+    H x W first.
+    """
+    import torch
+
+    if not passes:
+        raise ValueError("no passes to combine")
+    h, w = rgb.shape[:2]
+    same_grid = all(p.grid.shape == passes[0].grid.shape for p in passes)
+    score: npt.NDArray[np.float32]
+    if refine == "none" and same_grid:
+        score = np.asarray(np.mean([p.grid for p in passes], axis=0), dtype=np.float32)
+    else:
+        score = np.asarray(np.mean([upsample(p.grid, w, h) for p in passes], axis=0), np.float32)
+    if refine == "superpixel":
+        score = superpixel_refine(score, rgb, superpixels)
+    elif refine == "crf":
+        score = crf_refine(score, rgb, threshold)
+    elif refine != "none":
+        raise ConfigError(f"unknown detect.cam_refine {refine!r} (none, superpixel or crf)")
+    logits = torch.from_numpy(np.stack([p.logits for p in passes]))
+    mean_logits = logits[0] if len(passes) == 1 else logits.mean(dim=0)
+    probability = float(torch.softmax(mean_logits[None], dim=1)[0, positive_index])
+    unit = next((p for p in passes if p.scale == 1.0 and not p.flipped), passes[0])
+    return CamScore(
+        probability=probability,
+        logit=float(np.mean([p.grid.mean() for p in passes]) + passes[0].bias),
+        score_map=score,
+        grid=(int(unit.grid.shape[1]), int(unit.grid.shape[0])),
+        output_stride=output_stride,
+        passes=passes,
+    )
+
+
+def cam_score_maps(
+    model: FloodClassifier,
+    images: torch.Tensor,
+    settings: DetectSettings,
+    positive_index: int,
+) -> list[CamScore]:
+    """Probability and CAM score map of each photo of a batch, with the ``detect.cam_*``
+    variants: output stride, scales, flip averaging, refinement.
+
+    ``images``: uint8 RGB (N, 3, H, W) at inference size, on the model's device. The model is
+    switched to ``settings.cam_output_stride`` in place. With the default settings (stride
+    32, scales [1], no flip, no refinement) this is exactly the paper's CAM.
+    """
+    passes = cam_passes(
+        model,
+        images,
+        settings.cam_output_stride,
+        list(settings.cam_scales),
+        settings.cam_flip,
+        positive_index,
+    )
+    rgb = images.permute(0, 2, 3, 1).cpu().numpy() if settings.cam_refine != "none" else None
+    blank = np.zeros((images.shape[2], images.shape[3], 3), np.uint8)
+    return [
+        combine_passes(
+            ps,
+            np.ascontiguousarray(rgb[i]) if rgb is not None else blank,
+            settings.cam_refine,
+            positive_index,
+            settings.cam_output_stride,
+            settings.cam_superpixels,
+            settings.cam_threshold,
+        )
+        for i, ps in enumerate(passes)
+    ]
+
+
+def _logit_difference(logits: torch.Tensor, positive_index: int) -> npt.NDArray[np.float64]:
+    """Per photo, the quantity the CAM decomposes: the logit difference for two logits, the
+    positive logit otherwise (``mean M + b``, see :func:`cam_weights`)."""
+    lg = logits.detach().cpu().double().numpy()
+    if lg.shape[1] == 2:
+        return lg[:, positive_index] - lg[:, 1 - positive_index]
+    if lg.shape[1] == 1:
+        return lg[:, 0]
+    return lg[:, positive_index]
+
+
+def cam_score_map(
+    model: FloodClassifier,
+    image: torch.Tensor,
+    settings: DetectSettings,
+    positive_index: int,
+) -> CamScore:
+    """:func:`cam_score_maps` for one uint8 (3, H, W) photo."""
+    return cam_score_maps(model, image[None], settings, positive_index)[0]
 
 
 def _ring(contour: Any, tolerance: float) -> Ring | None:

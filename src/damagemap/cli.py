@@ -16,7 +16,7 @@ import click
 
 from damagemap import __version__
 from damagemap.config import Settings, parse_override
-from damagemap.errors import DamagemapError
+from damagemap.errors import DamagemapError, describe_os_error
 from damagemap.progress import configure, is_quiet
 from damagemap.workdir import STAGES, WorkDir
 
@@ -26,8 +26,83 @@ Typical use:
   damagemap simulate sample/                      # a simulated flight with ground truth
   damagemap run sample/images --out out/          # photos -> damage polygons + map
   damagemap evaluate out/ --reference sample/truth/flood.geojson
+  damagemap config --section localize             # the effective settings, as TOML
   damagemap demo                                  # all of the above, end to end
+
+\b
+-v/-q go before or after the command (damagemap run ... -q). Shell completion (click):
+  bash: eval "$(_DAMAGEMAP_COMPLETE=bash_source damagemap)"   # in ~/.bashrc
+  zsh:  eval "$(_DAMAGEMAP_COMPLETE=zsh_source damagemap)"    # in ~/.zshrc
+  fish: _DAMAGEMAP_COMPLETE=fish_source damagemap > ~/.config/fish/completions/damagemap.fish
 """
+
+#: The examples each command's --help ends with (commands defined in other modules keep
+#: theirs when they have some).
+COMMAND_EXAMPLES = {
+    "ingest": [
+        "damagemap ingest photos/ --out out/",
+        "damagemap ingest photos/ --out out/ --ladi-metadata flood_tiny_metadata.csv",
+    ],
+    "georeference": [
+        "damagemap georeference photos/ --out out/",
+        "damagemap georeference photos/ --out out/ --horizon clip --max-area 10",
+        "damagemap georeference photos/ --out out/ --dem dem.tif --gps-sigma 8",
+    ],
+    "detect": [
+        "damagemap detect photos/ --out out/",
+        "damagemap detect photos/ --out out/ --model my.safetensors --threshold 0.6",
+    ],
+    "run": [
+        "damagemap run photos/ --out out/",
+        "damagemap run photos/ --out out/ --reference flood.shp --boundary parish.geojson",
+        "damagemap run photos/ --out out/ --crs EPSG:3452 --format gdb   # State Plane GIS files",
+        "damagemap run photos/ --out out/ --basemap tiles.mbtiles        # offline basemap",
+        "damagemap run photos/ --out out/ --detections detections.json -q",
+        "damagemap --set localize.min_region_area_m2=100 run photos/ --out out/",
+    ],
+    "evaluate": [
+        "damagemap evaluate out/ --reference flood.geojson",
+        "damagemap evaluate out/ --reference Flood_Area.shp --boundary parish.geojson",
+    ],
+    "config": [
+        "damagemap config",
+        "damagemap --config my.toml --set localize.crs=EPSG:3452 config",
+        "damagemap config --section georeference > settings.toml   # edit, then --config",
+    ],
+    "evaluate-classifier": [
+        "damagemap evaluate-classifier A.safetensors B.safetensors --floodnet data/floodnet",
+    ],
+    "demo": [
+        "damagemap demo",
+        "damagemap demo --out /tmp/demo --open",
+    ],
+}
+
+
+def setting_default(dotted: str) -> Any:
+    """The default of a setting (``section.key``), read from the settings dataclasses."""
+    section, _, key = dotted.partition(".")
+    return getattr(getattr(Settings(), section), key)
+
+
+def with_default(text: str, dotted: str) -> str:
+    """Help text that ends with the setting's name and its default, generated from config.py."""
+    value = setting_default(dotted)
+    shown = "none" if value is None else (f"{value:g}" if isinstance(value, float) else value)
+    return f"{text} [setting {dotted}, default: {shown}]"
+
+
+def _one_line(text: str) -> str:
+    """A message as one line (file names may hold newlines; GDAL messages often do)."""
+    return " ".join(text.split()) if "\n" in text or "\r" in text else text
+
+
+def open_work(
+    ctx: click.Context, out: Path, images_dir: Path | None = None, create: bool = True
+) -> WorkDir:
+    """OUT for this command: checked (:func:`damagemap.workdir.check_output_folder`) before
+    anything is written, then locked until the command ends, so two commands never share it."""
+    return ctx.with_resource(WorkDir.open(out, images_dir, create=create))
 
 
 class _Group(click.Group):
@@ -37,7 +112,15 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except DamagemapError as exc:
-            click.echo(f"damagemap: error: {exc}", err=True)
+            click.echo(f"damagemap: error: {_one_line(str(exc))}", err=True)
+            sys.exit(2)
+        except OSError as exc:
+            # Disk full, permission denied, read-only disk, ...: something the user can fix.
+            # Outputs are written atomically, so the previous files are intact.
+            message = describe_os_error(exc)
+            if message is None:
+                raise
+            click.echo(f"damagemap: error: {_one_line(message)}", err=True)
             sys.exit(2)
         except KeyboardInterrupt:
             click.echo("damagemap: interrupted; rerun the same command to resume", err=True)
@@ -78,6 +161,7 @@ def cli(
     """
     configure(verbose=verbose, quiet=quiet)
     ctx.ensure_object(dict)
+    ctx.obj["verbose"], ctx.obj["quiet"] = verbose, quiet
     ctx.obj["config_path"] = config_path
     ctx.obj["overrides"] = dict(parse_override(o) for o in overrides)
 
@@ -103,7 +187,7 @@ out_option = click.option(
     "--out",
     "out",
     required=True,
-    type=click.Path(file_okay=False, path_type=Path),
+    type=click.Path(path_type=Path),  # A file here is refused in one line (open_work).
     help="Output folder of the run (created; rerunning resumes).",
 )
 force_option = click.option(
@@ -139,7 +223,7 @@ def ingest(
     from damagemap import pipeline
 
     settings = load_settings(ctx)
-    work = WorkDir(out)
+    work = open_work(ctx, out, images_dir)
     result = pipeline.stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)
     echo_summary("ingest", result.summary)
 
@@ -147,20 +231,40 @@ def ingest(
 @cli.command()
 @images_argument
 @out_option
-@click.option("--mapper", type=click.Choice(["incremental", "global"]), help="COLMAP mapper.")
 @click.option(
-    "--gps-sigma", type=float, help="Horizontal GPS error, 1 sigma in metres (default 4)."
+    "--mapper",
+    type=click.Choice(["incremental", "global"]),
+    help=with_default("COLMAP mapper.", "georeference.mapper"),
+)
+@click.option(
+    "--gps-sigma",
+    type=float,
+    help=with_default(
+        "Horizontal GPS error, 1 sigma in metres.", "georeference.gps_sigma_horizontal_m"
+    ),
 )
 @click.option(
     "--min-inlier-ratio",
     type=float,
-    help="Keep photos with at least this homography inlier share (0.2).",
+    help=with_default(
+        "Keep photos with at least this homography inlier share.", "georeference.min_inlier_ratio"
+    ),
 )
 @click.option(
-    "--max-area", type=float, help="gamma_area: drop footprints larger than this many km2 (5)."
+    "--max-area",
+    type=float,
+    help=with_default(
+        "gamma_area: drop footprints larger than this many km2.",
+        "georeference.max_footprint_area_km2",
+    ),
 )
 @click.option(
-    "--max-aspect", type=float, help="gamma_aspect: drop footprints more elongated than this (4)."
+    "--max-aspect",
+    type=float,
+    help=with_default(
+        "gamma_aspect: drop footprints more elongated than this.",
+        "georeference.max_footprint_aspect",
+    ),
 )
 @click.option(
     "--horizon",
@@ -173,7 +277,12 @@ def ingest(
     help="DEM GeoTIFF (any CRS, heights in metres): footprints and damage polygons are ray-cast onto it.",
 )
 @click.option(
-    "--sift-size", type=int, help="SIFT on photos downscaled to this long side in pixels (1600)."
+    "--sift-size",
+    type=int,
+    help=with_default(
+        "SIFT on photos downscaled to this long side in pixels.",
+        "georeference.sift_max_image_size",
+    ),
 )
 @click.option(
     "--registration",
@@ -214,7 +323,7 @@ def georeference(
             "georeference.registration": registration,
         },
     )
-    work = WorkDir(out)
+    work = open_work(ctx, out, images_dir)
     pipeline.stage_ingest(work, images_dir, settings, None, "ingest" in force)
     result = pipeline.stage_georeference(work, images_dir, settings, "georeference" in force)
     echo_summary("georeference", result.summary)
@@ -231,9 +340,18 @@ def georeference(
     type=float,
     help="Decision threshold on the flood probability (default: the model's).",
 )
-@click.option("--long-side", type=int, help="Inference size: long side in pixels (448).")
+@click.option(
+    "--long-side",
+    type=int,
+    help=with_default("Inference size: long side in pixels.", "detect.long_side"),
+)
 @click.option(
     "--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to run the network."
+)
+@click.option(
+    "--method",
+    type=click.Choice(["cam", "segment"]),
+    help="cam (classifier + CAM, the paper's) or segment (pixel head); default: the model's.",
 )
 @force_option
 @click.pass_context
@@ -245,6 +363,7 @@ def detect(
     threshold: float | None,
     long_side: int | None,
     device: str | None,
+    method: str | None,
     force: tuple[str, ...],
 ) -> None:
     """Flood probability and CAM damage polygons per photo -> OUT/detections.json + masks/."""
@@ -257,10 +376,12 @@ def detect(
             "detect.threshold": threshold,
             "detect.long_side": long_side,
             "detect.device": device,
+            "detect.method": method,
         },
     )
-    work = WorkDir(out)
-    pipeline.stage_ingest(work, images_dir, settings, None, "ingest" in force)
+    work = open_work(ctx, out, images_dir)
+    # Classifying needs no position: photos without GPS are detected too.
+    pipeline.stage_ingest(work, images_dir, settings, None, "ingest" in force, require_gps=False)
     result = pipeline.stage_detect(work, images_dir, settings, None, "detect" in force)
     echo_summary("detect", result.summary)
 
@@ -296,6 +417,24 @@ def detect(
     type=click.Choice(["gpkg", "gdb"]),
     help="GIS output besides GeoJSON: gpkg (always written) and gdb (Esri FileGDB, OUT/damagemap.gdb). Repeatable.",
 )
+@click.option(
+    "--crs",
+    metavar="EPSG:XXXX",
+    help=with_default(
+        "CRS of the GeoPackage / FileGDB layers, e.g. EPSG:3452 (none = the local UTM zone;"
+        " GeoJSON stays WGS84).",
+        "localize.crs",
+    ),
+)
+@click.option(
+    "--basemap",
+    type=click.Path(exists=True, path_type=Path),
+    help=with_default(
+        "Offline basemap for map.html: an XYZ tile folder (Z/X/Y.png) or an .mbtiles file;"
+        " the tiles over the run are embedded in the page.",
+        "localize.basemap",
+    ),
+)
 @force_option
 @click.pass_context
 def run(
@@ -308,16 +447,27 @@ def run(
     reference: Path | None,
     boundary: Path | None,
     formats: tuple[str, ...],
+    crs: str | None,
+    basemap: Path | None,
     force: tuple[str, ...],
 ) -> None:
-    """The whole pipeline: ingest -> detect + georeference -> localize -> GIS outputs and map."""
+    """The whole pipeline: ingest -> detect + georeference -> localize -> GIS outputs, map.html
+    and report.pdf."""
     from damagemap import pipeline
 
     if model and detections:
         raise click.UsageError("give --model or --detections, not both")
     fmt = sorted({"gpkg", *formats}) if formats else None
-    settings = load_settings(ctx, **{"detect.model": model, "localize.formats": fmt})
-    work = WorkDir(out)
+    settings = load_settings(
+        ctx,
+        **{
+            "detect.model": model,
+            "localize.formats": fmt,
+            "localize.crs": crs,
+            "localize.basemap": str(basemap.resolve()) if basemap else None,
+        },
+    )
+    work = open_work(ctx, out, images_dir)
     results = pipeline.run_all(
         work, images_dir, settings, detections, ladi_metadata, reference, boundary, set(force)
     )
@@ -344,10 +494,44 @@ def evaluate(ctx: click.Context, out: Path, reference: Path, boundary: Path | No
     from damagemap import pipeline
 
     settings = load_settings(ctx)
-    work = WorkDir(out, create=False)
+    work = open_work(ctx, out, create=False)
     result = pipeline.stage_evaluate(work, settings, reference, boundary, force=True)
     pipeline.stage_report(work, settings, force=True)
     echo_summary("evaluate", result.summary)
+
+
+@cli.command("config")
+@click.option(
+    "--section",
+    type=click.Choice(["ingest", "georeference", "detect", "localize", "evaluate"]),
+    help="Print only this section.",
+)
+@click.pass_context
+def config_command(ctx: click.Context, section: str | None) -> None:
+    """Print the effective settings (defaults, then --config FILE, then --set) as TOML.
+
+    The output is a valid --config file; settings without a value (TOML has no null) are
+    listed as comments.
+    """
+    settings = load_settings(ctx)
+    click.echo(settings_toml(settings, section), nl=False)
+
+
+def settings_toml(settings: Settings, section: str | None = None) -> str:
+    """``settings`` as TOML, one table per section, unset (None) values as comments."""
+    import dataclasses
+
+    import tomli_w
+
+    chunks = []
+    for f in dataclasses.fields(settings):
+        if section is not None and f.name != section:
+            continue
+        values = dataclasses.asdict(getattr(settings, f.name))
+        body = tomli_w.dumps({k: v for k, v in values.items() if v is not None})
+        unset = "".join(f"# {k} = (unset)\n" for k, v in values.items() if v is None)
+        chunks.append(f"[{f.name}]\n{body}{unset}")
+    return "\n".join(chunks)
 
 
 # Commands defined beside the code they drive (each keeps its heavy imports inside the function).
@@ -363,7 +547,55 @@ for _module, _name in _REGISTERED_COMMANDS:
 # --- end command registry ---
 
 
+def _verbosity(ctx: click.Context, param: click.Parameter, value: bool) -> None:
+    """-v/-q given after the command: the same as before it."""
+    if not value or param.name is None:
+        return
+    obj = ctx.ensure_object(dict)
+    obj[param.name] = True
+    configure(verbose=bool(obj.get("verbose")), quiet=bool(obj.get("quiet")))
+
+
+def _finish_commands(group: click.Group) -> None:
+    """Every command: -v/-q accepted after it too, and examples at the end of its --help."""
+    for name, command in group.commands.items():
+        taken = {o for p in command.params for o in getattr(p, "opts", [])}
+        for opts, dest, text in (
+            (
+                ["-v", "--verbose"],
+                "verbose",
+                "Log details (debug level); same as before the command.",
+            ),
+            (["-q", "--quiet"], "quiet", "Only warnings and errors; no progress bars."),
+        ):
+            if not taken & set(opts):
+                command.params.append(
+                    click.Option(
+                        [*opts, dest],
+                        is_flag=True,
+                        expose_value=False,
+                        is_eager=True,
+                        callback=_verbosity,
+                        show_default=False,
+                        help=text,
+                    )
+                )
+        if not command.epilog and name in COMMAND_EXAMPLES:
+            command.epilog = "\b\nExamples:\n" + "\n".join(
+                f"  {line}" for line in COMMAND_EXAMPLES[name]
+            )
+
+
+_finish_commands(cli)
+
+
 def main() -> None:
+    import signal
+
+    # Past a file size limit (ulimit -f) a write fails with EFBIG, reported in one line,
+    # instead of the process being killed by SIGXFSZ with half a file.
+    if hasattr(signal, "SIGXFSZ"):
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     cli(prog_name="damagemap")
 
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import tomllib
 import types
 import typing
@@ -34,15 +35,35 @@ def _check(cond: bool, message: str) -> None:
 class IngestSettings:
     """Reading photos and their GPS tags."""
 
-    #: File extensions (case-insensitive) treated as photos.
-    extensions: list[str] = field(default_factory=lambda: [".jpg", ".jpeg", ".tif", ".tiff"])
-    #: Search sub-folders too.
+    #: File extensions (case-insensitive) treated as photos (EXIF is read from all of them,
+    #: from PNG's eXIf chunk too). Other files are listed with the status "ignored".
+    extensions: list[str] = field(
+        default_factory=lambda: [".jpg", ".jpeg", ".png", ".tif", ".tiff"]
+    )
+    #: Search sub-folders too (symbolic links to folders are followed, once).
     recursive: bool = True
     #: Skip photos whose bytes repeat an earlier photo (same SHA-256).
     skip_duplicates: bool = True
+    #: Largest photo (width x height, pixels) decoded; a bigger one is "unreadable". The
+    #: default admits 100-megapixel aerial frames; it is also Pillow's decompression-bomb
+    #: limit while ingest reads (Pillow refuses to open twice it).
+    max_pixels: int = 150_000_000
+    #: A photo smaller than this many bytes per megapixel its header claims is "unreadable"
+    #: (a damaged or forged header: a 3.7 KB JPEG claiming 12000 x 12000 would make detect
+    #: allocate 1.1 GB). Even a blank frame needs more: ~4000 B/MP as JPEG, ~1300 as 8-bit
+    #: PNG, ~130 as 1-bit PNG.
+    min_bytes_per_megapixel: float = 100.0
 
     def __post_init__(self) -> None:
         _check(len(self.extensions) > 0, "ingest.extensions must not be empty")
+        _check(
+            isinstance(self.max_pixels, int) and self.max_pixels >= 1,
+            "ingest.max_pixels must be a positive number of pixels",
+        )
+        _check(
+            math.isfinite(self.min_bytes_per_megapixel) and self.min_bytes_per_megapixel >= 0,
+            "ingest.min_bytes_per_megapixel must be a finite number >= 0",
+        )
         # A leading dot keeps the scan and the stage key's folder signature in agreement.
         _check(
             all(len(e) > 1 and e.startswith(".") for e in self.extensions),
@@ -54,27 +75,58 @@ class IngestSettings:
 class GeoreferenceSettings:
     """Structure from motion with GPS priors, the upright ground plane and homographies."""
 
-    #: Photos are downscaled so their long side is at most this many pixels for SIFT.
-    sift_max_image_size: int = 1600
+    #: Photos are downscaled so their long side is at most this many pixels for SIFT
+    #: (1600 before issue 12: 8x the extraction time for the same registrations).
+    sift_max_image_size: int = 1024
     #: Maximum SIFT features per photo.
-    sift_max_num_features: int = 8192
-    #: Pair each photo with this many following photos in capture order.
-    sequential_overlap: int = 8
-    #: GPS pairing radius = factor x (altitude above ground x tan(half field of view) + ground range
-    #: of an oblique view); oblique photos see far, so a fixed 100-150 m radius misses pairs.
-    gps_radius_factor: float = 1.5
-    #: Never pair photos farther apart than this (metres), whatever the altitude.
+    sift_max_num_features: int = 4096
+    #: SIFT's first octave: -1 upsamples the photo 2x first (COLMAP's default, ~4x slower),
+    #: 0 starts at the photo's own resolution.
+    sift_first_octave: int = 0
+    #: SIFT peak (contrast) threshold; below COLMAP's 0.0067 so low-texture photos (fields,
+    #: water) keep enough keypoints at octave 0 (a seneca photo went 891 -> 3727).
+    sift_peak_threshold: float = 0.003
+    #: Pair each photo with this many following photos in capture order (these pairs also
+    #: measure how far each photo sees, which sets the GPS pairing radius).
+    sequential_overlap: int = 3
+    #: GPS pairing radius = factor x (view range of one photo + of the other), where a view
+    #: range is the 90th-percentile distance to the ground it sees, measured on the
+    #: capture-order pairs (no ground elevation needed): farther apart, they cannot overlap.
+    gps_radius_factor: float = 1.0
+    #: Never pair photos farther apart than this (metres), whatever the view range.
     gps_radius_max_m: float = 3000.0
-    #: At most this many GPS neighbours per photo.
-    gps_max_neighbors: int = 20
+    #: GPS neighbours per photo, best estimated view overlap first (besides capture order).
+    gps_max_neighbors: int = 5
+    #: A photo with fewer verified pairs than this after the first two rounds gets ...
+    pair_min_verified: int = 3
+    #: ... this many more candidate pairs (the next best by view overlap).
+    pair_extra_neighbors: int = 6
     #: Assumed horizontal / vertical GPS error (1 sigma, metres) for the position priors.
     gps_sigma_horizontal_m: float = 4.0
     gps_sigma_vertical_m: float = 8.0
     #: Ground height (metres, same datum as the EXIF altitude) when neither SfM nor a DEM gives it;
-    #: None = estimate from the reconstruction.
+    #: None = estimate from the reconstruction. Pairing uses it only when no capture-order
+    #: pair could measure the view range (else it assumes 150 m above the ground).
     ground_elevation_m: float | None = None
     #: "incremental" (COLMAP's default, robust) or "global" (GLOMAP-style, faster on long flights).
     mapper: Literal["incremental", "global"] = "incremental"
+    #: Incremental mapper: a global bundle adjustment runs when the model grew by this ratio
+    #: in photos or points since the last one (COLMAP's default 1.1: many more global BAs).
+    mapper_ba_ratio: float = 1.4
+    #: Iterations of each global bundle adjustment (-1 = until converged, COLMAP's default).
+    mapper_ba_max_iterations: int = 30
+    #: Retriangulate-and-adjust rounds of each global bundle adjustment (COLMAP: 5).
+    mapper_ba_max_refinements: int = 2
+    #: Global BA skips 3D points that add no coverage (COLMAP's option; off by default there).
+    mapper_ignore_redundant_points: bool = True
+    #: Flights with more usable photos than this are cut into tiles by GPS, each its own SfM
+    #: with GPS priors (georegistered on its own, no merge), each photo kept from the tile
+    #: where it is most central. 0 = never tile.
+    tile_min_photos: int = 400
+    #: Photos per tile core (the photos a tile owns), before the overlap is added.
+    tile_size: int = 180
+    #: Each tile also takes the nearest photos outside its core, this share of the core.
+    tile_overlap: float = 0.25
     #: A track is near-collinear when the ratio of the 2nd to 1st principal axis of the GPS
     #: positions is below this; then the roll about the flight line is fixed by the ground plane.
     collinearity_ratio: float = 0.1
@@ -122,6 +174,23 @@ class GeoreferenceSettings:
     def __post_init__(self) -> None:
         _check(self.sift_max_image_size >= 200, "georeference.sift_max_image_size must be >= 200")
         _check(self.min_model_size >= 2, "georeference.min_model_size must be >= 2")
+        _check(self.sift_first_octave in (-1, 0, 1), "georeference.sift_first_octave: -1, 0 or 1")
+        _check(self.sift_peak_threshold > 0, "georeference.sift_peak_threshold must be > 0")
+        _check(self.sift_max_num_features >= 100, "georeference.sift_max_num_features >= 100")
+        _check(self.sequential_overlap >= 1, "georeference.sequential_overlap must be >= 1")
+        _check(self.gps_max_neighbors >= 0, "georeference.gps_max_neighbors must be >= 0")
+        _check(self.gps_radius_factor > 0, "georeference.gps_radius_factor must be > 0")
+        _check(self.pair_min_verified >= 0, "georeference.pair_min_verified must be >= 0")
+        _check(self.pair_extra_neighbors >= 0, "georeference.pair_extra_neighbors must be >= 0")
+        _check(self.mapper_ba_ratio >= 1.0, "georeference.mapper_ba_ratio must be >= 1")
+        _check(
+            self.mapper_ba_max_iterations == -1 or self.mapper_ba_max_iterations >= 1,
+            "georeference.mapper_ba_max_iterations must be -1 or >= 1",
+        )
+        _check(self.mapper_ba_max_refinements >= 1, "georeference.mapper_ba_max_refinements >= 1")
+        _check(self.tile_min_photos >= 0, "georeference.tile_min_photos must be >= 0")
+        _check(self.tile_size >= 4, "georeference.tile_size must be >= 4")
+        _check(0.0 <= self.tile_overlap < 1.0, "georeference.tile_overlap must be in [0, 1)")
         _check(
             self.registration in ("upright", "plain"), "georeference.registration: upright|plain"
         )
@@ -162,6 +231,16 @@ class DetectSettings:
     batch_size: int = 4
     #: Probability above which a photo counts as damaged; None = the model's own threshold.
     threshold: float | None = None
+    #: "cam" (classifier + class activation map, the paper's), "segment" (a pixel head trained
+    #: on masks) or None = the method the model file records. With model = "default" it picks
+    #: the shipped model of that method.
+    method: str | None = None
+    #: segment: a pixel is damage when its flood probability is >= this (in a photo judged
+    #: damaged); None = the model's own, chosen on its validation photos.
+    pixel_threshold: float | None = None
+    #: segment: inference long side (pixels); None = the size the model was trained and
+    #: calibrated at (its input_size). ``long_side`` applies to CAM models.
+    segment_long_side: int | None = None
     #: CAM threshold: pixels with M_c >= this are damage (the paper uses 0).
     cam_threshold: float = 0.0
     #: Polygons smaller than this share of the photo area are specks and dropped.
@@ -175,8 +254,42 @@ class DetectSettings:
     #: CPU threads for the network; 0 = the cores other processes leave idle (1 on a busy
     #: machine, where torch's threads would spin-wait on each other and run slower).
     num_threads: int = 0
+    #: CAM output stride (input pixels per CAM cell): 32 (the network as trained), 16 or 8
+    #: (the last stage(s) dilated instead of strided, same weights: 2x / 4x finer grids).
+    cam_output_stride: int = 32
+    #: Scales of the inference size averaged into the CAM (e.g. [0.75, 1.0, 1.25]); the
+    #: probability is then the softmax of the passes' mean logits.
+    cam_scales: list[float] = field(default_factory=lambda: [1.0])
+    #: Also run each photo mirrored left-right and average the (un-mirrored) CAMs.
+    cam_flip: bool = False
+    #: Refinement of the CAM before thresholding: "none", "superpixel" (mean score within
+    #: each scikit-image SLIC superpixel) or "crf" (dense CRF, needs pydensecrf2).
+    cam_refine: str = "none"
+    #: Number of SLIC superpixels per photo (at inference size) for cam_refine = superpixel.
+    cam_superpixels: int = 300
 
     def __post_init__(self) -> None:
+        _check(
+            self.cam_output_stride in (8, 16, 32), "detect.cam_output_stride must be 32, 16 or 8"
+        )
+        _check(
+            len(self.cam_scales) > 0
+            and all(
+                isinstance(v, int | float) and not isinstance(v, bool) and 0.25 <= v <= 4.0
+                for v in self.cam_scales
+            ),
+            "detect.cam_scales must be a non-empty list of numbers in [0.25, 4]",
+        )
+        _check(
+            len(set(self.cam_scales)) == len(self.cam_scales),
+            "detect.cam_scales must not repeat a scale",
+        )
+        _check(isinstance(self.cam_flip, bool), "detect.cam_flip must be true or false")
+        _check(
+            self.cam_refine in ("none", "superpixel", "crf"),
+            "detect.cam_refine must be none, superpixel or crf",
+        )
+        _check(self.cam_superpixels >= 2, "detect.cam_superpixels must be >= 2")
         _check(self.long_side >= 64, "detect.long_side must be >= 64")
         _check(self.batch_size >= 1, "detect.batch_size must be >= 1")
         _check(
@@ -184,6 +297,21 @@ class DetectSettings:
             "detect.threshold must be in [0, 1]",
         )
         _check(self.device in ("auto", "cpu", "cuda"), "detect.device must be auto, cpu or cuda")
+        _check(
+            self.method in (None, "cam", "segment"), "detect.method must be cam or segment"
+        )
+        _check(
+            self.pixel_threshold is None
+            or (
+                isinstance(self.pixel_threshold, int | float)
+                and 0.0 <= self.pixel_threshold <= 1.0
+            ),
+            "detect.pixel_threshold must be in [0, 1]",
+        )
+        _check(
+            self.segment_long_side is None or self.segment_long_side >= 64,
+            "detect.segment_long_side must be >= 64",
+        )
         _check(self.num_threads >= 0, "detect.num_threads must be >= 0")
         _check(self.min_polygon_area_fraction >= 0, "detect.min_polygon_area_fraction must be >= 0")
         _check(self.simplify_tolerance_px >= 0, "detect.simplify_tolerance_px must be >= 0")
@@ -200,6 +328,27 @@ class LocalizeSettings:
     #: GIS formats besides GeoJSON: "gpkg" (always written, the public contract) and "gdb"
     #: (an Esri FileGDB via GDAL's OpenFileGDB driver, as FEMA asks for; `run --format gdb`).
     formats: list[str] = field(default_factory=lambda: ["gpkg"])
+    #: Snapping grid (metres) of the planar overlay of (b) and (c): every vertex is rounded
+    #: to it, which removes the float noise that cuts hair-thin faces between edges that are
+    #: the same line (footprints arrive as GeoJSON rounded to about 1 cm).
+    grid_size_m: float = 0.01
+    #: Smallest piece (m2) of the damage and footprint-damage layers. A connected piece of a
+    #: region below it joins the neighbouring piece it shares the longest border with (and
+    #: takes its votes); tiny pieces that touch only each other are merged together first and
+    #: dropped when the merged piece is still below it and touches no other damage. Holes below
+    #: it are filled. 25 m2 (5 m x 5 m) is under the ground resolution that matters for oblique
+    #: photos from 300-500 m and the 4 m GPS error; 0 keeps every face of the overlay.
+    min_region_area_m2: float = 25.0
+    #: CRS of the GIS outputs (GeoPackage, FileGDB), e.g. "EPSG:3452" (Louisiana South ftUS);
+    #: None = the run's local UTM zone. GeoJSON stays WGS84 (RFC 7946) and every computation
+    #: (areas, votes, metrics) stays in the UTM zone whatever this says.
+    crs: str | None = None
+    #: Offline basemap for map.html: a folder of XYZ tiles (``Z/X/Y.png`` or ``.jpg``) or an
+    #: ``.mbtiles`` file (SQLite). The tiles that cover the run's extent are embedded in the
+    #: page as data: URIs, so it stays one self-contained file. None = no basemap tiles.
+    basemap: str | None = None
+    #: Most basemap tiles embedded (the deepest zoom that fits is chosen per run).
+    basemap_max_tiles: int = 300
 
     def __post_init__(self) -> None:
         _check(all(k >= 1 for k in self.votes_levels), "localize.votes_levels must be >= 1")
@@ -207,6 +356,19 @@ class LocalizeSettings:
             all(f in ("gpkg", "gdb") for f in self.formats),
             "localize.formats may only contain gpkg and gdb",
         )
+        _check(self.grid_size_m > 0, "localize.grid_size_m must be > 0")
+        _check(self.min_region_area_m2 >= 0, "localize.min_region_area_m2 must be >= 0")
+        _check(self.basemap_max_tiles >= 1, "localize.basemap_max_tiles must be >= 1")
+        if self.crs is not None:
+            from pyproj import CRS
+            from pyproj.exceptions import CRSError
+
+            try:
+                CRS.from_user_input(self.crs)
+            except CRSError:
+                raise ConfigError(
+                    f"localize.crs: unknown CRS {self.crs!r} (expected e.g. EPSG:3452)"
+                ) from None
 
 
 @dataclass
@@ -217,8 +379,13 @@ class EvaluateSettings:
     grid_aspect: list[float] = field(default_factory=lambda: [2.0, 3.0, 4.0, 5.0])
     #: Also score the regions seen as damage by at least k photos, for each k here.
     votes_levels: list[int] = field(default_factory=lambda: [2, 3])
+    #: A reference that overlaps nothing the photos see and lies farther than this (km) from
+    #: the photos' GPS points and footprints is flagged as a likely CRS mistake (warning,
+    #: ``evaluation.json`` ``reference.likely_crs_mistake``); the scores are still written.
+    far_reference_km: float = 50.0
 
     def __post_init__(self) -> None:
+        _check(self.far_reference_km > 0, "evaluate.far_reference_km must be > 0")
         _check(len(self.grid_area_km2) > 0, "evaluate.grid_area_km2 must not be empty")
         _check(len(self.grid_aspect) > 0, "evaluate.grid_aspect must not be empty")
         _check(all(a > 0 for a in self.grid_area_km2), "evaluate.grid_area_km2 must be > 0")
@@ -245,12 +412,24 @@ class Settings:
         data: dict[str, Any] = {}
         if toml_path is not None:
             path = Path(toml_path)
+            if path.exists() and not path.is_file() and not path.is_dir():  # a FIFO would block
+                raise ConfigError(f"settings file {path} is not a regular file")
             try:
-                data = tomllib.loads(path.read_text(encoding="utf-8"))
+                data = tomllib.loads(path.read_bytes().decode("utf-8"))
             except FileNotFoundError:
                 raise ConfigError(f"settings file not found: {path}") from None
+            except IsADirectoryError:
+                raise ConfigError(f"settings file {path} is a folder, not a TOML file") from None
+            except PermissionError:
+                raise ConfigError(f"settings file {path}: permission denied") from None
+            except UnicodeDecodeError as exc:
+                raise ConfigError(
+                    f"settings file {path} is not UTF-8 text (byte {exc.start}): TOML must be UTF-8"
+                ) from None
             except tomllib.TOMLDecodeError as exc:
                 raise ConfigError(f"invalid TOML in {path}: {exc}") from None
+            except RecursionError:
+                raise ConfigError(f"invalid TOML in {path}: nested too deeply") from None
         for dotted, value in (overrides or {}).items():
             section, _, key = dotted.partition(".")
             if not key:
@@ -346,6 +525,8 @@ def _coerce(value: Any, hint: Any, name: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{name} must be a number, got {value!r}")
+        if math.isnan(value):  # NaN passes no comparison: a filter set to it would never act
+            raise ConfigError(f"{name} must be a number, got nan")
         return float(value)
     if hint is int:
         if isinstance(value, bool) or not isinstance(value, int):

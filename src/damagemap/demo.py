@@ -16,8 +16,13 @@
    for detection), so two fresh demos give the same model and the same numbers. A time
    budget far above the expected 1-2 minutes remains only as a safety cap; when it cuts
    training short the demo says so loudly (the result then depends on the machine's speed).
+   With ``--method segment`` (the default) it also trains the segmentation detector
+   (:mod:`damagemap.classify.segment`) on the same photos and their truth masks, with its
+   photo and pixel thresholds chosen on the flight's validation photos.
 3. Runs the pipeline (``damagemap run``) on the survey photos and evaluates it against the
-   survey's simulated flood extent inside its boundary.
+   survey's simulated flood extent inside its boundary: with ``segment`` first with the CAM
+   classifier (the paper's SfM + CAM estimate, printed too), then with the segmenter (only
+   detect, localize, evaluate and report rerun; the georeference is reused).
 4. Prints a summary and the map's path; ``--open`` opens the map in a browser.
 
 Everything lands under ``--out`` (default ``demo-out``); rerunning resumes: finished flights,
@@ -69,6 +74,9 @@ DEMO_THREADS = 1
 #: 10 epochs on one busy core), so it never decides the number of epochs in a normal run.
 DEMO_TRAIN_CAP_S = 1800.0
 
+#: Epochs of the demo's segmentation training (fixed: reproducible).
+DEMO_SEGMENT_EPOCHS = 12
+
 
 class DemoLayout:
     """Where the demo keeps its parts under ``--out``."""
@@ -87,6 +95,10 @@ class DemoLayout:
     @property
     def model(self) -> Path:
         return self.root / "model" / "demo_classifier.safetensors"
+
+    @property
+    def segment_model(self) -> Path:
+        return self.root / "model" / "demo_segment.safetensors"
 
     @property
     def run(self) -> Path:
@@ -134,7 +146,8 @@ def _base_model(name: str) -> tuple[str, str]:
 
     if name == "imagenet":
         return "imagenet", "ImageNet EfficientNet-Lite0"
-    path = detect.resolve_model_path("default")  # raises a clear error when not installed
+    # The shipped CAM classifier (raises a clear error when not installed).
+    path = detect.resolve_model_path("default", "cam")
     return str(path), f"the default model {path.name}"
 
 
@@ -202,6 +215,62 @@ def _train(layout: DemoLayout, budget_s: float, epochs: int, base_model: str) ->
         "base": base,
         "photos": len(dataset.samples),
         "classes": counts,
+        "seconds": round(result.seconds, 1),
+        "epochs_run": result.epochs_run,
+        "stopped_by": result.stopped_by,
+        "metrics": result.metrics,
+    }
+    write_json_atomic(stamp, {"key": key, "result": summary})
+    return {**summary, "cached": False}
+
+
+def _train_segment(layout: DemoLayout, budget_s: float) -> dict[str, Any]:
+    """Train the segmentation detector on the training flight's truth masks (cached)."""
+    import json
+
+    from damagemap.classify.datasets import load_simulated
+    from damagemap.classify.segment import train_segmenter
+    from damagemap.classify.train import TrainSettings
+    from damagemap.progress import log
+    from damagemap.workdir import write_json_atomic
+
+    settings = TrainSettings(
+        method="segment",
+        pretrained="imagenet",
+        input_size=256,
+        epochs=DEMO_SEGMENT_EPOCHS,
+        batch_size=8,
+        lr=2e-3,
+        frozen_blocks=6,
+        patience=DEMO_SEGMENT_EPOCHS,
+        vflip=False,
+        rotate90=False,
+        time_budget_s=budget_s,
+        num_threads=DEMO_THREADS,
+        deterministic=True,
+        val_fraction=0.15,
+        test_fraction=0.15,
+    )
+    stamp = layout.segment_model.with_suffix(".demo.json")
+    from damagemap.classify.segment import MIN_PIXEL_RECALL
+
+    key = {
+        "settings": settings.key(),
+        "training": _stamp_key(layout.training),
+        "calibration": f"precision at recall >= {MIN_PIXEL_RECALL}",
+    }
+    if layout.segment_model.is_file() and stamp.is_file():
+        previous = json.loads(stamp.read_text(encoding="utf-8"))
+        if previous.get("key") == key:
+            log.info("demo: segmenter already trained (%s)", layout.segment_model)
+            return {**previous["result"], "cached": True}
+    dataset = load_simulated(layout.training)
+    log.info("demo: training the segmentation detector on %d photos ...", len(dataset.samples))
+    layout.segment_model.parent.mkdir(parents=True, exist_ok=True)
+    result = train_segmenter(dataset, settings, layout.segment_model)
+    summary = {
+        "base": "ImageNet EfficientNet-Lite0 + LR-ASPP",
+        "photos": len(dataset.samples),
         "seconds": round(result.seconds, 1),
         "epochs_run": result.epochs_run,
         "stopped_by": result.stopped_by,
@@ -294,6 +363,7 @@ def run_demo(
     epochs: int = 10,
     force: bool = False,
     base_model: str = "imagenet",
+    method: str = "segment",
 ) -> dict[str, Any]:
     """Simulate, fine-tune, run, evaluate; returns the summary that ``demo`` prints."""
     import shutil
@@ -321,6 +391,11 @@ def run_demo(
     t = time.perf_counter()
     training = _train(layout, train_budget_s, epochs, base_model)
     timings["train"] = round(time.perf_counter() - t, 1)
+    segmenter: dict[str, Any] | None = None
+    if method == "segment":
+        t = time.perf_counter()
+        segmenter = _train_segment(layout, train_budget_s)
+        timings["train_segment"] = round(time.perf_counter() - t, 1)
 
     # 4096 SIFT features instead of 8192: on these 1200 px photos the georeference is as
     # accurate (camera error median 1.4 vs 1.9 m, footprint IoU 0.99 both) and SfM takes
@@ -345,6 +420,27 @@ def run_demo(
     timings["run"] = round(time.perf_counter() - t, 1)
     for r in results:
         timings[f"run.{r.stage}"] = round(r.seconds, 1)
+    cam_metrics: dict[str, Any] | None = None
+    if method == "segment":
+        # The paper's SfM + CAM estimate of this run, then the same run with the segmenter:
+        # only detect and the stages after it rerun (the georeference is cached).
+        cam_metrics = (run_summary(load_outputs(work)).get("metrics") or {}).get("cam")
+        settings = Settings.load(
+            overrides={
+                "detect.model": str(layout.segment_model),
+                "georeference.sift_max_num_features": DEMO_SIFT_FEATURES,
+                "detect.num_threads": DEMO_THREADS,
+            }
+        )
+        t = time.perf_counter()
+        results = pipeline.run_all(
+            work,
+            layout.survey / "images",
+            settings,
+            reference=layout.survey / "truth" / "flood.geojson",
+            boundary=layout.survey / "truth" / "boundary.geojson",
+        )
+        timings["run_segment"] = round(time.perf_counter() - t, 1)
 
     outputs = load_outputs(work)
     summary = run_summary(outputs)
@@ -364,6 +460,9 @@ def run_demo(
         "reasons": reasons,
         "georeference_error": georef_error,
         "classifier": training,
+        "method": method,
+        "segmenter": segmenter,
+        "cam_estimate": cam_metrics,
         "simulation": sims,
         "timings_s": {**timings, "total": total},
     }
@@ -398,13 +497,26 @@ def print_summary(result: dict[str, Any]) -> None:
             "(raise --train-budget)",
             err=True,
         )
+    seg = result.get("segmenter")
+    if seg:
+        trained = (
+            "reused"
+            if seg.get("cached")
+            else f"{seg.get('seconds')} s, {seg.get('epochs_run')} epochs"
+        )
+        click.echo(
+            f"  segmenter: {seg.get('base')} trained on {seg.get('photos')} simulated photos ({trained})"
+        )
     click.echo("  estimate                          precision  recall    IoU")
-    for key, label in (
-        ("gps", "(a) GPS tags"),
-        ("footprints", "(b) footprints (SfM + binary)"),
-        ("cam", "(c) SfM + CAM"),
-    ):
-        m = metrics.get(key, {})
+    is_segment = result.get("method") == "segment"
+    rows: list[tuple[str, str, dict[str, Any]]] = [
+        ("gps", "(a) GPS tags", metrics.get("gps", {})),
+        ("footprints", "(b) footprints (SfM + binary)", metrics.get("footprints", {})),
+        ("cam", "(c) SfM + segment" if is_segment else "(c) SfM + CAM", metrics.get("cam", {})),
+    ]
+    if is_segment:
+        rows.append(("cam_paper", "    SfM + CAM (the paper's)", result.get("cam_estimate") or {}))
+    for key, label, m in rows:
         click.echo(
             f"  {label:<32}  {_pct(m.get('precision'))}     {_pct(m.get('recall'))}   {_pct(m.get('iou'))}"
         )
@@ -450,9 +562,23 @@ def print_summary(result: dict[str, Any]) -> None:
     show_default=True,
     help="Start fine-tuning from ImageNet weights or from the shipped FloodNet model.",
 )
+@click.option(
+    "--method",
+    type=click.Choice(["cam", "segment"]),
+    default="segment",
+    show_default=True,
+    help="Damage pixels from the segmentation detector (and the paper's CAM, printed too) or "
+    "from the CAM only.",
+)
 @click.option("--force", is_flag=True, help="Start from scratch (re-simulate, retrain, rerun).")
 def demo_command(
-    out: Path, open_map: bool, train_budget: float, epochs: int, base_model: str, force: bool
+    out: Path,
+    open_map: bool,
+    train_budget: float,
+    epochs: int,
+    base_model: str,
+    method: str,
+    force: bool,
 ) -> None:
     """The whole method on simulated flights: simulate, fine-tune, run, evaluate, map.
 
@@ -460,7 +586,13 @@ def demo_command(
     """
     if train_budget <= 0 or epochs < 1:
         raise click.UsageError("--train-budget must be > 0 and --epochs >= 1")
-    result = run_demo(out, train_budget, epochs, force, base_model)
+    from damagemap.workdir import LOCK_NAME, check_output_folder, folder_lock
+
+    # Same rules as a run's OUT: no foreign non-empty folder, one command at a time.
+    demo_parts = ("demo.json", "training-flight", "survey-flight", LOCK_NAME)
+    check_output_folder(out, markers=demo_parts, what="a damagemap demo folder")
+    with folder_lock(out):
+        result = run_demo(out, train_budget, epochs, force, base_model, method)
     print_summary(result)
     if open_map:
         import webbrowser

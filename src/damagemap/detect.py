@@ -28,12 +28,18 @@ import numpy as np
 from damagemap import cam as camlib
 from damagemap.config import DetectSettings
 from damagemap.errors import InputError
-from damagemap.ingest import PhotoRecord, usable_photos
+from damagemap.ingest import PhotoRecord, classifiable_photos, usable_photos
 from damagemap.progress import log, track
 from damagemap.workdir import WorkDir
 
-#: File name of the shipped default model inside ``damagemap/models/``.
-DEFAULT_MODEL = "floodnet_efficientnet_lite0.safetensors"
+#: The shipped model of each method inside ``damagemap/models/``.
+DEFAULT_MODELS = {
+    "cam": "floodnet_efficientnet_lite0.safetensors",
+    "segment": "floodnet_segment_lite0.safetensors",
+}
+#: File name of the shipped default model: the method that measured best on the validation
+#: photos (``benchmarks/damage_pixels.py``, see models/MODEL_CARD.md).
+DEFAULT_MODEL = DEFAULT_MODELS["segment"]
 PIXEL_CONVENTION = (
     "pixels of the stored image without EXIF orientation applied; x right, y down, origin at "
     "the top-left corner; pixel (col, row) covers [col, col+1) x [row, row+1)"
@@ -44,13 +50,14 @@ def models_dir() -> Path:
     return Path(__file__).resolve().parent / "models"
 
 
-def resolve_model_path(name: str) -> Path:
-    """``"default"`` -> the shipped FloodNet model; otherwise a model file path.
+def resolve_model_path(name: str, method: str | None = None) -> Path:
+    """``"default"`` -> the shipped FloodNet model (of ``method`` when given); otherwise a
+    model file path.
 
     ``NAME``, ``NAME.json`` and ``NAME.safetensors`` all name the same model.
     """
     if name == "default":
-        path = models_dir() / DEFAULT_MODEL
+        path = models_dir() / (DEFAULT_MODELS[method] if method else DEFAULT_MODEL)
         if not path.is_file():
             raise InputError(
                 f"the shipped default model {path} is missing; reinstall damagemap or pass --model "
@@ -71,7 +78,7 @@ def _check_unique_stems(photos: list[PhotoRecord]) -> None:
     """masks/STEM.png must not collide for two photos in different sub-folders."""
     seen: dict[str, str] = {}
     for p in photos:
-        stem = Path(p.image).stem
+        stem = WorkDir.mask_name(p.image)[: -len(".png")]  # Unique by construction (ingest).
         if stem in seen:
             raise InputError(
                 f"photos {seen[stem]} and {p.image} share the name {stem!r}; their masks/{stem}.png "
@@ -119,20 +126,30 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
     from damagemap.pipeline import file_digest
 
     images_dir = Path(images_dir)
-    photos = usable_photos(work)
+    # Classifying needs no position: photos without GPS are detected too.
+    photos = classifiable_photos(work)
     _check_unique_stems(photos)
     # Float reductions (so probabilities in their last bits) depend on the thread count:
     # it is recorded in detections.json; set detect.num_threads for reproducible runs.
     threads = choose_threads(settings.num_threads)
     torch.set_num_threads(threads)
     device = resolve_device(settings.device)
-    model_path = resolve_model_path(settings.model)
+    model_path = resolve_model_path(settings.model, settings.method)
     model, meta = load_model(model_path, device)
+    if settings.method is not None and settings.method != meta.method:
+        raise InputError(
+            f"model {model_path.name} is a {meta.method} model; detect.method {settings.method} "
+            f"needs a {settings.method} model (or leave the method to the model file)"
+        )
     threshold = meta.threshold if settings.threshold is None else settings.threshold
-    w_cam, b_cam = camlib.cam_weights(
-        model.head.weight.detach().cpu().numpy(),
-        model.head.bias.detach().cpu().numpy(),
-        meta.positive_index,
+    pixel_threshold = (
+        meta.pixel_threshold if settings.pixel_threshold is None else settings.pixel_threshold
+    )
+    # A segment model runs at the size it was calibrated at unless told otherwise.
+    long_side = (
+        (settings.segment_long_side or meta.input_size)
+        if meta.method == "segment"
+        else settings.long_side
     )
 
     # Full-resolution sizes first (cheap header reads), then batches of equal inference size.
@@ -154,12 +171,12 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
         jobs.append((p, path, w, h))
     batches: list[list[tuple[PhotoRecord, Path, int, int]]] = []
     for job in jobs:
-        size = _inference_size(job[2], job[3], settings.long_side)
+        size = _inference_size(job[2], job[3], long_side)
         last = batches[-1] if batches else None
         if (
             last
             and len(last) < settings.batch_size
-            and _inference_size(last[0][2], last[0][3], settings.long_side) == size
+            and _inference_size(last[0][2], last[0][3], long_side) == size
         ):
             last.append(job)
         else:
@@ -169,10 +186,10 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
     n_polygons = 0
     with torch.no_grad():
         for batch in track(batches, "detect", total=len(batches), unit="batch"):
-            size = _inference_size(batch[0][2], batch[0][3], settings.long_side)
+            size = _inference_size(batch[0][2], batch[0][3], long_side)
             imgs = []
             for _, path, _, _ in batch:
-                img = load_rgb(path, settings.long_side)
+                img = load_rgb(path, long_side)
                 if (img.shape[2], img.shape[1]) != size:
                     img = (
                         torch.nn.functional.interpolate(
@@ -187,12 +204,16 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
                     )
                 imgs.append(img)
             x = torch.stack(imgs).to(device)
-            logits, feats = model.forward_with_features(x)
-            probs = torch.softmax(logits.float(), dim=1)[:, meta.positive_index].cpu().numpy()
-            feats_np = feats.float().cpu().numpy()
+            if meta.method == "segment":
+                n_polygons += _segment_batch(
+                    work, model, meta, x, imgs, batch, settings, threshold, pixel_threshold, entries
+                )
+                continue
+            # Stride, scales, flip and refinement per detect.cam_* (defaults: the paper's CAM).
+            scores = camlib.cam_score_maps(model, x, settings, meta.positive_index)
             for i, (rec, _path, w, h) in enumerate(batch):
-                cam = camlib.class_activation_map(feats_np[i], w_cam)
-                prob = float(probs[i])
+                cam = scores[i].score_map
+                prob = scores[i].probability
                 if not math.isfinite(prob):
                     raise InputError(f"{rec.image}: the model returned a non-finite probability")
                 is_damage = prob >= threshold
@@ -224,8 +245,8 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
                         "polygons": [p.to_json() for p in polys],
                         # Extra, informative fields (not part of the contract): the CAM grid
                         # size and the logit difference the CAM decomposes.
-                        "cam_grid": [int(cam.shape[1]), int(cam.shape[0])],
-                        "logit": round(float(cam.mean() + b_cam), 6),
+                        "cam_grid": list(scores[i].grid),
+                        "logit": round(scores[i].logit, 6),
                     }
                 )
     _clear_stale(work.masks_dir, {work.mask_png(p.image).name for p in photos}, ".png")
@@ -235,12 +256,29 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
         "name": model_path.name,
         "path": str(model_path),
         "sha256": file_digest(model_path),
+        "method": meta.method,
         "backbone": meta.backbone,
         "classes": meta.classes,
         "positive_class": meta.classes[meta.positive_index],
         "threshold": threshold,
         "cam_threshold": settings.cam_threshold,
-        "long_side": settings.long_side,
+        "cam": {
+            "output_stride": settings.cam_output_stride,
+            "scales": settings.cam_scales,
+            "flip": settings.cam_flip,
+            "refine": settings.cam_refine,
+        },
+        **(
+            {
+                "pixel_threshold": pixel_threshold,
+                "photo_score": meta.photo_score,
+                "photo_quantile": meta.photo_quantile,
+                "decoder": meta.decoder,
+            }
+            if meta.method == "segment"
+            else {}
+        ),
+        "long_side": long_side,
         "device": str(device),
         "num_threads": threads,
         "version": meta.version,
@@ -258,6 +296,67 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
         "model": model_path.name,
         "threshold": threshold,
     }
+
+
+def _segment_batch(
+    work: WorkDir,
+    model: Any,
+    meta: Any,
+    x: Any,
+    imgs: list[Any],
+    batch: list[tuple[PhotoRecord, Path, int, int]],
+    settings: DetectSettings,
+    threshold: float,
+    pixel_threshold: float,
+    entries: list[dict[str, Any]],
+) -> int:
+    """The segment method on one batch: pixel probabilities -> photo probability -> mask ->
+    polygons (the same tracing as CAM), masks/ and cam/ overlays (the probability map minus
+    the pixel threshold as heat map: red = flood). Appends to ``entries``; returns the
+    number of polygons."""
+    from damagemap.classify.segment import photo_probability
+
+    probs, heads = model.predict(x)
+    probs_np = probs.float().cpu().numpy()
+    n = 0
+    for i, (rec, _path, w, h) in enumerate(batch):
+        prob_map = probs_np[i]
+        prob = photo_probability(prob_map, float(heads[i]), meta.photo_score, meta.photo_quantile)
+        if not math.isfinite(prob) or not np.isfinite(prob_map).all():
+            raise InputError(f"{rec.image}: the model returned a non-finite probability")
+        is_damage = prob >= threshold
+        score = prob_map - np.float32(pixel_threshold)
+        if is_damage:
+            polys, mask = camlib.cam_polygons(
+                score,
+                w,
+                h,
+                0.0,
+                settings.min_polygon_area_fraction,
+                settings.simplify_tolerance_px,
+            )
+        else:
+            polys, mask = [], np.zeros((h, w), dtype=np.uint8)
+        n += len(polys)
+        _write_mask(work, rec.image, mask)
+        if settings.write_overlays:
+            rgb = imgs[i].permute(1, 2, 0).numpy()
+            panel = camlib.overlay(rgb, (w, h), score, polys, prob, is_damage)
+            with work.atomic_path(work.cam_overlay(rec.image)) as tmp:
+                cv2.imwrite(str(tmp), panel, [cv2.IMWRITE_JPEG_QUALITY, 88])
+        entries.append(
+            {
+                "image": rec.image,
+                "probability": round(prob, 6),
+                "is_damage": bool(is_damage),
+                "width": w,
+                "height": h,
+                "polygons": [p.to_json() for p in polys],
+                # Informative: the share of the photo's pixels at or above the pixel threshold.
+                "flood_fraction": round(float((score >= 0).mean()), 6),
+            }
+        )
+    return n
 
 
 # -- detections.json from another detector ---------------------------------------------------
@@ -380,11 +479,13 @@ def import_detections(work: WorkDir, path: Path, images_dir: Path) -> dict[str, 
     listed = {e["image"] for e in entries}
     missing = [p.image for p in photos if p.image not in listed]
     if missing:
+        # Recorded (detections.json "missing_images", report.json counts.detect), not only logged.
         log.warning(
-            "%s lists %d of %d usable photos; the others count as not damaged (e.g. %s)",
+            "%s lists %d of %d usable photos; %d missing count as not damaged (e.g. %s)",
             path.name,
             len(entries),
             len(photos),
+            len(missing),
             missing[0],
         )
     n_polygons = 0
@@ -401,11 +502,13 @@ def import_detections(work: WorkDir, path: Path, images_dir: Path) -> dict[str, 
             "model": {**model, "imported_from": str(path)},
             "pixel_convention": data.get("pixel_convention", PIXEL_CONVENTION),
             "images": entries,
+            "missing_images": missing,
         },
     )
     return {
         "photos": len(entries),
         "damage": sum(bool(e["is_damage"]) for e in entries),
         "polygons": n_polygons,
+        "missing": len(missing),
         "imported": path.name,
     }

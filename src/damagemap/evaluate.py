@@ -27,6 +27,7 @@ positive areas of (b) and (c), as in the paper's close-up appendix) and updates
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass
@@ -126,14 +127,61 @@ def load_extent(path: str | Path, frame: LocalFrame, what: str) -> Extent:
         kinds = "only empty records" if empty and not non_polygon else "no polygons"
         raise InputError(f"{what} {path} has {kinds} ({len(data.geometries)} records)")
     merged = shapely.union_all(parts)
-    local = transform_geometry(merged, crs, frame.crs)
+    try:
+        local = transform_geometry(merged, crs, frame.crs)
+    except Exception as exc:  # pyproj raises several types for coordinates outside its CRS
+        raise InputError(
+            f"{what} {path} cannot be reprojected from {crs.to_string()} to {frame.crs_name}: "
+            f"{exc} (wrong CRS in its .prj?)"
+        ) from None
+    coords = shapely.get_coordinates(local)
+    if len(coords) and not np.isfinite(coords).all():
+        bad = int((~np.isfinite(coords)).any(axis=1).sum())
+        raise InputError(
+            f"{what} {path}: {bad} of {len(coords)} vertices do not reproject from "
+            f"{crs.to_string()} to {frame.crs_name} (not finite): its CRS is probably wrong "
+            "(or it lies outside that CRS's area)"
+        )
     if not local.is_valid:
         local = repair(local)
     local = _polygonal(local)
+    if local.is_empty or not local.area > 0:
+        raise InputError(
+            f"{what} {path} is empty once reprojected to {frame.crs_name} (zero area): "
+            "check its CRS and geometries"
+        )
     if non_polygon:
         log.warning("%s %s: %d non-polygon record(s) ignored", what, path, non_polygon)
     name = crs.to_string() if crs.to_epsg() is None else f"EPSG:{crs.to_epsg()}"
     return Extent(local, str(path), name, len(data.geometries), empty, repaired, non_polygon)
+
+
+def reference_distance_check(
+    ref: Extent, photos: VectorData, footprints: VectorData, far_km: float
+) -> dict[str, Any]:
+    """How far the reference lies from what the run covers (GPS points and footprints).
+
+    A reference that overlaps none of it and lies more than ``far_km`` away is almost always
+    a CRS mistake (a .prj that does not match the coordinates, swapped lon/lat, feet taken
+    for metres): logged as a warning and flagged ``likely_crs_mistake`` in evaluation.json.
+    """
+    covered = [g for g in (*photos.geometries, *footprints.geometries) if g is not None]
+    covered = [g for g in covered if not g.is_empty]
+    if not covered:
+        return {"distance_to_photos_km": None, "likely_crs_mistake": False}
+    extent = shapely.union_all(covered).envelope
+    distance_km = float(ref.geometry.distance(extent)) / 1000.0
+    far = not ref.geometry.intersects(extent) and distance_km > far_km
+    if far:
+        log.warning(
+            "reference %s lies %.0f km from the photos and overlaps none of them: "
+            "likely a CRS mistake (its .prj or lon/lat order?); %s says %s",
+            ref.path,
+            distance_km,
+            ref.path,
+            ref.crs,
+        )
+    return {"distance_to_photos_km": round(distance_km, 3), "likely_crs_mistake": far}
 
 
 # -- metrics ----------------------------------------------------------------------------------
@@ -222,10 +270,36 @@ def point_metrics(
 # -- reading the run's outputs -------------------------------------------------------------------
 
 
-def _layer(work: WorkDir, name: str) -> VectorData:
+def _layer(work: WorkDir, name: str, frame: LocalFrame | None = None) -> VectorData:
+    """A GPKG layer, reprojected to the run's local ``frame`` when written in another CRS
+    (``localize.crs``): metrics and areas are always computed in the UTM frame."""
     if not work.gpkg.exists():
         raise InputError(f"{work.gpkg} not found: run 'damagemap run' (localize) before evaluating")
-    return read_vector(work.gpkg, layer=name, what=f"layer {name} of")
+    data = read_vector(work.gpkg, layer=name, what=f"layer {name} of")
+    if frame is not None and data.crs is not None and not data.crs.equals(frame.crs):
+        data.geometries = [
+            None if g is None else transform_geometry(g, data.crs, frame.crs)
+            for g in data.geometries
+        ]
+        data.crs = frame.crs
+    return data
+
+
+def _run_frame(work: WorkDir, gpkg_crs: Any) -> LocalFrame:
+    """The local UTM frame the run computed in (report.json), else the GPKG's CRS."""
+    recorded = None
+    if work.report_json.exists():
+        with contextlib.suppress(InputError):
+            report = work.read_json(work.report_json)
+            loc = report.get("localize") if isinstance(report, dict) else None
+            recorded = loc.get("local_crs") if isinstance(loc, dict) else None
+    if isinstance(recorded, str) and recorded.upper().startswith("EPSG:"):
+        with contextlib.suppress(ValueError):
+            return LocalFrame(int(recorded[5:]))
+    epsg = gpkg_crs.to_epsg()
+    if epsg is None:
+        raise InputError(f"{work.gpkg}: local CRS is not an EPSG code; rerun localize")
+    return LocalFrame(epsg)
 
 
 def _union(geoms: list[BaseGeometry | None]) -> BaseGeometry:
@@ -251,20 +325,18 @@ def evaluate(
     photos_layer = _layer(work, "photos")
     if photos_layer.crs is None:
         raise InputError(f"{work.gpkg} has no CRS; rerun localize")
-    epsg = photos_layer.crs.to_epsg()
-    if epsg is None:
-        raise InputError(f"{work.gpkg}: local CRS is not an EPSG code; rerun localize")
-    frame = LocalFrame(epsg)
+    frame = _run_frame(work, photos_layer.crs)
+    photos_layer = _layer(work, "photos", frame)
 
     ref = load_extent(reference, frame, "reference")
     bnd = load_extent(boundary, frame, "boundary") if boundary is not None else None
     b_geom = bnd.geometry if bnd is not None else None
 
-    footprints = _layer(work, "footprints")
+    footprints = _layer(work, "footprints", frame)
     statuses = footprints.columns.get("status", [])
     seen = _union([g for g, s in zip(footprints.geometries, statuses, strict=True) if s == "used"])
-    cam_layer = _layer(work, "damage")
-    fp_layer = _layer(work, "damage_footprints")
+    cam_layer = _layer(work, "damage", frame)
+    fp_layer = _layer(work, "damage_footprints", frame)
     cam = _regions_at_least(cam_layer, 1)
     fps = _regions_at_least(fp_layer, 1)
 
@@ -279,7 +351,7 @@ def evaluate(
         x0, y0, x1, y1 = extent.bounds
         ref_near = _polygonal(shapely.clip_by_rect(ref.geometry, x0 - 1, y0 - 1, x1 + 1, y1 + 1))
 
-    points = _layer(work, "damage_points")
+    points = _layer(work, "damage_points", frame)
     is_damage = photos_layer.columns.get("is_damage", [])
     status = photos_layer.columns.get("status", [])
     others = [
@@ -321,6 +393,9 @@ def evaluate(
         else bool(precisions[0] > precisions[1] > precisions[2])
     )
     result["reference"] = ref.describe()
+    result["reference"].update(
+        reference_distance_check(ref, photos_layer, footprints, settings.far_reference_km)
+    )
     result["reference"]["area_seen_km2"] = _km2(
         ref_near.intersection(seen if b_geom is None else seen.intersection(b_geom))
     )

@@ -24,7 +24,7 @@ from shapely.geometry.base import BaseGeometry
 from shapely.geometry.polygon import orient
 
 from damagemap.errors import InputError
-from damagemap.workdir import write_json_atomic
+from damagemap.workdir import write_text_atomic
 
 WGS84 = CRS.from_epsg(4326)
 GEOJSON_DECIMALS = 7
@@ -127,14 +127,27 @@ def feature(geom: BaseGeometry | None, properties: dict[str, Any]) -> dict[str, 
     return {"type": "Feature", "geometry": geometry_to_geojson(geom), "properties": properties}
 
 
+#: Top-level member naming the run's local metric CRS in every GeoJSON file damagemap
+#: writes (a foreign member, RFC 7946 section 6.1; the coordinates stay WGS84).
+CRS_KEY = "local_crs"
+
+
 def write_geojson(
     path: str | Path, features: Iterable[dict[str, Any]], extra: dict[str, Any] | None = None
 ) -> Path:
-    """Write an RFC 7946 FeatureCollection atomically."""
-    collection: dict[str, Any] = {"type": "FeatureCollection", "features": list(features)}
+    """Write an RFC 7946 FeatureCollection atomically, compact (no indentation).
+
+    Members of ``extra`` go at the top level, before ``features`` so a reader that peeks at
+    the head of a large file finds them; one feature per line keeps diffs readable.
+    """
+    head: dict[str, Any] = {"type": "FeatureCollection"}
     if extra:
-        collection.update(extra)
-    return write_json_atomic(path, collection)
+        head.update({k: v for k, v in extra.items() if k not in ("type", "features")})
+    sep = (",", ":")
+    parts = [json.dumps(head, separators=sep, allow_nan=False)[:-1]]
+    body = ",\n".join(json.dumps(f, separators=sep, allow_nan=False) for f in features)
+    parts.append(',"features":[\n' + body + ("\n" if body else "") + "]}\n")
+    return write_text_atomic(path, "".join(parts))
 
 
 def read_geojson(path: str | Path) -> list[dict[str, Any]]:

@@ -4,6 +4,11 @@ Everything goes through ``pyogrio.raw`` (GDAL) with shapely geometries, without 
 Writes are atomic: all layers go into a temporary dataset beside the target, which then
 replaces the target in one rename, so a killed process never leaves a half-written GPKG or
 ``.gdb`` folder behind.
+
+A GeoPackage opens styled in QGIS: each layer's description goes into
+``gpkg_contents.description`` and a QML + SLD style per layer into the ``layer_styles``
+table (the QGIS convention, :mod:`damagemap.styles`); yes/no columns are real GPKG
+booleans (OGR's boolean subtype). FileGDB has no boolean type: there they are 0/1 integers.
 """
 
 from __future__ import annotations
@@ -46,6 +51,8 @@ class Layer:
     columns: dict[str, list[Any]] = field(default_factory=dict)
     #: numpy dtype per column for an empty layer's schema (values decide otherwise).
     dtypes: dict[str, str] = field(default_factory=dict)
+    #: One line for ``gpkg_contents.description`` and the layer's style.
+    description: str = ""
 
     def __post_init__(self) -> None:
         for key, values in self.columns.items():
@@ -55,14 +62,28 @@ class Layer:
                 )
 
 
-def _column_array(values: list[Any]) -> np.ndarray:
-    """A numpy column GDAL can write: int32 / float64 (NaN = null) / object strings."""
+def _column_array(values: list[Any], fmt: str = "gpkg") -> tuple[np.ndarray, np.ndarray | None]:
+    """A numpy column GDAL can write (int32 / float64 / bool / object strings) and its null mask.
+
+    Booleans are GPKG booleans (numpy bool, null through the mask); FileGDB has no boolean
+    type, so there they are 0/1 integers (null = NaN as float).
+    """
     present = [v for v in values if v is not None]
-    if present and all(isinstance(v, bool) for v in present):
-        # Booleans as 0/1 integers (FileGDB has no boolean type); null stays null via float.
+    if present and all(isinstance(v, bool | np.bool_) for v in present):
+        if fmt != "gdb":
+            mask = np.array([v is None for v in values], dtype=bool)
+            arr = np.array([bool(v) if v is not None else False for v in values], dtype=bool)
+            return arr, (mask if mask.any() else None)
         if len(present) == len(values):
-            return np.array([int(v) for v in values], dtype=np.int32)
-        return np.array([math.nan if v is None else float(v) for v in values], dtype=np.float64)
+            return np.array([int(v) for v in values], dtype=np.int32), None
+        return np.array(
+            [math.nan if v is None else float(v) for v in values], dtype=np.float64
+        ), None
+    return _plain_column(values), None
+
+
+def _plain_column(values: list[Any]) -> np.ndarray:
+    present = [v for v in values if v is not None]
     if present and all(isinstance(v, int) and not isinstance(v, bool) for v in present):
         if len(present) == len(values) and all(-(2**31) <= v < 2**31 for v in present):
             # int32: FileGDB writes int64 as float unless targeting ArcGIS Pro 3.2+.
@@ -95,7 +116,7 @@ def write_layers(
 ) -> Path:
     """Write ``layers`` into one dataset at ``target`` (replaced atomically)."""
     driver = DRIVERS[fmt]
-    crs_text = CRS.from_user_input(crs).to_wkt() if not isinstance(crs, str) else crs
+    crs_text = crs.to_wkt() if isinstance(crs, CRS) else CRS.from_user_input(crs).to_wkt()
     target = Path(target)
     _remove_stale_temporaries(target)
     # SQLite would fsync after every layer (about 0.1 s each): the dataset is a temporary
@@ -104,11 +125,33 @@ def write_layers(
     pyogrio.set_gdal_config_options({"OGR_SQLITE_SYNCHRONOUS": "OFF"})
     try:
         with atomic_path(target) as tmp:
-            _write_all(tmp, layers, driver, crs_text)
+            try:
+                _write_all(tmp, layers, driver, crs_text)
+            except (pyogrio.errors.DataSourceError, pyogrio.errors.DataLayerError):
+                _raise_if_disk_full(target.parent)
+                raise
+            if fmt == "gpkg":
+                from damagemap.styles import write_layer_styles
+
+                write_layer_styles(tmp, layers)
             _fsync_tree(tmp)
     finally:
         pyogrio.set_gdal_config_options({"OGR_SQLITE_SYNCHRONOUS": previous})
     return target
+
+
+def _raise_if_disk_full(folder: Path) -> None:
+    """GDAL reports a full disk (or the ``ulimit -f`` limit) as a failed SQL or feature write,
+    not as an OSError: probe with 1 MiB while the failed temporary still holds its space, and
+    raise the probe's OSError (ENOSPC, EFBIG, EDQUOT: one line in the CLI) if it fails too."""
+    probe = folder / f".damagemap-disk-probe-{os.getpid()}"
+    try:
+        with open(probe, "wb") as fh:
+            fh.write(bytes(1 << 20))
+            fh.flush()
+            os.fsync(fh.fileno())
+    finally:
+        probe.unlink(missing_ok=True)
 
 
 def _remove_stale_temporaries(target: Path) -> None:
@@ -137,16 +180,22 @@ def _fsync_tree(path: Path) -> None:
 
 def _write_all(tmp: Path, layers: Sequence[Layer], driver: str, crs_text: str) -> None:
     """Create the dataset with the first layer, then append the others."""
+    fmt = "gdb" if driver == DRIVERS["gdb"] else "gpkg"
     for i, layer in enumerate(layers):
         geoms = [_as_multi(g, layer.geometry_type) for g in layer.geometries]
         wkb = np.array([None if g is None else shapely.to_wkb(g) for g in geoms], dtype=object)
         names = list(layer.columns)
-        data = [
-            np.array([], dtype=layer.dtypes[n])
-            if not layer.columns[n] and n in layer.dtypes
-            else _column_array(layer.columns[n])
-            for n in names
-        ]
+        data: list[np.ndarray] = []
+        masks: list[np.ndarray | None] = []
+        for n in names:
+            if not layer.columns[n] and n in layer.dtypes:
+                data.append(np.array([], dtype=layer.dtypes[n]))
+                masks.append(None)
+            else:
+                arr, mask = _column_array(layer.columns[n], fmt)
+                data.append(arr)
+                masks.append(mask)
+        options = {"DESCRIPTION": layer.description} if fmt == "gpkg" and layer.description else {}
         with warnings.catch_warnings():
             # GDAL warns about FileGDB field-width details that do not change the values.
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -160,6 +209,8 @@ def _write_all(tmp: Path, layers: Sequence[Layer], driver: str, crs_text: str) -
                 geometry_type=layer.geometry_type,
                 crs=crs_text,
                 append=i > 0,
+                field_mask=masks if any(m is not None for m in masks) else None,
+                layer_options=options or None,
             )
 
 
@@ -184,6 +235,8 @@ def read_vector(
     path = Path(path)
     if not path.exists():
         raise InputError(f"{what} not found: {path}")
+    if not path.is_file() and not path.is_dir():  # GDAL would block reading a FIFO for ever
+        raise InputError(f"{what} {path} is not a regular file or folder")
     try:
         if layer is None:
             available = pyogrio.list_layers(str(path))
@@ -194,8 +247,10 @@ def read_vector(
         meta, _fids, wkb, fields = pyogrio.raw.read(str(path), layer=layer)
     except (pyogrio.errors.DataSourceError, pyogrio.errors.DataLayerError) as exc:
         raise InputError(f"cannot read {what} {path}: {str(exc).splitlines()[0]}") from None
+    # A record GEOS cannot build (a ring of NaN coordinates never closes) reads as empty.
     geoms: list[BaseGeometry | None] = [
-        None if b is None else shapely.from_wkb(b) for b in (wkb if wkb is not None else [])
+        None if b is None else shapely.from_wkb(b, on_invalid="ignore")
+        for b in (wkb if wkb is not None else [])
     ]
     names = [str(n) for n in meta.get("fields", [])]
     columns = {n: list(col.tolist()) for n, col in zip(names, fields, strict=False)}

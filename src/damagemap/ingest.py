@@ -1,9 +1,30 @@
 """Ingest: scan a photo folder and read GPS, capture time and optics of every photo.
 
-Writes ``OUT/images.geojson``: one RFC 7946 Feature per photo file found (Point geometry in
-WGS84, or null geometry when the photo has no usable position), with properties
-``image``, ``status`` and ``reason`` plus the fields of :class:`PhotoRecord`. Photos that
-cannot be used are listed with a reason, never dropped silently.
+Writes ``OUT/images.geojson``: one RFC 7946 Feature per entry of the photo folder (Point
+geometry in WGS84, or null geometry when the photo has no usable position), with properties
+``image``, ``status`` and ``reason`` plus the fields of :class:`PhotoRecord`. Entries that
+cannot be used are listed with a reason, never dropped silently. ``status`` is one of:
+
+- ``ok``: readable, with a position; later stages use these (detect also ``no_gps``).
+- ``no_gps``: readable, no usable position (the reason says why).
+- ``unreadable``: not decodable (corrupt, truncated, a header that lies about its size, over
+  ``ingest.max_pixels``), not readable (permissions), not a regular file (FIFO, socket,
+  device: never opened), a broken link or link loop, a folder that cannot be listed, or a
+  name that cannot travel through every stage (not valid UTF-8, control characters such as
+  a newline): the reason says to rename it. Such entries never reach later stages.
+- ``duplicate``: the same bytes (SHA-256) as an earlier photo in path order.
+- ``name_conflict``: a photo whose outputs (``masks/``, ``cam/``) would be the file of an
+  earlier one (``a.jpg`` next to ``a.JPG``; ``A.jpg`` next to ``a.jpg``, case-insensitive
+  disks in mind); see :meth:`damagemap.workdir.WorkDir.mask_name`.
+- ``ignored``: not a photo (another extension: "not a photo (.txt)"), a hidden file with a
+  photo extension (``..foo.jpg``, macOS ``._IMG.jpg``), a sub-folder not searched
+  (``ingest.recursive = false``) or a symbolic link to a folder already scanned (a loop).
+  Not counted as photos (``summary["photos"]``), counted as ``ignored``.
+
+Hidden files without a photo extension, hidden folders and the run's own output folder are
+left out. Folder entries end with ``/``; names are always valid UTF-8 (undecodable bytes and
+control characters are shown as ``\\xNN``). Symbolic links to photos and to folders are
+followed (each real folder once).
 
 Decisions (documented here because later stages rely on them):
 
@@ -17,7 +38,17 @@ Decisions (documented here because later stages rely on them):
 - The Point geometry is 2D: the EXIF altitude is above mean sea level, while a third GeoJSON
   coordinate would mean height above the WGS84 ellipsoid, so the altitude is only a property.
 - Every photo is decoded (a 1/8 draft for JPEG, which is cheap) so truncated files are found
-  here, not half way through structure from motion.
+  here, not half way through structure from motion. Before that, the size its header claims
+  must be at most ``ingest.max_pixels`` (also Pillow's decompression-bomb limit while ingest
+  reads) and the file must hold at least ``ingest.min_bytes_per_megapixel`` of it.
+- Files are opened with ``O_NONBLOCK`` and refused unless regular, so a FIFO swapped in
+  after the scan cannot hang ingest. Input files are only read.
+- EXIF comes from JPEG APP1, PNG ``eXIf`` (or an ImageMagick raw profile) and TIFF IFDs.
+  Broken GPS values (0/0, negative, infinite, text, wrong counts) mean ``no_gps`` with the
+  reason; a broken altitude is left out of an otherwise ``ok`` photo (noted in ``reason``).
+- The stage is keyed by every listed entry's size, mtime_ns, ctime_ns and inode
+  (:func:`damagemap.pipeline.folder_signature`): a photo re-tagged in place with its mtime
+  put back (``exiftool -P``) changes the ctime and is re-read.
 - The same bytes twice (SHA-256) keeps the first copy in path order; the others are
   ``duplicate``.
 - Records are sorted by capture time (photos without a time last), then by path.
@@ -28,16 +59,22 @@ Decisions (documented here because later stages rely on them):
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import errno
 import hashlib
 import math
+import os
 import re
+import stat
+import unicodedata
 import warnings
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, fields
 from datetime import UTC, datetime, timedelta
 from pathlib import Path, PurePosixPath
-from typing import Any
+from typing import Any, BinaryIO
 from urllib.parse import unquote, urlparse
 
 from PIL import Image, UnidentifiedImageError
@@ -54,7 +91,18 @@ STATUS_OK = "ok"
 STATUS_NO_GPS = "no_gps"
 STATUS_UNREADABLE = "unreadable"
 STATUS_DUPLICATE = "duplicate"
-STATUSES = (STATUS_OK, STATUS_NO_GPS, STATUS_UNREADABLE, STATUS_DUPLICATE)
+STATUS_NAME_CONFLICT = "name_conflict"
+STATUS_IGNORED = "ignored"
+STATUSES = (
+    STATUS_OK,
+    STATUS_NO_GPS,
+    STATUS_UNREADABLE,
+    STATUS_DUPLICATE,
+    STATUS_NAME_CONFLICT,
+    STATUS_IGNORED,
+)
+#: Statuses of photo files (``ignored`` entries are not photos: they are not counted as such).
+PHOTO_STATUSES = STATUSES[:-1]
 
 #: ``gps_source`` values.
 GPS_FROM_EXIF = "exif"
@@ -90,6 +138,8 @@ _GPS_ALT = 6
 _GPS_TIMESTAMP = 7
 _GPS_DATESTAMP = 29
 
+#: Altitudes beyond this (metres, above the stratosphere) are broken tags, not positions.
+_MAX_ALTITUDE_M = 100_000.0
 #: FocalPlaneResolutionUnit -> millimetres per unit (2 = inch, 3 = cm, 4 = mm, 5 = um).
 _RES_UNIT_MM = {1: 25.4, 2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
 #: Diagonal of a 36 x 24 mm frame: the 35 mm equivalent focal length scales by diagonals.
@@ -102,7 +152,7 @@ class PhotoRecord:
 
     #: Path relative to the photo folder, '/'-separated (the file name for a flat folder).
     image: str
-    #: One of STATUSES: "ok", "no_gps", "unreadable", "duplicate".
+    #: One of STATUSES: "ok", "no_gps", "unreadable", "duplicate", "name_conflict", "ignored".
     status: str
     #: Why the photo is not usable; on an "ok" photo, a note on an assumption ingest made
     #: (e.g. "GPSLongitudeRef missing, assumed W"). None when there is nothing to say.
@@ -151,7 +201,15 @@ def load_photos(work: WorkDir) -> list[PhotoRecord]:
     """All photo records of a run, in capture order (as ingest wrote them)."""
     if not work.images_geojson.exists():
         raise InputError(f"{work.images_geojson} not found: run 'damagemap ingest' first")
-    return [PhotoRecord.from_properties(f["properties"]) for f in read_geojson(work.images_geojson)]
+    records = [
+        PhotoRecord.from_properties(f["properties"]) for f in read_geojson(work.images_geojson)
+    ]
+    # Later stages decode what ingest accepted (at most ingest.max_pixels): Pillow's own
+    # decompression-bomb limit must not refuse those photos in a process of its own.
+    largest = max(((r.width or 0) * (r.height or 0) for r in records if r.ok), default=0)
+    if Image.MAX_IMAGE_PIXELS is not None and largest > Image.MAX_IMAGE_PIXELS:
+        Image.MAX_IMAGE_PIXELS = largest
+    return records
 
 
 def usable_photos(work: WorkDir) -> list[PhotoRecord]:
@@ -159,34 +217,222 @@ def usable_photos(work: WorkDir) -> list[PhotoRecord]:
     return [p for p in load_photos(work) if p.ok]
 
 
+def classifiable_photos(work: WorkDir) -> list[PhotoRecord]:
+    """Photos detect can classify: readable, not duplicates, with or without GPS."""
+    return [p for p in load_photos(work) if p.status in (STATUS_OK, STATUS_NO_GPS)]
+
+
 # -- scanning -----------------------------------------------------------------------------
+
+#: ``FolderEntry.kind`` values: a photo to read, a file ingest lists but does not read.
+_KIND_PHOTO = "photo"
+
+_FILE_TYPES = (
+    (stat.S_ISFIFO, "a named pipe (FIFO)"),
+    (stat.S_ISSOCK, "a socket"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+)
+
+
+@dataclass
+class FolderEntry:
+    """One entry of the photo folder as the scan found it (before any byte is read).
+
+    ``kind`` is ``"photo"`` (a regular file with a photo extension, to be read) or the
+    status it is listed with without being opened (``ignored`` or ``unreadable``).
+    """
+
+    #: Path relative to the photo folder, '/'-separated, always valid UTF-8 (a name that is
+    #: not is shown with ``\\xNN`` escapes; such an entry is never a photo).
+    rel: str
+    path: Path
+    kind: str
+    reason: str | None = None
+    #: ``os.stat`` of the entry (symbolic links followed); None when it cannot be taken.
+    st: os.stat_result | None = None
+
+    def signature(self) -> list[Any]:
+        """What keys the ingest stage: content changes show in size, mtime, ctime or inode.
+
+        ctime_ns changes on every in-place write even when the mtime is set back (as
+        ``exiftool -P`` does), and a file replaced by a rename gets a new inode.
+        """
+        if self.st is None:
+            return [self.rel, self.kind, self.reason]
+        st = self.st
+        return [self.rel, self.kind, st.st_size, st.st_mtime_ns, st.st_ctime_ns, st.st_ino]
+
+
+def _printable(name: str) -> str:
+    """``name`` as valid, printable UTF-8: undecodable bytes and control characters escaped."""
+    raw = name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    return "".join(f"\\x{ord(c):02x}" if unicodedata.category(c) == "Cc" else c for c in raw)
+
+
+def name_problem(name: str) -> str | None:
+    """Why a file or folder name cannot travel through every stage, or None when it can.
+
+    Names that are not valid UTF-8 cannot be written to JSON, GeoPackage or COLMAP's
+    database (and made OpenCV crash); control characters (newline, tab, ...) break the
+    line-based files COLMAP reads and every log line. Spaces, ``<>``, ``..`` and any
+    printable Unicode are fine.
+    """
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        return "name is not valid UTF-8"
+    controls = sorted({c for c in name if unicodedata.category(c) == "Cc"})
+    if controls:
+        shown = ", ".join(repr(c) for c in controls)
+        return f"name contains control characters ({shown})"
+    return None
+
+
+def _is_within(path: str, folder: str) -> bool:
+    return path == folder or path.startswith(folder.rstrip(os.sep) + os.sep)
+
+
+def scan_folder(
+    images_dir: Path, extensions: list[str], recursive: bool = True, exclude: Path | None = None
+) -> list[FolderEntry]:
+    """Every entry of the photo folder, sorted by relative path; never opens a file.
+
+    - Regular files with an extension in ``extensions`` (case-insensitive) are photos;
+      symbolic links to photos are photos too (their target is read).
+    - Sub-folders are searched when ``recursive``; symbolic links to folders are followed
+      once: a folder whose real path was already scanned (a loop, or a second link to it)
+      and a link to a folder that contains the photo folder are listed ``ignored``.
+    - Other files are ``ignored`` ("not a photo (.txt)"), and so are hidden files with a
+      photo extension (name starting with '.', e.g. macOS ``._IMG.jpg`` resource forks).
+      Other hidden files and hidden folders are left out, and so is ``exclude`` (the run's
+      output folder when it sits inside the photo folder).
+    - Broken links, link loops, FIFOs, sockets, devices, folders that cannot be listed and
+      names that cannot travel (see :func:`name_problem`) are ``unreadable`` with a reason.
+
+    Raises :class:`InputError` when ``images_dir`` itself cannot be listed, or when its path
+    is not valid UTF-8 or has control characters.
+    """
+    exts = {e.lower() if e.startswith(".") else f".{e.lower()}" for e in extensions}
+    root = Path(images_dir)
+    root_real = os.path.realpath(root)
+    if (problem := name_problem(root_real)) is not None:
+        # COLMAP, OpenCV and GDAL get the folder's path as UTF-8 text.
+        raise InputError(f"the photo folder's path {_printable(root_real)!r}: {problem}; rename it")
+    excluded = os.path.realpath(exclude) if exclude is not None else None
+    visited: dict[str, str] = {root_real: "."}
+    entries: list[FolderEntry] = []
+
+    def walk(
+        folder: Path, prefix: str, folder_real: str, pending: list[tuple[Path, str, str]]
+    ) -> None:
+        """List one folder; its sub-folders to scan go to ``pending`` (no recursion, so
+        no depth limit)."""
+        try:
+            with os.scandir(folder) as it:
+                children = sorted(it, key=lambda e: e.name)
+        except OSError as exc:
+            if not prefix:
+                raise InputError(
+                    f"cannot list the photo folder {root}: {exc.strerror or exc}"
+                ) from None
+            entries.append(
+                FolderEntry(
+                    prefix,
+                    folder,
+                    STATUS_UNREADABLE,
+                    f"cannot list folder: {exc.strerror or exc}",
+                )
+            )
+            return
+        for child in children:
+            name = child.name
+            path = folder / name
+            rel = prefix + _printable(name)
+            hidden = name.startswith(".")
+            try:
+                is_link = child.is_symlink()
+                st: os.stat_result | None = os.stat(path)
+            except OSError as exc:
+                if hidden:
+                    continue
+                if exc.errno == errno.ENOENT and os.path.islink(path):
+                    target = _printable(os.readlink(path))
+                    reason = f"broken symbolic link (to {target})"
+                elif exc.errno == errno.ELOOP:
+                    reason = "symbolic link loop"
+                else:
+                    reason = f"cannot read: {exc.strerror or exc}"
+                entries.append(FolderEntry(rel, path, STATUS_UNREADABLE, reason))
+                continue
+            assert st is not None
+            if stat.S_ISDIR(st.st_mode):
+                if hidden:
+                    continue
+                # Only a link can change the real path (realpath costs a call per level).
+                real = os.path.realpath(path) if is_link else os.path.join(folder_real, name)
+                if excluded is not None and _is_within(real, excluded):
+                    continue  # The run's own output folder.
+                if not recursive:
+                    reason = "sub-folder not searched (ingest.recursive = false)"
+                    entries.append(FolderEntry(rel + "/", path, STATUS_IGNORED, reason, st))
+                elif real in visited:
+                    reason = (
+                        f"symbolic link to a folder already scanned ({visited[real]}): "
+                        "not followed twice"
+                    )
+                    entries.append(FolderEntry(rel + "/", path, STATUS_IGNORED, reason, st))
+                elif is_link and _is_within(root_real, real):
+                    reason = "symbolic link to a folder that contains the photo folder (a loop)"
+                    entries.append(FolderEntry(rel + "/", path, STATUS_IGNORED, reason, st))
+                elif (problem := name_problem(name)) is not None:
+                    reason = f"folder {problem}: rename the folder"
+                    entries.append(FolderEntry(rel + "/", path, STATUS_UNREADABLE, reason, st))
+                else:
+                    visited[real] = rel + "/"
+                    pending.append((path, rel + "/", real))
+                continue
+            if is_link and excluded is not None and _is_within(os.path.realpath(path), excluded):
+                continue
+            suffix = os.path.splitext(name)[1].lower()
+            if stat.S_ISREG(st.st_mode):
+                if hidden:
+                    if suffix in exts:
+                        reason = "hidden file (name starts with '.'): not read; rename it if it is a photo"
+                        entries.append(FolderEntry(rel, path, STATUS_IGNORED, reason, st))
+                    continue
+                if suffix not in exts:
+                    reason = f"not a photo ({suffix or 'no extension'}; see ingest.extensions)"
+                    entries.append(FolderEntry(rel, path, STATUS_IGNORED, reason, st))
+                elif (problem := name_problem(name)) is not None:
+                    reason = f"file {problem}: rename the file"
+                    entries.append(FolderEntry(rel, path, STATUS_UNREADABLE, reason, st))
+                else:
+                    entries.append(FolderEntry(rel, path, _KIND_PHOTO, None, st))
+                continue
+            if hidden:
+                continue
+            what = next((w for test, w in _FILE_TYPES if test(st.st_mode)), "not a regular file")
+            reason = f"not a regular file: {what}; not opened"
+            entries.append(FolderEntry(rel, path, STATUS_UNREADABLE, reason, st))
+
+    stack: list[tuple[Path, str, str]] = [(root, "", root_real)]
+    while stack:
+        pending: list[tuple[Path, str, str]] = []
+        walk(*stack.pop(), pending)
+        stack.extend(reversed(pending))
+    return sorted(entries, key=lambda e: e.rel)
 
 
 def find_photos(
     images_dir: Path, extensions: list[str], recursive: bool = True, exclude: Path | None = None
 ) -> list[Path]:
-    """Photo files under ``images_dir``, sorted by relative path.
-
-    Extensions match case-insensitively. Hidden files and folders (name starting with '.',
-    e.g. macOS ``._IMG.jpg`` resource forks) are skipped, and so is ``exclude`` (the run's
-    output folder when it sits inside the photo folder, whose CAM overlays are JPEGs too).
-    """
-    exts = {e.lower() if e.startswith(".") else f".{e.lower()}" for e in extensions}
-    excluded = exclude.resolve() if exclude is not None else None
-    if excluded is not None and not excluded.is_relative_to(images_dir.resolve()):
-        excluded = None  # Outside the photo folder: no need to resolve every file below.
-    pattern = "**/*" if recursive else "*"
-    found = []
-    for path in images_dir.glob(pattern):
-        rel = path.relative_to(images_dir)
-        if any(part.startswith(".") for part in rel.parts):
-            continue
-        if path.suffix.lower() not in exts or not path.is_file():
-            continue
-        if excluded is not None and path.resolve().is_relative_to(excluded):
-            continue
-        found.append(path)
-    return sorted(found, key=lambda p: p.relative_to(images_dir).as_posix())
+    """Paths of the photos :func:`scan_folder` finds (regular files with a photo extension)."""
+    return [
+        e.path
+        for e in scan_folder(images_dir, extensions, recursive, exclude)
+        if e.kind == _KIND_PHOTO
+    ]
 
 
 # -- EXIF parsing -------------------------------------------------------------------------
@@ -203,6 +449,8 @@ class _Gps:
     alt: float | None = None
     problem: str | None = None
     utc_time: datetime | None = None
+    #: A broken optional tag that was left out (the photo stays usable).
+    note: str | None = None
 
 
 def _to_float(value: Any) -> float:
@@ -216,11 +464,18 @@ def _to_float(value: Any) -> float:
 
 def _dms_to_degrees(value: Any) -> float:
     """Degrees from 1 (decimal degrees), 2 (degrees, decimal minutes) or 3 (d, m, s) numbers."""
+    if isinstance(value, str | bytes):
+        raise ValueError(f"text {_text(value)!r} instead of numbers")
     parts = [_to_float(v) for v in value] if isinstance(value, tuple | list) else [_to_float(value)]
     if not 1 <= len(parts) <= 3:
         raise ValueError(f"expected 1-3 numbers, got {len(parts)}")
     if any(math.isnan(p) for p in parts):
         return float("nan")
+    if not all(math.isfinite(p) for p in parts):
+        raise ValueError("an infinite number")
+    if any(p < 0 for p in parts):
+        # The GPS IFD stores unsigned magnitudes; the hemisphere is in the N/S, E/W tags.
+        raise ValueError("a negative number (the hemisphere belongs in the Ref tag)")
     scale = (1.0, 60.0, 3600.0)
     return sum(p / s for p, s in zip(parts, scale, strict=False))
 
@@ -251,7 +506,7 @@ def _read_gps(gps: dict[int, Any]) -> _Gps:
     try:
         out.lat = _dms_to_degrees(gps[_GPS_LAT])
         out.lon = _dms_to_degrees(gps[_GPS_LON])
-    except (TypeError, ValueError, ZeroDivisionError) as exc:
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError) as exc:
         out.problem = f"unreadable GPS latitude/longitude ({exc})"
         return out
     out.lat_ref = _ref(gps.get(_GPS_LAT_REF))
@@ -263,14 +518,17 @@ def _read_gps(gps: dict[int, Any]) -> _Gps:
     if _GPS_ALT in gps:
         try:
             alt = _to_float(gps[_GPS_ALT])
-        except (TypeError, ValueError, ZeroDivisionError):
+        except (TypeError, ValueError, ZeroDivisionError, OverflowError):
             alt = float("nan")
-        if math.isfinite(alt):
-            # GPSAltitudeRef 1 = below sea level (stored as a BYTE: int, or bytes via piexif).
-            ref = gps.get(_GPS_ALT_REF, 0)
-            if isinstance(ref, bytes):
-                ref = ref[0] if ref else 0
+        # GPSAltitudeRef 1 = below sea level (stored as a BYTE: int, or bytes via piexif).
+        ref = gps.get(_GPS_ALT_REF, 0)
+        if isinstance(ref, bytes):
+            ref = ref[0] if ref else 0
+        if math.isfinite(alt) and abs(alt) <= _MAX_ALTITUDE_M:
             out.alt = -abs(alt) if ref == 1 else alt
+        else:
+            # An optional field: the position stays usable, the reason says what was dropped.
+            out.note = "GPSAltitude is not a usable number; altitude left out"
     out.utc_time = _gps_time(gps)
     return out
 
@@ -319,11 +577,15 @@ def _capture_time(exif_ifd: dict[int, Any], ifd0: dict[int, Any], gps: _Gps) -> 
             continue  # "0000:00:00 00:00:00" and other placeholders.
         iso = stamp.isoformat()
         subsec = _text(exif_ifd.get(subsec_tag))
-        if subsec and subsec.isdigit():
-            iso += "." + subsec
+        if subsec and subsec.isascii() and subsec.isdigit():
+            iso += "." + subsec[:6]
         offset = _text(exif_ifd.get(offset_tag))
         if offset and _OFFSET_RE.match(offset):
             iso += offset
+        try:
+            datetime.fromisoformat(iso)  # Later stages parse it: keep only what parses.
+        except ValueError:
+            iso = stamp.isoformat()
         return iso
     if gps.utc_time is not None:
         return gps.utc_time.isoformat()
@@ -333,7 +595,7 @@ def _capture_time(exif_ifd: dict[int, Any], ifd0: dict[int, Any], gps: _Gps) -> 
 def _positive(value: Any) -> float | None:
     try:
         number = _to_float(value)
-    except (TypeError, ValueError, ZeroDivisionError):
+    except (TypeError, ValueError, ZeroDivisionError, OverflowError):
         return None
     return number if math.isfinite(number) and number > 0 else None
 
@@ -367,83 +629,156 @@ def _read_optics(record: PhotoRecord, exif_ifd: dict[int, Any]) -> None:
             )
 
 
-def _sha256(path: Path, chunk: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
+def open_photo(path: Path) -> BinaryIO:
+    """Open ``path`` for reading without ever blocking: a FIFO swapped in after the scan
+    opens at once (``O_NONBLOCK``) and is refused, like any file that is not regular."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise OSError(errno.EINVAL, "not a regular file")
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
 
 
-def _read_photo(path: Path, rel: str) -> tuple[PhotoRecord, _Gps]:
+@contextlib.contextmanager
+def pillow_pixel_limit(max_pixels: int) -> Iterator[None]:
+    """Pillow's decompression-bomb limit set to ``max_pixels`` (its hard error is at twice it)."""
+    previous = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = max_pixels
+    try:
+        yield
+    finally:
+        Image.MAX_IMAGE_PIXELS = previous
+
+
+def _header_problem(record: PhotoRecord, settings: IngestSettings) -> str | None:
+    """Why the size the header claims is not to be believed, or None."""
+    width, height = record.width or 0, record.height or 0
+    if width <= 0 or height <= 0:
+        return f"header gives an empty image ({width} x {height} pixels)"
+    pixels = width * height
+    if pixels > settings.max_pixels:
+        return (
+            f"{width} x {height} = {pixels / 1e6:.1f} megapixels is over ingest.max_pixels "
+            f"({settings.max_pixels / 1e6:.1f} megapixels)"
+        )
+    size = record.file_size or 0
+    if size < pixels / 1e6 * settings.min_bytes_per_megapixel:
+        return (
+            f"header claims {width} x {height} pixels but the file has only {size} bytes "
+            f"({size / (pixels / 1e6):.1f} bytes per megapixel, under "
+            f"ingest.min_bytes_per_megapixel = {settings.min_bytes_per_megapixel:g}): "
+            "a damaged or forged header"
+        )
+    return None
+
+
+def _read_photo(
+    path: Path, rel: str, settings: IngestSettings | None = None
+) -> tuple[PhotoRecord, _Gps]:
     """Read one photo; never raises for a bad file (the record says what is wrong)."""
+    settings = settings or IngestSettings()
     record = PhotoRecord(image=rel, status=STATUS_OK)
     gps = _Gps()
     try:
-        record.file_size = path.stat().st_size
-        record.sha256 = _sha256(path)
+        fh = open_photo(path)
     except OSError as exc:
         record.status, record.reason = STATUS_UNREADABLE, f"cannot read file: {exc.strerror or exc}"
         return record, gps
-    if record.file_size == 0:
-        record.status, record.reason = STATUS_UNREADABLE, "empty file"
+    with fh, pillow_pixel_limit(settings.max_pixels):
+        try:
+            record.file_size = os.fstat(fh.fileno()).st_size
+            h = hashlib.sha256()
+            while block := fh.read(1 << 20):
+                h.update(block)
+            record.sha256 = h.hexdigest()
+            fh.seek(0)
+        except OSError as exc:
+            record.status = STATUS_UNREADABLE
+            record.reason = f"cannot read file: {exc.strerror or exc}"
+            return record, gps
+        if record.file_size == 0:
+            record.status, record.reason = STATUS_UNREADABLE, "empty file"
+            return record, gps
+        problem, tags = _decode(fh, record, settings)
+    if problem is not None or tags is None:
+        record.status, record.reason = STATUS_UNREADABLE, problem or "not a readable image"
         return record, gps
+    ifd0, exif_ifd, gps_ifd, exif_problem, corrupt = tags
+    try:
+        record.make = _text(ifd0.get(_TAG_MAKE))
+        record.model = _text(ifd0.get(_TAG_MODEL))
+        orientation = ifd0.get(_TAG_ORIENTATION, 1)
+        record.orientation = (
+            orientation if isinstance(orientation, int) and 1 <= orientation <= 8 else 1
+        )
+        _read_optics(record, exif_ifd)
+        gps = _read_gps(gps_ifd) if exif_problem is None else _Gps(problem=exif_problem)
+        if corrupt and gps.problem:
+            gps.problem = f"{gps.problem} (EXIF is damaged: {corrupt[0]})"
+        record.time = _capture_time(exif_ifd, ifd0, gps)
+    except Exception as exc:  # noqa: BLE001 - a tag no parser above expected: no EXIF, not fatal.
+        record.make = record.model = record.time = None
+        record.focal_mm = record.focal_35mm = record.sensor_width_mm = record.focal_px = None
+        record.orientation = 1
+        gps = _Gps(problem=f"unreadable EXIF ({type(exc).__name__}: {exc})")
+    return record, gps
+
+
+#: (IFD0, EXIF IFD, GPS IFD, why the EXIF could not be read, Pillow's EXIF warnings).
+_Tags = tuple[dict[int, Any], dict[int, Any], dict[int, Any], str | None, list[str]]
+
+
+def _decode(
+    fh: BinaryIO, record: PhotoRecord, settings: IngestSettings
+) -> tuple[str | None, _Tags | None]:
+    """Header, EXIF and a decode of the pixels: (why the photo is unreadable, its tags).
+
+    Sets ``record.width``/``record.height`` from the header.
+    """
     try:
         with warnings.catch_warnings(record=True) as caught:
-            # Large aerial frames trip Pillow's decompression-bomb *warning*; the draft decode
-            # below keeps memory small, so only the hard error (over twice the limit) counts.
-            # Other warnings (Pillow's "Corrupt EXIF data") are recorded, not printed over the
-            # progress bar.
+            # The hard decompression-bomb error (twice ingest.max_pixels) still counts; the
+            # warning is replaced by the header checks below. Other warnings (Pillow's
+            # "Corrupt EXIF data") are recorded, not printed over the progress bar.
             warnings.simplefilter("ignore", Image.DecompressionBombWarning)
             warnings.simplefilter("always", UserWarning)
-            with Image.open(path) as img:
-                record.width, record.height = img.size
+            with Image.open(fh) as img:
+                record.width, record.height = (int(v) for v in img.size)
+                problem = _header_problem(record, settings)
+                if problem is not None:
+                    return problem, None
                 try:
-                    exif = img.getexif()
+                    exif = img.getexif()  # JPEG APP1, PNG eXIf (or a raw profile), TIFF IFDs.
                     ifd0 = dict(exif)
                     exif_ifd = dict(exif.get_ifd(_IFD_EXIF))
                     gps_ifd = dict(exif.get_ifd(_IFD_GPS))
                     exif_problem = None
                 except Exception as exc:  # noqa: BLE001 - any malformed EXIF is "no EXIF".
                     ifd0, exif_ifd, gps_ifd = {}, {}, {}
-                    exif_problem = f"unreadable EXIF ({exc})"
+                    exif_problem = f"unreadable EXIF ({type(exc).__name__}: {exc})"
                 # Decode the pixels (a 1/8 draft for JPEG) to catch truncated/corrupt data.
                 if img.format in ("JPEG", "MPO"):
                     img.draft("RGB", (max(1, img.width // 8), max(1, img.height // 8)))
                 img.load()
     except UnidentifiedImageError:
-        record.status, record.reason = STATUS_UNREADABLE, "not a readable image"
-        return record, gps
+        return "not a readable image (unknown or damaged format)", None
     except Image.DecompressionBombError as exc:
-        record.status, record.reason = (
-            STATUS_UNREADABLE,
-            f"image too large to decode safely ({exc})",
-        )
-        return record, gps
-    except (OSError, SyntaxError, ValueError) as exc:
+        limit = f"over twice ingest.max_pixels = {settings.max_pixels}"
+        return f"image too large to decode safely ({limit}: {exc})", None
+    except (OSError, SyntaxError, ValueError, EOFError) as exc:
         # Pillow reports truncation as OSError("image file is truncated ...") and broken
         # headers as SyntaxError/ValueError.
-        record.status, record.reason = STATUS_UNREADABLE, f"corrupt or truncated image ({exc})"
-        return record, gps
+        return f"corrupt or truncated image ({exc})", None
+    except MemoryError:
+        return "image too large to decode in the memory available", None
     except Exception as exc:  # noqa: BLE001 - malformed files raise struct.error, KeyError, ...
         # One odd file must not stop a flight of hundreds: it is listed, not fatal.
-        record.status = STATUS_UNREADABLE
-        record.reason = f"corrupt image ({type(exc).__name__}: {exc})"
-        return record, gps
-
-    record.make = _text(ifd0.get(_TAG_MAKE))
-    record.model = _text(ifd0.get(_TAG_MODEL))
-    orientation = ifd0.get(_TAG_ORIENTATION, 1)
-    record.orientation = (
-        orientation if isinstance(orientation, int) and 1 <= orientation <= 8 else 1
-    )
-    _read_optics(record, exif_ifd)
-    gps = _read_gps(gps_ifd) if exif_problem is None else _Gps(problem=exif_problem)
+        return f"corrupt image ({type(exc).__name__}: {exc})", None
     corrupt = [str(w.message).strip() for w in caught if "exif" in str(w.message).lower()]
-    if corrupt and gps.problem:
-        gps.problem = f"{gps.problem} (EXIF is damaged: {corrupt[0]})"
-    record.time = _capture_time(exif_ifd, ifd0, gps)
-    return record, gps
+    return None, (ifd0, exif_ifd, gps_ifd, exif_problem, corrupt)
 
 
 def _check_position(lat: float | None, lon: float | None) -> str | None:
@@ -597,31 +932,81 @@ def _time_key(record: PhotoRecord) -> tuple[int, datetime, str]:
     return (1, datetime.min, record.image)
 
 
+#: COLMAP 4.2 reads its pair list split at spaces (a photo "a b.jpg" is never matched): the
+#: photo is usable for detection and its GPS point, but structure from motion misses it.
+_SPACE_NOTE = (
+    "the name contains a space: structure from motion (COLMAP's pair list) cannot match "
+    "this photo; rename it to georeference it"
+)
+
+
+def _flag_name_conflicts(records: list[PhotoRecord]) -> None:
+    """Give ``name_conflict`` to a photo (ok or no_gps) whose outputs (``masks/``, ``cam/``) would
+    have the name of an earlier one's, letter case ignored (see :meth:`WorkDir.mask_png`).
+
+    Only ``a.jpg`` next to ``a.JPG`` (or ``A.jpg`` next to ``a.jpg``) meet this: other names
+    map to distinct outputs. Ignoring case keeps the outputs apart on case-insensitive disks.
+    """
+    owners: dict[str, str] = {}
+    # Photos without GPS are classified too (damagemap detect), so they take part.
+    candidates = (r for r in records if r.status in (STATUS_OK, STATUS_NO_GPS))
+    for record in sorted(candidates, key=lambda r: r.image):
+        outputs = {
+            ("masks/" + WorkDir.mask_name(record.image)).casefold(),
+            ("cam/" + WorkDir.cam_overlay_name(record.image)).casefold(),
+        }
+        clash = next((owners[o] for o in outputs if o in owners), None)
+        if clash is not None:
+            record.status = STATUS_NAME_CONFLICT
+            record.reason = (
+                f"name differs from {clash} only in letter case (or extension case): their "
+                "outputs under masks/ and cam/ would be the same file; rename one"
+            )
+            continue
+        owners.update(dict.fromkeys(outputs, record.image))
+
+
 def ingest(
     images_dir: Path,
     work: WorkDir,
     settings: IngestSettings,
     ladi_metadata: Path | None = None,
+    require_gps: bool = True,
 ) -> dict[str, Any]:
     """Scan ``images_dir`` and write ``images.geojson``; returns counts per status.
 
     Raises :class:`InputError` when the folder has no photo files (nothing written), or when
     it has photos but none is usable (``images.geojson`` is written first, listing why).
+    With ``require_gps=False`` (``damagemap detect``: classifying a photo needs no position)
+    photos without GPS count as usable for that check.
     """
     images_dir = Path(images_dir)
     if not images_dir.is_dir():
         raise InputError(f"photo folder not found: {images_dir}")
-    paths = find_photos(images_dir, settings.extensions, settings.recursive, exclude=work.root)
-    if not paths:
+    entries = scan_folder(images_dir, settings.extensions, settings.recursive, exclude=work.root)
+    photos = [e for e in entries if e.kind == _KIND_PHOTO]
+    listed = [e for e in entries if e.kind != STATUS_IGNORED]
+    if not listed:
         where = "" if settings.recursive else " (sub-folders not searched)"
+        others = f"; {len(entries)} other file(s) ignored" if entries else ""
         raise InputError(
-            f"no photos ({', '.join(settings.extensions)}) found in {images_dir}{where}"
+            f"no photos ({', '.join(settings.extensions)}) found in {images_dir}{where}{others}"
         )
     ladi = read_ladi_metadata(Path(ladi_metadata)) if ladi_metadata is not None else {}
 
     readings: list[tuple[PhotoRecord, _Gps]] = []
-    for path in track(paths, desc="ingest", total=len(paths)):
-        readings.append(_read_photo(path, path.relative_to(images_dir).as_posix()))
+    progress = iter(track(photos, desc="ingest", total=len(photos)))
+    for entry in entries:
+        if entry.kind == _KIND_PHOTO:
+            readings.append(_read_photo(entry.path, entry.rel, settings))
+            next(progress, None)
+        else:
+            # Listed, never opened: not a photo, or not something that can be read safely.
+            record = PhotoRecord(image=entry.rel, status=entry.kind, reason=entry.reason)
+            if entry.st is not None and stat.S_ISREG(entry.st.st_mode):
+                record.file_size = entry.st.st_size
+            readings.append((record, _Gps()))
+    next(progress, None)
 
     # Missing hemisphere references default to what the rest of the flight says.
     lat_default = _majority([g.lat_ref for _, g in readings if g.lat_ref]) or "N"
@@ -631,7 +1016,7 @@ def ingest(
     records: list[PhotoRecord] = []
     for record, gps in readings:
         records.append(record)
-        if record.status == STATUS_UNREADABLE:
+        if record.status in (STATUS_UNREADABLE, STATUS_IGNORED):
             continue
         if settings.skip_duplicates and record.sha256 is not None:
             first = seen.setdefault(record.sha256, record.image)
@@ -644,6 +1029,8 @@ def ingest(
                 guessed.append(f"GPSLatitudeRef missing, assumed {lat_default}")
             if gps.lon_ref is None:
                 guessed.append(f"GPSLongitudeRef missing, assumed {lon_default}")
+            if gps.note:
+                guessed.append(gps.note)
             _apply_gps(record, gps, gps.lat_ref or lat_default, gps.lon_ref or lon_default, guessed)
         else:
             record.status, record.reason = STATUS_NO_GPS, gps.problem or "no GPS position"
@@ -653,6 +1040,11 @@ def ingest(
                 record.reason = f"{record.reason}; not listed in the LADI metadata"
             else:
                 _apply_ladi(record, row, record.reason)
+    _flag_name_conflicts(records)
+    for record in records:
+        if record.ok and " " in record.image:
+            note = _SPACE_NOTE if not record.reason else f"{record.reason}; {_SPACE_NOTE}"
+            record.reason = note
 
     records.sort(key=_time_key)
     summary = _summary(records, ladi_metadata is not None)
@@ -667,14 +1059,16 @@ def ingest(
     for r in records:
         if not r.ok:
             log.debug("%s: %s (%s)", r.image, r.status, r.reason)
-    skipped = ", ".join(f"{summary[s]} {s}" for s in STATUSES[1:] if summary[s])
+    skipped = ", ".join(f"{summary[s]} {s}" for s in PHOTO_STATUSES[1:] if summary[s])
+    ignored = summary[STATUS_IGNORED]
     log.info(
-        "ingest: %d photos, %d usable%s",
-        len(records),
+        "ingest: %d photos, %d usable%s%s",
+        summary["photos"],
         summary["ok"],
         f" ({skipped})" if skipped else "",
+        f"; {ignored} other file(s) ignored" if ignored else "",
     )
-    if summary["ok"] == 0:
+    if summary["ok"] + (0 if require_gps else summary[STATUS_NO_GPS]) == 0:
         raise InputError(_why_none_usable(images_dir, work, summary, ladi_metadata is not None))
     return summary
 
@@ -688,8 +1082,10 @@ def _summary(records: list[PhotoRecord], used_ladi: bool) -> dict[str, Any]:
         lats = [r.lat for r in located if r.lat is not None]
         bbox = [round(min(lons), 7), round(min(lats), 7), round(max(lons), 7), round(max(lats), 7)]
     times = sorted(r.time for r in located if r.time)
-    summary: dict[str, Any] = {"photos": len(records)}
+    # "photos" counts photo files (every status but ignored); "entries" every listed entry.
+    summary: dict[str, Any] = {"photos": len(records) - counts.get(STATUS_IGNORED, 0)}
     summary.update({s: counts.get(s, 0) for s in STATUSES})
+    summary["entries"] = len(records)
     summary["with_gps"] = len(located)
     summary["gps_from_ladi"] = sum(1 for r in located if r.gps_source == GPS_FROM_LADI)
     summary["bbox"] = bbox
@@ -703,7 +1099,7 @@ def _summary(records: list[PhotoRecord], used_ladi: bool) -> dict[str, Any]:
 def _why_none_usable(
     images_dir: Path, work: WorkDir, summary: dict[str, Any], used_ladi: bool
 ) -> str:
-    parts = [f"{summary[s]} {s}" for s in STATUSES[1:] if summary[s]]
+    parts = [f"{summary[s]} {s}" for s in PHOTO_STATUSES[1:] if summary[s]]
     hint = ""
     if summary[STATUS_NO_GPS] == summary["photos"] and not used_ladi:
         hint = "; none has GPS EXIF: give their positions with --ladi-metadata CSV"

@@ -34,15 +34,17 @@ from typing import Any
 
 import numpy as np
 import shapely
+from pyproj import CRS, Transformer
+from pyproj.exceptions import CRSError
 from shapely.geometry import Point, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
 from damagemap.config import LocalizeSettings
 from damagemap.dem import CameraModel, Dem, Surface, project_pixels
-from damagemap.errors import InputError
-from damagemap.geo import LocalFrame, feature, read_geojson, write_geojson
+from damagemap.errors import ConfigError, InputError
+from damagemap.geo import LocalFrame, feature, geometry_to_geojson, read_geojson, write_geojson
 from damagemap.gis import Layer, write_layers
-from damagemap.ingest import load_photos
+from damagemap.ingest import STATUS_IGNORED, load_photos
 from damagemap.progress import log, track
 from damagemap.workdir import STAGES, WorkDir
 
@@ -51,10 +53,10 @@ from damagemap.workdir import STAGES, WorkDir
 STATUS_USED = "used"
 GRID_STATUSES = ("used", "too_large", "too_elongated")
 
-#: Snapping grid (metres) for the overlay: removes float noise that would create slivers.
-GRID_SIZE_M = 0.01
-#: Overlay faces smaller than this (m2) are rounding artefacts and join a neighbour.
-MIN_FACE_AREA_M2 = 1.0
+#: Defaults of the overlay's snapping grid (metres) and smallest piece (m2); a run uses
+#: ``localize.grid_size_m`` and ``localize.min_region_area_m2``.
+GRID_SIZE_M = LocalizeSettings.grid_size_m
+MIN_REGION_AREA_M2 = LocalizeSettings.min_region_area_m2
 
 EMPTY = shapely.GeometryCollection()
 
@@ -113,6 +115,9 @@ class LocalizeInputs:
     model: dict[str, Any]
     #: Names in footprints/detections that ingest does not list (ignored, counted).
     unknown_images: list[str]
+    #: images.geojson entries ingest listed as ``ignored`` (not photos): left out of
+    #: ``photos``, of every layer and of the photo counts; only counted.
+    ignored: list[str] = field(default_factory=list)
 
 
 # -- reading the inputs -------------------------------------------------------------------
@@ -199,7 +204,13 @@ def local_frame_for(work: WorkDir, footprint_features: list[dict[str, Any]]) -> 
 
 
 def load_inputs(work: WorkDir) -> LocalizeInputs:
-    """Join images.geojson, footprints.geojson and detections.json by image name."""
+    """Join images.geojson, footprints.geojson and detections.json by image name.
+
+    Entries ingest listed as ``ignored`` (not photos: a .txt, a sub-folder not searched) are
+    not photos here: only their names are kept (``ignored``), for the counts.
+    """
+    records = load_photos(work)
+    ignored = [p.image for p in records if p.status == STATUS_IGNORED]
     photos = {
         p.image: PhotoInput(
             image=p.image,
@@ -209,7 +220,8 @@ def load_inputs(work: WorkDir) -> LocalizeInputs:
             width=p.width,
             height=p.height,
         )
-        for p in load_photos(work)
+        for p in records
+        if p.status != STATUS_IGNORED
     }
     if not work.footprints_geojson.exists():
         raise InputError(f"{work.footprints_geojson} not found: run 'damagemap georeference' first")
@@ -296,7 +308,11 @@ def load_inputs(work: WorkDir) -> LocalizeInputs:
         if bad:
             photo.problems.append(f"{bad} unreadable polygon(s) skipped")
     return LocalizeInputs(
-        frame, sorted(photos.values(), key=lambda p: p.image), model, sorted(set(unknown))
+        frame,
+        sorted(photos.values(), key=lambda p: p.image),
+        model,
+        sorted(set(unknown)),
+        sorted(ignored),
     )
 
 
@@ -493,15 +509,23 @@ class Region:
     seen: int
 
 
-def overlay(sources: Sequence[BaseGeometry], context: Sequence[BaseGeometry] = ()) -> list[Region]:
+def overlay(
+    sources: Sequence[BaseGeometry],
+    context: Sequence[BaseGeometry] = (),
+    grid_size: float = GRID_SIZE_M,
+    min_area: float = MIN_REGION_AREA_M2,
+) -> list[Region]:
     """Partition the union of ``sources`` by which sources (and how many ``context``) cover it.
 
-    All boundaries are noded together (``union_all`` of the rings), ``polygonize`` gives the
-    faces of the arrangement, and each face is tested once with an interior point; faces with
-    the same covering set and ``seen`` count are dissolved into one region.
+    All boundaries are snapped to ``grid_size`` and noded together (``union_all`` of the
+    rings), ``polygonize`` gives the faces of the arrangement, and each face is tested once
+    with an interior point. :func:`clean_pieces` then merges (or drops) every connected piece
+    under ``min_area`` m2 and fills the holes under it, and the pieces with the same covering
+    set and ``seen`` count are dissolved into one region: no region, and no part of one, is
+    smaller than ``min_area``.
     """
-    srcs = [shapely.set_precision(g, GRID_SIZE_M) if not g.is_empty else EMPTY for g in sources]
-    ctx = [shapely.set_precision(g, GRID_SIZE_M) for g in context if not g.is_empty]
+    srcs = [shapely.set_precision(g, grid_size) if not g.is_empty else EMPTY for g in sources]
+    ctx = [shapely.set_precision(g, grid_size) for g in context if not g.is_empty]
     live = [i for i, g in enumerate(srcs) if not g.is_empty and g.area > 0]
     if not live:
         return []
@@ -509,7 +533,7 @@ def overlay(sources: Sequence[BaseGeometry], context: Sequence[BaseGeometry] = (
     damage_union = shapely.union_all([srcs[i] for i in live])
     rings = [shapely.boundary(srcs[i]) for i in live]
     rings += [shapely.boundary(c) for c in ctx if c.intersects(damage_union)]
-    noded = shapely.union_all(rings)
+    noded = shapely.union_all(rings, grid_size=grid_size)
     faces = [
         f for f in shapely.get_parts(shapely.polygonize(shapely.get_parts(noded))) if f.area > 0
     ]
@@ -529,56 +553,169 @@ def overlay(sources: Sequence[BaseGeometry], context: Sequence[BaseGeometry] = (
         (tuple(sorted(covering[i])), seen_count.get(i, 0)) if i in covering else None
         for i in range(len(faces))
     ]
-    _absorb_slivers(faces, keys)
-    groups: dict[tuple[tuple[int, ...], int], list[BaseGeometry]] = {}
+    # Pieces: the connected parts of the faces with one key (a face arrangement is a
+    # coverage, so the faces of one key dissolve cheaply).
+    by_key: dict[tuple[tuple[int, ...], int], list[BaseGeometry]] = {}
     for face, key in zip(faces, keys, strict=True):
         if key is not None:
-            groups.setdefault(key, []).append(face)
-    regions = [Region(_dissolve_faces(parts), key[0], key[1]) for key, parts in groups.items()]
+            by_key.setdefault(key, []).append(face)
+    pieces: list[tuple[BaseGeometry, tuple[tuple[int, ...], int]]] = []
+    for key, parts in by_key.items():
+        for part in shapely.get_parts(_dissolve_faces(parts, grid_size)):
+            if part.geom_type == "Polygon" and part.area > 0:
+                pieces.append((part, key))
+    groups = clean_pieces(pieces, min_area, grid_size)
+    regions = [Region(geom, key[0], key[1]) for key, geom in groups.items()]
     regions = [r for r in regions if not r.geometry.is_empty and r.geometry.area > 0]
     # Most-agreed regions first, then by provenance: a stable order for identical reruns.
     regions.sort(key=lambda r: (-len(r.sources), r.sources, -r.seen))
     return regions
 
 
-def _dissolve_faces(parts: list[BaseGeometry]) -> BaseGeometry:
+def _dissolve_faces(parts: Sequence[BaseGeometry], grid_size: float = GRID_SIZE_M) -> BaseGeometry:
     """Union of faces of one arrangement: they share exact edges (a polygon coverage), so
     the cheap coverage union applies; a general union is the fallback."""
     if len(parts) == 1:
         return parts[0]
     try:
-        merged = shapely.coverage_union_all(parts)
+        merged = shapely.coverage_union_all(list(parts))
     except shapely.errors.GEOSException:
-        merged = shapely.union_all(parts, grid_size=GRID_SIZE_M)
+        merged = shapely.union_all(list(parts), grid_size=grid_size)
+    if not merged.is_valid:
+        merged = shapely.union_all(list(parts), grid_size=grid_size)
     return merged if merged.is_valid else repair(merged)
 
 
-def _absorb_slivers(faces: Sequence[BaseGeometry], keys: list[Any]) -> None:
-    """Give faces under ``MIN_FACE_AREA_M2`` the key of the neighbour they share most border with.
+def clean_pieces(
+    pieces: Sequence[tuple[BaseGeometry, Any]], min_area: float, grid_size: float = GRID_SIZE_M
+) -> dict[Any, BaseGeometry]:
+    """Merge connected pieces under ``min_area`` into neighbours; returns one geometry per key.
 
-    Footprints arrive as GeoJSON rounded to 1e-7 degrees (about 1 cm), so two edges that are
-    the same line in the georeference can wobble around each other and cut hair-thin faces
-    that would otherwise become regions of their own with a different ``seen`` count.
+    Smallest first, a piece under ``min_area`` joins the adjacent piece it shares the longest
+    border with and takes its key when that piece is larger (so a cluster of tiny pieces
+    touching only each other grows until it reaches ``min_area`` or runs out of neighbours); a
+    cluster still under ``min_area`` with no neighbour left is dropped. Pieces that touch at a
+    point only are not neighbours. Holes under ``min_area`` that no other piece fills are
+    filled by the piece around them. Every returned geometry is valid and polygonal, and each
+    of its parts covers at least ``min_area`` (up to the snapping grid).
     """
-    small = [i for i, f in enumerate(faces) if f.area < MIN_FACE_AREA_M2]
-    if not small:
-        return
-    is_small = set(small)
-    tree = shapely.STRtree(list(faces))
-    for i in sorted(small, key=lambda j: faces[j].area):
-        nbrs = [
-            j
-            for j in tree.query(faces[i], predicate="intersects").tolist()
-            if j != i and j not in is_small
-        ]
-        if not nbrs:
+    import heapq
+
+    n = len(pieces)
+    if n == 0:
+        return {}
+    geoms = [g for g, _ in pieces]
+    areas = [float(g.area) for g in geoms]
+    parent = list(range(n))
+    key_of: list[Any] = [k for _, k in pieces]
+    size = list(areas)
+    members: list[list[int]] = [[i] for i in range(n)]
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    # Shared border lengths, needed only around the small pieces (big ones never initiate).
+    small = [i for i in range(n) if areas[i] < min_area]
+    adjacency: dict[int, dict[int, float]] = {i: {} for i in range(n)}
+    if small:
+        tree = shapely.STRtree(geoms)
+        left, right = tree.query([geoms[i] for i in small], predicate="intersects")
+        a = np.array([small[i] for i in left.tolist()], dtype=int)
+        b = right.astype(int)
+        keep = a != b
+        a, b = a[keep], b[keep]
+        if len(a):
+            bounds = shapely.boundary(np.array(geoms, dtype=object))
+            # The intersection of two boundaries noded on one grid is their common edges
+            # (a line) or touching points (length 0).
+            shared = shapely.length(shapely.intersection(bounds[a], bounds[b], grid_size=grid_size))
+            for i, j, length in zip(a.tolist(), b.tolist(), shared.tolist(), strict=True):
+                if length > 0:
+                    adjacency[i][j] = max(adjacency[i].get(j, 0.0), length)
+                    adjacency[j][i] = max(adjacency[j].get(i, 0.0), length)
+    heap = [(areas[i], i) for i in small]
+    heapq.heapify(heap)
+    dropped: set[int] = set()
+    while heap:
+        area, root = heapq.heappop(heap)
+        if find(root) != root or root in dropped or area != size[root]:
+            continue  # stale entry
+        if size[root] >= min_area:
             continue
-        shared = shapely.length(
-            shapely.intersection(faces[i].boundary, [faces[j].boundary for j in nbrs])
-        )
-        best = int(np.argmax(shared))
-        if shared[best] > 0:
-            keys[i] = keys[nbrs[best]]
+        borders: dict[int, float] = {}
+        for m in members[root]:
+            for j, length in adjacency[m].items():
+                rj = find(j)
+                if rj != root and rj not in dropped:
+                    borders[rj] = borders.get(rj, 0.0) + length
+        if not borders:
+            dropped.add(root)
+            continue
+        best = max(borders, key=lambda r: (borders[r], size[r], -r))
+        # The larger of the two keeps its key (votes, seen) and absorbs the other.
+        big, little = (best, root) if size[best] >= size[root] else (root, best)
+        parent[little] = big
+        size[big] += size[little]
+        members[big].extend(members[little])
+        members[little] = []
+        if size[big] < min_area:
+            heapq.heappush(heap, (size[big], big))
+    by_key: dict[Any, list[BaseGeometry]] = {}
+    for root in range(n):
+        if find(root) != root or root in dropped:
+            continue
+        geom = _dissolve_faces([geoms[m] for m in members[root]], grid_size)
+        by_key.setdefault(key_of[root], []).append(geom)
+    out: dict[Any, BaseGeometry] = {}
+    all_geoms = [g for parts in by_key.values() for g in parts]
+    tree = shapely.STRtree(all_geoms) if all_geoms else None
+    for key, parts in by_key.items():
+        merged = _polygonal(_dissolve_faces(parts, grid_size))
+        merged = _fill_small_holes(merged, min_area, all_geoms, tree)
+        merged = _polygonal(merged if merged.is_valid else repair(merged))
+        if not merged.is_empty and merged.area > 0:
+            out[key] = merged
+    return out
+
+
+def _fill_small_holes(
+    geom: BaseGeometry,
+    min_area: float,
+    others: Sequence[BaseGeometry],
+    tree: shapely.STRtree | None,
+) -> BaseGeometry:
+    """``geom`` with its interior rings under ``min_area`` removed, unless another piece fills them."""
+    if min_area <= 0 or geom.is_empty:
+        return geom
+    polys = []
+    changed = False
+    for poly in shapely.get_parts(geom):
+        if poly.geom_type != "Polygon" or not poly.interiors:
+            polys.append(poly)
+            continue
+        kept = []
+        for ring in poly.interiors:
+            hole = Polygon(ring)
+            if hole.area >= min_area:
+                kept.append(ring)
+                continue
+            filled_by_other = False
+            if tree is not None:
+                for j in tree.query(hole, predicate="intersects").tolist():
+                    if shapely.area(shapely.intersection(others[j], hole)) > 0.5 * hole.area:
+                        filled_by_other = True
+                        break
+            if filled_by_other:
+                kept.append(ring)
+            else:
+                changed = True
+        polys.append(Polygon(poly.exterior, kept) if changed else poly)
+    if not changed:
+        return geom
+    return shapely.union_all(polys) if len(polys) > 1 else polys[0]
 
 
 def dissolve_votes(regions: Sequence[Region], k: int) -> BaseGeometry:
@@ -600,8 +737,25 @@ REGION_DTYPES = {
     "probabilities": "object",
     "max_probability": "float64",
     "mean_probability": "float64",
+    "area_m2": "float64",
+    "area_ha": "float64",
+    "area_acres": "float64",
     "area_km2": "float64",
 }
+
+#: Square metres per hectare and per international acre (4046.8564224 m2).
+M2_PER_HA = 10_000.0
+M2_PER_ACRE = 4046.8564224
+
+
+def area_fields(area_m2: float) -> dict[str, float]:
+    """``area_m2``, ``area_ha``, ``area_acres`` and ``area_km2`` (kept for compatibility)."""
+    return {
+        "area_m2": round(area_m2, 2),
+        "area_ha": round(area_m2 / M2_PER_HA, 6),
+        "area_acres": round(area_m2 / M2_PER_ACRE, 6),
+        "area_km2": round(area_m2 / 1e6, 8),
+    }
 
 
 def _region_properties(region: Region, photos: Sequence[PhotoInput], rid: int) -> dict[str, Any]:
@@ -617,7 +771,7 @@ def _region_properties(region: Region, photos: Sequence[PhotoInput], rid: int) -
         "probabilities": [None if p is None else round(p, 4) for p in probs],
         "max_probability": round(max(known), 4) if known else None,
         "mean_probability": round(sum(known) / len(known), 4) if known else None,
-        "area_km2": round(region.geometry.area / 1e6, 6),
+        **area_fields(float(region.geometry.area)),
     }
 
 
@@ -634,12 +788,6 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
     start = time.perf_counter()
     inputs = load_inputs(work)
     frame, photos = inputs.frame, inputs.photos
-    # A new localization makes an earlier evaluation of the old estimates stale: remove it
-    # rather than let the map and README-style summaries show numbers for other polygons.
-    for stale in (work.evaluation_json, work.evaluation_md, work.figures_dir / "closeup.png"):
-        if stale.exists():
-            log.info("localize: removing %s (it scored the previous estimates)", stale.name)
-            stale.unlink()
     used = [p for p in photos if p.used]
     used_damage = [p for p in used if p.damage]
     if not used:
@@ -655,8 +803,9 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
     fp_geoms = [project_footprint_damage(p) for p in used_damage]
     context = [p.footprint for p in used if p.footprint is not None]
 
-    cam_regions = overlay(cam_geoms, context)
-    fp_regions = overlay(fp_geoms, context)
+    grid, min_area = settings.grid_size_m, settings.min_region_area_m2
+    cam_regions = _publishable(overlay(cam_geoms, context, grid, min_area), frame)
+    fp_regions = _publishable(overlay(fp_geoms, context, grid, min_area), frame)
     cam_layer, cam_props = _region_layer("damage", cam_regions, used_damage)
     fp_layer, fp_props = _region_layer("damage_footprints", fp_regions, used_damage)
 
@@ -679,7 +828,12 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
     points_wgs = [Point(p.lon, p.lat) for p in point_photos]
     points_local = [frame.geometry_to_local(g) for g in points_wgs]
 
-    extra = {"local_crs": frame.crs_name, "votes_levels": list(settings.votes_levels)}
+    out_crs = output_crs(settings, frame)
+    extra = {
+        "local_crs": frame.crs_name,
+        "votes_levels": list(settings.votes_levels),
+        "min_region_area_m2": settings.min_region_area_m2,
+    }
     write_geojson(
         work.damage_geojson,
         [
@@ -701,6 +855,7 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
         [feature(g, pr) for g, pr in zip(points_wgs, point_props, strict=True)],
         {"local_crs": frame.crs_name, "estimate": "gps"},
     )
+    to_out = _reprojector(frame, out_crs)
 
     layers = [
         _photos_layer(
@@ -728,17 +883,39 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
         ):
             dissolved = dissolve_votes(regions, k)
             vote_areas[est][str(k)] = round(dissolved.area / 1e6, 6)
+            present = not dissolved.is_empty
             layers.append(
                 Layer(
                     f"{prefix}_votes_ge_{k}",
                     "MultiPolygon",
-                    [dissolved] if not dissolved.is_empty else [],
-                    {"votes_min": [k] if not dissolved.is_empty else []},
+                    [dissolved] if present else [],
+                    {
+                        "votes_min": [k] if present else [],
+                        **{
+                            name: [value] if present else []
+                            for name, value in area_fields(float(dissolved.area)).items()
+                        },
+                    },
+                    {"votes_min": "int32", **dict.fromkeys(area_fields(0.0), "float64")},
+                    description=(
+                        f"{LAYER_DESCRIPTIONS[prefix].split(':')[0]}: the ground at least {k}"
+                        f" damage photo(s) agree on (votes >= {k}), dissolved into one feature"
+                    ),
                 )
             )
-    write_layers(work.gpkg, layers, frame.crs, "gpkg")
+    for layer in layers:
+        layer.description = layer.description or LAYER_DESCRIPTIONS.get(layer.name, "")
+        layer.geometries = [None if g is None else to_out(g) for g in layer.geometries]
+    write_layers(work.gpkg, layers, out_crs, "gpkg")
     if "gdb" in settings.formats:
-        write_layers(work.gdb, layers, frame.crs, "gdb")
+        write_layers(work.gdb, layers, out_crs, "gdb")
+    # The new estimates make an earlier evaluation of the old ones stale: remove it rather than
+    # let the map and summaries show numbers for other polygons. Only now that every output is
+    # written: a localize that fails (a full disk) leaves the previous run's files intact.
+    for stale in (work.evaluation_json, work.evaluation_md, work.figures_dir / "closeup.png"):
+        if stale.exists():
+            log.info("localize: removing %s (it scored the previous estimates)", stale.name)
+            stale.unlink()
 
     cam_union = dissolve_votes(cam_regions, 1)
     fp_union = dissolve_votes(fp_regions, 1)
@@ -751,7 +928,11 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
     problems = {p.image: p.problems for p in photos if p.problems}
     summary: dict[str, Any] = {
         "local_crs": frame.crs_name,
+        "output_crs": _crs_label(out_crs),
+        "min_region_area_m2": min_area,
+        # Photo files (every ingest status but ignored), as ingest's summary counts them.
         "photos": len(photos),
+        "ignored": len(inputs.ignored),
         "usable": sum(1 for p in photos if p.ingest_status == "ok"),
         "footprint_status": dict(sorted(fp_counts.items())),
         "detected": sum(1 for p in photos if p.is_damage is not None),
@@ -765,6 +946,16 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
             "cam": round(cam_union.area / 1e6, 6),
             "footprints": round(fp_union.area / 1e6, 6),
             "seen": round(seen_union.area / 1e6, 6),
+        },
+        "area_ha": {
+            "cam": round(cam_union.area / M2_PER_HA, 4),
+            "footprints": round(fp_union.area / M2_PER_HA, 4),
+            "seen": round(seen_union.area / M2_PER_HA, 4),
+        },
+        "area_acres": {
+            "cam": round(cam_union.area / M2_PER_ACRE, 4),
+            "footprints": round(fp_union.area / M2_PER_ACRE, 4),
+            "seen": round(seen_union.area / M2_PER_ACRE, 4),
         },
         "votes_area_km2": vote_areas,
         "formats": ["geojson", "gpkg"] + (["gdb"] if "gdb" in settings.formats else []),
@@ -793,9 +984,75 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
     return summary
 
 
+#: ``gpkg_contents.description`` of each layer (and the style's description).
+LAYER_DESCRIPTIONS = {
+    "photos": "One point per photo at its GPS position: ingest and georeference status, "
+    "damage probability and decision, CAM area on the ground",
+    "footprints": "Ground footprint of every registered photo with its filter status "
+    "(used, low_inliers, horizon, too_large, too_elongated)",
+    "damage": "Estimate (c) SfM + CAM: CAM damage polygons mapped through the homographies, "
+    "partitioned into regions with votes (damage photos covering it) and seen (used photos)",
+    "damage_footprints": "Estimate (b) SfM + binary classification: footprints of the used "
+    "damage photos, partitioned into regions with votes and seen",
+    "damage_points": "Estimate (a): GPS points of the photos classified as damage",
+}
+
+
+def output_crs(settings: LocalizeSettings, frame: LocalFrame) -> CRS:
+    """The CRS of the GIS outputs: ``localize.crs`` or the run's UTM zone."""
+    if settings.crs is None:
+        return frame.crs
+    try:
+        return CRS.from_user_input(settings.crs)
+    except CRSError:
+        raise ConfigError(f"localize.crs: unknown CRS {settings.crs!r}") from None
+
+
+def _crs_label(crs: CRS) -> str:
+    code = crs.to_authority()
+    return f"{code[0]}:{code[1]}" if code else crs.to_string()
+
+
+def _reprojector(frame: LocalFrame, target: CRS) -> Any:
+    """A function taking local-frame geometries to ``target`` (identity for the frame itself)."""
+    if target.equals(frame.crs):
+        return lambda g: g
+    tr = Transformer.from_crs(frame.crs, target, always_xy=True)
+
+    def fn(geom: BaseGeometry) -> BaseGeometry:
+        out = shapely.transform(geom, lambda xy: np.column_stack(tr.transform(xy[:, 0], xy[:, 1])))
+        return out if out.is_valid else repair(out)
+
+    return fn
+
+
+def _publishable(regions: list[Region], frame: LocalFrame) -> list[Region]:
+    """The regions whose WGS84 GeoJSON geometry is not null (never publish an empty feature)."""
+    kept = []
+    for r in regions:
+        if geometry_to_geojson(frame.geometry_to_wgs84(r.geometry)) is None:
+            log.warning(
+                "localize: dropping a region of %.3g m2 that vanishes at GeoJSON precision",
+                r.geometry.area,
+            )
+            continue
+        kept.append(r)
+    return kept
+
+
 def _photos_layer(
     photos: Sequence[PhotoInput], frame: LocalFrame, cam: dict[int, BaseGeometry]
 ) -> Layer:
+    """The GPKG ``photos`` layer: one record per photo file ingest listed, usable or not.
+
+    Every ingest status but ``ignored`` has a record (``status`` says which; a point only for
+    ``ok`` photos, else a null geometry), so the layer lists the same photos as the report's
+    counts. Entries ingest ``ignored`` (not photos: other extensions, hidden files, folders
+    not searched) are not written: the layer's contract is one record per photo, and they
+    stay listed with their reason in ``images.geojson`` (counted in ``report.json`` as
+    ``counts.ingest.ignored``). ``photos`` here comes from :func:`load_inputs`, which leaves
+    them out.
+    """
     geoms: list[BaseGeometry | None] = []
     cols: dict[str, list[Any]] = {
         k: []
@@ -807,6 +1064,7 @@ def _photos_layer(
             "probability",
             "is_damage",
             "n_polygons",
+            "cam_area_m2",
             "cam_area_km2",
             "problems",
         )
@@ -822,6 +1080,7 @@ def _photos_layer(
         cols["is_damage"].append(p.is_damage)
         cols["n_polygons"].append(len(p.pixel_polygons))
         g = cam.get(id(p))
+        cols["cam_area_m2"].append(None if g is None else round(g.area, 2))
         cols["cam_area_km2"].append(None if g is None else round(g.area / 1e6, 6))
         cols["problems"].append("; ".join(p.problems) or None)
     return Layer("photos", "Point", geoms, cols)
@@ -836,6 +1095,17 @@ def _footprints_layer(photos: Sequence[PhotoInput]) -> Layer:
         {
             "image": [p.image for p in listed],
             "status": [p.footprint_status for p in listed],
+            "area_m2": [
+                None if p.footprint is None else round(p.footprint.area, 2) for p in listed
+            ],
+            "area_ha": [
+                None if p.footprint is None else round(p.footprint.area / M2_PER_HA, 6)
+                for p in listed
+            ],
+            "area_acres": [
+                None if p.footprint is None else round(p.footprint.area / M2_PER_ACRE, 6)
+                for p in listed
+            ],
             "area_km2": [p.area_km2 for p in listed],
             "aspect_ratio": [p.aspect_ratio for p in listed],
             "inlier_ratio": [p.inlier_ratio for p in listed],
@@ -857,6 +1127,9 @@ def write_report_json(
 ) -> dict[str, Any]:
     """Create or update ``OUT/report.json``: counts per stage and status, areas, timings.
 
+    ``counts.ingest`` has the images.geojson entries per status and ``photos``, the photo
+    files (every status but ``ignored``: those entries are not photos).
+
     Localize writes it; evaluate updates its ``evaluation`` section. Counts are re-read from
     the stage outputs and timings from the stage markers, so the file is consistent with
     whatever is on disk (a resumed run reports the time each stage took when it ran).
@@ -871,7 +1144,11 @@ def write_report_json(
     counts: dict[str, Any] = {}
     if work.images_geojson.exists():
         with contextlib.suppress(InputError):
-            counts["ingest"] = dict(sorted(Counter(p.status for p in load_photos(work)).items()))
+            statuses = Counter(p.status for p in load_photos(work))
+            # Entries per status, plus "photos": the photo files, every status but "ignored"
+            # (those are not photos; counted under "ignored" only), as ingest counts them.
+            counts["ingest"] = dict(sorted(statuses.items()))
+            counts["ingest"]["photos"] = sum(statuses.values()) - statuses[STATUS_IGNORED]
     if work.footprints_geojson.exists():
         with contextlib.suppress(InputError):
             counts["georeference"] = dict(
@@ -891,6 +1168,12 @@ def write_report_json(
                 "no_damage": sum(1 for e in entries if e.get("is_damage") is False),
                 "photos": len(entries),
             }
+            # Usable photos an imported detections.json does not list (counted as no damage).
+            missing = det.get("missing_images")
+            missing = [str(m) for m in missing] if isinstance(missing, list) else []
+            counts["detect"]["detections_missing"] = len(missing)
+            if missing:
+                counts["detect"]["detections_missing_images"] = missing
         except (InputError, AttributeError):
             pass
     timings: dict[str, float] = {}
@@ -903,6 +1186,11 @@ def write_report_json(
     if evaluate_seconds is not None:
         timings["evaluate"] = round(evaluate_seconds, 3)
     report: dict[str, Any] = {"counts": counts, "timings_s": timings}
+    # Georeference sub-steps (extract, match, map, register): wall and CPU seconds, "cached"
+    # when reused (then the cost when it ran), from its stage marker.
+    geo = (work.marker("georeference") or {}).get("summary")
+    if isinstance(geo, dict) and isinstance(geo.get("timings"), dict):
+        report["substeps_s"] = {"georeference": geo["timings"]}
     if localize_summary is not None:
         report["localize"] = localize_summary
         counts["localize"] = {

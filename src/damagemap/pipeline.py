@@ -9,6 +9,7 @@ so a process killed mid-stage simply redoes that stage on the next run.
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import time
 from collections.abc import Callable
@@ -19,7 +20,7 @@ from typing import Any
 from damagemap.config import Settings, hash_jsonable
 from damagemap.errors import ConfigError, InputError
 from damagemap.progress import log
-from damagemap.workdir import WorkDir
+from damagemap.workdir import WorkDir, check_output_folder
 
 
 @dataclass
@@ -37,7 +38,22 @@ def run_stage(
     func: Callable[[], dict[str, Any]],
     force: bool = False,
 ) -> StageResult:
-    """Run ``func`` unless ``stage`` already finished with the same key."""
+    """Run ``func`` unless ``stage`` already finished with the same key.
+
+    Holds the folder's lock throughout (re-entrant: the CLI already holds it for the whole
+    command), so the stale-temporary sweep below never deletes another command's files.
+    """
+    with work.locked():
+        return _run_stage(work, stage, own_key, func, force)
+
+
+def _run_stage(
+    work: WorkDir,
+    stage: str,
+    own_key: Any,
+    func: Callable[[], dict[str, Any]],
+    force: bool,
+) -> StageResult:
     key = work.stage_key(stage, hash_jsonable(own_key))
     if force:
         work.invalidate(stage)
@@ -59,6 +75,8 @@ def run_stage(
 
 def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
     """SHA-256 of a file's bytes (identifies models and detection files in stage keys)."""
+    if not Path(path).is_file():  # missing, a folder, or a FIFO (reading one blocks for ever)
+        raise InputError(f"{path} is not a regular file")
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         while block := fh.read(chunk):
@@ -67,39 +85,43 @@ def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
 
 
 def vector_digest(path: Path) -> list[tuple[str, str]] | str:
-    """Digest of a vector dataset: every file of a folder (a .gdb, a folder of shapefiles) or
-    a file and its sidecars (``x.shp`` with ``x.prj``, ``x.dbf``, ...); the path when absent."""
+    """Digest of a dataset: every file of a folder (a .gdb, a folder of shapefiles) or a file
+    and its sidecars (``x.shp`` with ``x.prj``, ``x.dbf``; ``x.tif`` with ``x.tfw``,
+    ``x.tif.aux.xml``); the path when absent. Names are matched literally (``flood[2016].shp``
+    is no glob pattern), so an edit of any of these files changes the digest."""
     path = Path(path)
     if path.is_dir():
         files = sorted(p for p in path.rglob("*") if p.is_file())
     elif path.is_file():
-        files = sorted(p for p in path.parent.glob(f"{path.stem}.*") if p.is_file())
+        siblings = path.parent.glob(f"{glob.escape(path.stem)}.*")
+        files = sorted({path, *(p for p in siblings if p.is_file())})
     else:
         return str(path)
-    return [(p.name, file_digest(p)) for p in files]
+    return [
+        (p.relative_to(path if path.is_dir() else path.parent).as_posix(), file_digest(p))
+        for p in files
+    ]
 
 
 def folder_signature(
     images_dir: Path, extensions: list[str], recursive: bool = True, exclude: Path | None = None
-) -> list[tuple[str, int, int]]:
-    """(relative path, size, mtime) of every candidate photo: a cheap 'did the input change'.
+) -> list[list[Any]]:
+    """What keys ingest: every entry ingest lists, with its size, mtime_ns, ctime_ns and inode.
 
-    Uses the same scan as ingest, so files ingest ignores (hidden ones, an output folder
-    inside the photo folder, whose CAM overlays change every run) do not redo the stage.
+    Uses the same scan as ingest (:func:`damagemap.ingest.scan_folder`), so files ingest
+    leaves out (hidden ones, an output folder inside the photo folder, whose CAM overlays
+    change every run) do not redo the stage. ctime_ns catches a photo re-tagged in place
+    with its mtime set back (``exiftool -P``); the inode catches one replaced by a rename.
     """
-    from damagemap.ingest import find_photos
+    from damagemap.ingest import scan_folder
 
-    out = []
-    for p in find_photos(images_dir, extensions, recursive, exclude):
-        st = p.stat()
-        out.append((p.relative_to(images_dir).as_posix(), st.st_size, int(st.st_mtime)))
-    return out
+    return [e.signature() for e in scan_folder(images_dir, extensions, recursive, exclude)]
 
 
 def record_inputs(work: WorkDir, settings: Settings, **inputs: Any) -> None:
     """Write ``config.toml`` (settings used) and merge ``run.json`` (input paths)."""
+    current = work.read_json_object(work.run_json) if work.run_json.exists() else {}
     work.write_text(work.config_toml, settings.to_toml())
-    current = work.read_json(work.run_json) if work.run_json.exists() else {}
     current.update(
         {k: (str(v) if isinstance(v, Path) else v) for k, v in inputs.items() if v is not None}
     )
@@ -110,7 +132,7 @@ def forget_inputs(work: WorkDir, *keys: str) -> None:
     """Remove inputs from ``run.json`` that no longer describe the run."""
     if not work.run_json.exists():
         return
-    current = work.read_json(work.run_json)
+    current = work.read_json_object(work.run_json)
     if any(k in current for k in keys):
         work.write_json(work.run_json, {k: v for k, v in current.items() if k not in keys})
 
@@ -118,8 +140,8 @@ def forget_inputs(work: WorkDir, *keys: str) -> None:
 def recorded_images_dir(work: WorkDir) -> Path:
     """The photo folder a previous stage of this run used."""
     if work.run_json.exists():
-        value = work.read_json(work.run_json).get("images_dir")
-        if value:
+        value = work.read_json_object(work.run_json).get("images_dir")
+        if isinstance(value, str) and value:
             return Path(value)
     raise InputError(
         f"{work.root} has no recorded photo folder: run 'damagemap run IMAGES_DIR --out {work.root}' first"
@@ -135,17 +157,20 @@ def stage_ingest(
     settings: Settings,
     ladi_metadata: Path | None = None,
     force: bool = False,
+    require_gps: bool = True,
 ) -> StageResult:
     from damagemap import ingest
 
     images_dir = Path(images_dir).resolve()
     if not images_dir.is_dir():
         raise InputError(f"photo folder not found: {images_dir}")
+    # Outputs never go among the photos, nor into a folder that is not a damagemap run.
+    check_output_folder(work.root, images_dir)
     if ladi_metadata is None and work.run_json.exists():
         # Commands without --ladi-metadata (detect, georeference, a plain rerun) keep the CSV
         # this run was ingested with; otherwise its key changes and the photos lose their GPS.
-        recorded = work.read_json(work.run_json).get("ladi_metadata")
-        if recorded:
+        recorded = work.read_json_object(work.run_json).get("ladi_metadata")
+        if isinstance(recorded, str) and recorded:
             if not Path(recorded).is_file():
                 raise InputError(
                     f"this run's LADI metadata {recorded} is gone: give --ladi-metadata"
@@ -153,19 +178,25 @@ def stage_ingest(
             ladi_metadata = Path(recorded)
     ladi_metadata = Path(ladi_metadata).resolve() if ladi_metadata is not None else None
     record_inputs(work, settings, images_dir=images_dir, ladi_metadata=ladi_metadata)
-    own = {
+    own: dict[str, Any] = {
         "settings": settings.section_hash("ingest"),
         "folder": str(images_dir),
+        # Every listed entry with size, mtime_ns, ctime_ns and inode (content changes).
         "files": folder_signature(
             images_dir, settings.ingest.extensions, settings.ingest.recursive, work.root
         ),
         "ladi": file_digest(ladi_metadata) if ladi_metadata else None,
     }
+    if not require_gps:
+        # `detect` alone accepts photos without GPS; a later `run` must re-check them.
+        own["require_gps"] = False
     return run_stage(
         work,
         "ingest",
         own,
-        lambda: ingest.ingest(images_dir, work, settings.ingest, ladi_metadata=ladi_metadata),
+        lambda: ingest.ingest(
+            images_dir, work, settings.ingest, ladi_metadata=ladi_metadata, require_gps=require_gps
+        ),
         force,
     )
 
@@ -175,11 +206,12 @@ def stage_georeference(
 ) -> StageResult:
     from damagemap.georeference import georeference
 
-    own = {"settings": settings.section_hash("georeference")}
+    own: dict[str, Any] = {"settings": settings.section_hash("georeference")}
     dem = settings.georeference.dem
     if dem and Path(dem).is_file():
-        # A DEM edited in place changes the footprints: its content keys the stage, not its path.
-        own["dem"] = file_digest(Path(dem))
+        # A DEM edited in place changes the footprints: its content keys the stage, not its
+        # path, with its sidecars (a .tfw world file or .aux.xml moves it).
+        own["dem"] = vector_digest(Path(dem))
     return run_stage(
         work,
         "georeference",
@@ -212,8 +244,15 @@ def stage_detect(
             lambda: detect.import_detections(work, detections, images_dir),
             force,
         )
-    model_path = detect.resolve_model_path(settings.detect.model)
-    own = {"settings": settings.section_hash("detect"), "model": file_digest(model_path)}
+    model_path = detect.resolve_model_path(settings.detect.model, settings.detect.method)
+    # The weights and the sidecar .json (threshold, normalisation, classes): editing either
+    # redoes detect.
+    sidecar = model_path.with_suffix(".json")
+    own = {
+        "settings": settings.section_hash("detect"),
+        "model": file_digest(model_path),
+        "model_json": file_digest(sidecar) if sidecar.is_file() else None,
+    }
     # The classifier replaces any detections file an earlier run of this folder imported.
     forget_inputs(work, "detections")
     return run_stage(
@@ -292,7 +331,28 @@ def run_all(
     boundary: Path | None = None,
     force: set[str] | None = None,
 ) -> list[StageResult]:
-    """ingest -> detect, georeference -> localize -> (evaluate) -> report."""
+    """ingest -> detect, georeference -> localize -> (evaluate) -> report.
+
+    Checks OUT (:func:`damagemap.workdir.check_output_folder`) and holds its lock for the
+    whole run, so a second command on the same folder stops at once, deleting nothing.
+    """
+    check_output_folder(work.root, images_dir)
+    with work.locked():
+        return _run_all(
+            work, images_dir, settings, detections, ladi_metadata, reference, boundary, force
+        )
+
+
+def _run_all(
+    work: WorkDir,
+    images_dir: Path,
+    settings: Settings,
+    detections: Path | None,
+    ladi_metadata: Path | None,
+    reference: Path | None,
+    boundary: Path | None,
+    force: set[str] | None,
+) -> list[StageResult]:
     force = force or set()
     if reference is not None:
         # A reference or boundary evaluate cannot use (unreadable, no CRS, no polygons)

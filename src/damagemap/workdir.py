@@ -11,16 +11,30 @@ what finished.
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
+import hashlib
 import json
+import logging
 import os
 import re
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from damagemap.errors import InputError
+from damagemap.errors import InputError, OutputInUseError
+
+log = logging.getLogger("damagemap")
+
+#: The lock file a command holds (``fcntl.flock``, exclusive) for as long as it works on OUT.
+LOCK_NAME = ".lock"
+#: What makes a folder a damagemap run (accepted as OUT: the command resumes it).
+RUN_MARKERS: tuple[str, ...] = (".stages", "run.json", LOCK_NAME)
+#: What a folder may hold and still count as empty (desktop litter, a fresh disk's lost+found).
+IGNORED_ENTRIES = frozenset({".DS_Store", "Thumbs.db", "desktop.ini", "lost+found"})
 
 #: Stage names, in pipeline order, with the stages each depends on.
 STAGE_DEPENDENCIES: dict[str, tuple[str, ...]] = {
@@ -75,14 +89,40 @@ class WorkDir:
         return self.root / "masks"
 
     def mask_png(self, image_name: str) -> Path:
-        return self.masks_dir / f"{Path(image_name).stem}.png"
+        """``masks/NAME.png`` of a photo (``image_name`` as in images.geojson); see mask_name."""
+        return self.masks_dir / self.mask_name(image_name)
+
+    @staticmethod
+    def mask_name(image_name: str) -> str:
+        """File name under ``masks/`` of a photo; distinct photos get distinct names.
+
+        - The common case, a photo directly in the photo folder named ``STEM.jpg`` (any case
+          of ``.jpg``) whose ``STEM`` is plain (see :func:`_plain_name`): ``STEM.png``.
+        - Anything else (a sub-folder, another extension, a name that is not plain):
+          ``READABLE~HASH.png``, where ``READABLE`` is the path with ``/`` and unsafe
+          characters turned into ``_`` (at most 100 bytes) and ``HASH`` the first 12 hex
+          digits of the SHA-256 of the whole relative path (UTF-8).
+
+        Plain names never contain ``~``, so the two forms cannot meet. The only photos that
+        share an output are ``a.jpg`` / ``a.JPG`` (and, on a case-insensitive disk, ``A.jpg``
+        / ``a.jpg``): ingest gives the later one the status ``name_conflict``.
+        """
+        return f"{_output_base(image_name, keep_suffix=False)}.png"
 
     @property
     def cam_dir(self) -> Path:
         return self.root / "cam"
 
     def cam_overlay(self, image_name: str) -> Path:
-        return self.cam_dir / f"{Path(image_name).name}.jpg"
+        """``cam/NAME.jpg`` overlay of a photo; see cam_overlay_name."""
+        return self.cam_dir / self.cam_overlay_name(image_name)
+
+    @staticmethod
+    def cam_overlay_name(image_name: str) -> str:
+        """File name under ``cam/``: ``NAME.jpg`` (``NAME`` the photo's file name with its
+        extension) for a plain name directly in the photo folder, else ``READABLE~HASH.jpg``
+        as in :meth:`mask_name` (``READABLE`` keeping the extension)."""
+        return f"{_output_base(image_name, keep_suffix=True)}.jpg"
 
     @property
     def damage_geojson(self) -> Path:
@@ -121,6 +161,10 @@ class WorkDir:
         return self.root / "map.html"
 
     @property
+    def report_pdf(self) -> Path:
+        return self.root / "report.pdf"
+
+    @property
     def figures_dir(self) -> Path:
         return self.root / "figures"
 
@@ -153,6 +197,44 @@ class WorkDir:
     def stage_marker(self, stage: str) -> Path:
         return self.stages_dir / f"{stage}.json"
 
+    @property
+    def lock_file(self) -> Path:
+        return self.root / LOCK_NAME
+
+    # -- one command at a time -----------------------------------------------------------
+    @classmethod
+    @contextlib.contextmanager
+    def open(
+        cls, root: str | Path, images_dir: str | Path | None = None, create: bool = True
+    ) -> Iterator[WorkDir]:
+        """The run folder of one command, checked and locked for the whole command.
+
+        Refuses (:class:`InputError`, nothing written) a folder :func:`check_output_folder`
+        rejects; with ``create=False`` the folder must already exist. Then holds
+        :meth:`locked` until the ``with`` block ends.
+        """
+        root = Path(root)
+        if not create and not root.is_dir():
+            raise InputError(f"output folder not found: {root}")
+        check_output_folder(root, images_dir)
+        if not create and not is_damagemap_run(root):
+            # An empty folder: nothing to resume or evaluate, and no lock file left in it.
+            raise InputError(
+                f"{root} holds no finished run: run 'damagemap run IMAGES_DIR --out {root}' first"
+            )
+        with folder_lock(root, create=create):
+            yield cls(root, create=False)
+
+    @contextlib.contextmanager
+    def locked(self) -> Iterator[WorkDir]:
+        """Hold ``OUT/.lock`` (re-entrant within this process); see :func:`folder_lock`."""
+        with folder_lock(self.root, create=True):
+            yield self
+
+    def is_locked_here(self) -> bool:
+        """Whether this process holds the folder's lock."""
+        return _lock_key(self.root) in _HELD
+
     # -- atomic writes -------------------------------------------------------------------
     @contextlib.contextmanager
     def atomic_path(self, target: str | Path) -> Iterator[Path]:
@@ -174,13 +256,12 @@ class WorkDir:
         return write_json_atomic(target, value)
 
     def read_json(self, target: str | Path) -> Any:
-        path = Path(target)
-        try:
-            return json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise InputError(f"{path} not found: run the stage that writes it first") from None
-        except json.JSONDecodeError as exc:
-            raise InputError(f"{path} is not valid JSON: {exc}") from None
+        """Parse a JSON file; a missing, non-UTF-8 or malformed file is an InputError naming it."""
+        return read_json_file(target)
+
+    def read_json_object(self, target: str | Path) -> dict[str, Any]:
+        """:meth:`read_json` for files whose top level must be an object (run.json, ...)."""
+        return read_json_object(target)
 
     # -- stage markers -------------------------------------------------------------------
     def stage_key(self, stage: str, own_key: str) -> str:
@@ -196,9 +277,13 @@ class WorkDir:
             return None
         try:
             value = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, json.JSONDecodeError):
+        except (OSError, ValueError):  # ValueError: bad JSON or bytes that are not UTF-8
+            log.warning("%s is damaged: the stage counts as not done", path)
             return None  # A damaged marker means "not done".
-        return value if isinstance(value, dict) else None
+        if not isinstance(value, dict):
+            log.warning("%s is not a JSON object: the stage counts as not done", path)
+            return None
+        return value
 
     def is_done(self, stage: str, key: str) -> bool:
         marker = self.marker(stage)
@@ -225,6 +310,10 @@ class WorkDir:
         """
         if not self.root.is_dir():
             return []
+        with self.locked():  # Never while another command writes: it would lose its files.
+            return self._remove_stale_temporaries()
+
+    def _remove_stale_temporaries(self) -> list[Path]:
         removed = []
         for pattern in ("*", "*/*"):
             for stale in self.root.glob(pattern):
@@ -238,6 +327,48 @@ class WorkDir:
                     stale.unlink(missing_ok=True)
                 removed.append(stale)
         return removed
+
+
+#: Characters that never appear in an output name taken verbatim from a photo's name:
+#: ``~`` marks the hashed form; the others are refused by Windows, SMB and FAT disks.
+_UNSAFE_IN_OUTPUT_NAME = frozenset('<>:"/\\|?*~')
+#: Longest photo-derived part (UTF-8 bytes) of an output name (NAME_MAX is 255, and the
+#: atomic writes add a prefix and suffix around the name).
+_MAX_PLAIN_BYTES = 200
+
+
+def _plain_name(name: str) -> bool:
+    """True when ``name`` can be an output file name as it is: printable (no control or
+    format characters, valid UTF-8), none of ``<>:"/\\|?*~``, not hidden (leading ``.``),
+    no trailing space or dot, at most 200 bytes of UTF-8."""
+    return (
+        bool(name)
+        and not name.startswith(".")
+        and not name.endswith((" ", "."))
+        and all(c.isprintable() and c not in _UNSAFE_IN_OUTPUT_NAME for c in name)
+        and len(name.encode("utf-8", "surrogateescape")) <= _MAX_PLAIN_BYTES
+    )
+
+
+def _output_base(image_name: str, keep_suffix: bool) -> str:
+    """Output file name (without its own extension) of a photo; see WorkDir.mask_name."""
+    name = image_name.rsplit("/", 1)[-1]
+    stem, dot, suffix = name.rpartition(".")
+    if "/" not in image_name:
+        if keep_suffix and _plain_name(name):
+            return name
+        if not keep_suffix and dot and stem and suffix.lower() == "jpg" and _plain_name(stem):
+            return stem
+    digest = hashlib.sha256(image_name.encode("utf-8", "surrogateescape")).hexdigest()[:12]
+    shown = image_name
+    if not keep_suffix and dot and stem:
+        shown = image_name[: len(image_name) - len(suffix) - 1]
+    readable = "".join(
+        c if c.isprintable() and c not in _UNSAFE_IN_OUTPUT_NAME else "_" for c in shown
+    ).lstrip(". ")
+    raw = readable.encode("utf-8", "surrogateescape")[:100]
+    readable = raw.decode("utf-8", "ignore").rstrip(" .")
+    return f"{readable}~{digest}"
 
 
 #: Names made by :func:`_tmp_beside` (``tempfile.mkstemp`` uses 8 of ``[a-z0-9_]``), with the
@@ -282,11 +413,21 @@ def atomic_path(target: str | Path) -> Iterator[Path]:
 
 
 def write_bytes_atomic(target: str | Path, data: bytes) -> Path:
+    """Write ``data`` to a temporary beside ``target``, fsync it, rename it over ``target``.
+
+    Any failure (disk full, file size limit, a failing fsync or rename) leaves ``target`` as it
+    was and no temporary; the OSError then names ``target``, not the temporary.
+    """
     target = Path(target)
-    with atomic_path(target) as tmp, open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
+    try:
+        with atomic_path(target) as tmp, open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+    except OSError as exc:
+        if exc.errno is None:
+            raise
+        raise OSError(exc.errno, exc.strerror or os.strerror(exc.errno), str(target)) from exc
     return target
 
 
@@ -296,3 +437,182 @@ def write_text_atomic(target: str | Path, text: str) -> Path:
 
 def write_json_atomic(target: str | Path, value: Any) -> Path:
     return write_text_atomic(target, json.dumps(value, indent=1, allow_nan=False) + "\n")
+
+
+# -- reading JSON -------------------------------------------------------------------------------
+
+
+def read_json_file(target: str | Path) -> Any:
+    """Parse a JSON file; missing, unreadable, non-UTF-8 or malformed: InputError naming it."""
+    path = Path(target)
+    try:
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise InputError(f"{path} not found: run the stage that writes it first") from None
+    except IsADirectoryError:
+        raise InputError(f"{path} is a folder, not a JSON file") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            f"{path} is not UTF-8 text (byte {exc.start}): not a JSON file from damagemap"
+        ) from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path} is not valid JSON: {exc}") from None
+    except RecursionError:
+        raise InputError(f"{path} is not valid JSON: nested too deeply") from None
+
+
+def read_json_object(target: str | Path) -> dict[str, Any]:
+    """:func:`read_json_file` for a file whose top level must be a JSON object."""
+    value = read_json_file(target)
+    if not isinstance(value, dict):
+        raise InputError(
+            f"{target} must hold a JSON object, not {type(value).__name__} "
+            "(damaged? delete it or rerun with a new --out)"
+        )
+    return value
+
+
+# -- which folders may be a run's OUT -------------------------------------------------------
+
+
+def is_damagemap_run(folder: Path) -> bool:
+    """Whether ``folder`` holds a run damagemap wrote (stage markers, run.json or its lock)."""
+    return any((folder / name).exists() for name in RUN_MARKERS)
+
+
+def check_output_folder(
+    root: str | Path,
+    images_dir: str | Path | None = None,
+    markers: tuple[str, ...] = RUN_MARKERS,
+    what: str = "a damagemap run",
+) -> None:
+    """Refuse an OUT where a run must not write; reads only, writes nothing.
+
+    Refused: OUT that is the photo folder, lies inside it or contains it (outputs among the
+    photos, or photos among the outputs); a path through a file; a non-empty folder that is
+    not ``what`` (none of ``markers`` in it), e.g. a data set's own ``masks/`` folder. Accepted:
+    a folder that does not exist yet, an empty one, and an existing run (which resumes).
+    """
+    root = Path(root)
+    # The first part of the path that exists must be a folder (``--out notes.txt/run``).
+    probe = root
+    while not probe.exists() and not probe.is_symlink() and probe != probe.parent:
+        probe = probe.parent
+    if probe.is_symlink() and not probe.exists():
+        raise InputError(f"--out {root}: {probe} is a broken symbolic link")
+    if not probe.is_dir():
+        what_is = "is a file" if probe == root else f"lies below the file {probe}"
+        raise InputError(f"--out {root} {what_is}, not a folder")
+    if images_dir is not None:
+        out_real = Path(os.path.realpath(root))
+        photos_real = Path(os.path.realpath(images_dir))
+        if out_real == photos_real:
+            raise InputError(
+                f"--out {root} is the photo folder: outputs would land among the photos; "
+                "give another folder"
+            )
+        if out_real.is_relative_to(photos_real):
+            if root.is_dir() and is_damagemap_run(root):
+                # A run an older damagemap made there: ingest still leaves it out of its scan,
+                # so it resumes; new runs may not start there.
+                log.warning(
+                    "%s is inside the photo folder %s; this run resumes, but move it out "
+                    "(new runs are refused there)",
+                    root,
+                    images_dir,
+                )
+            else:
+                raise InputError(
+                    f"--out {root} is inside the photo folder {images_dir}: its outputs would "
+                    "be read as photos; give a folder outside it"
+                )
+        if photos_real.is_relative_to(out_real):
+            raise InputError(
+                f"--out {root} contains the photo folder {images_dir}: a run would write among "
+                "the photos; give a folder that does not hold them"
+            )
+    if root.is_dir():
+        try:
+            entries = [p.name for p in root.iterdir() if p.name not in IGNORED_ENTRIES]
+        except PermissionError:
+            raise InputError(f"--out {root}: permission denied (cannot list the folder)") from None
+        if entries and not any(name in entries for name in markers):
+            shown = ", ".join(sorted(entries)[:3]) + (", ..." if len(entries) > 3 else "")
+            raise InputError(
+                f"--out {root} is not empty and not {what} (it holds {shown}): "
+                "give an empty or new folder"
+            )
+
+
+# -- the lock ---------------------------------------------------------------------------------
+
+#: Locks this process holds: resolved folder -> [file descriptor, depth].
+_HELD: dict[str, list[int]] = {}
+_HELD_GUARD = threading.Lock()
+
+
+def _lock_key(root: Path) -> str:
+    return os.path.realpath(root)
+
+
+def _lock_holder(fd: int) -> str:
+    with contextlib.suppress(OSError, ValueError):
+        text = os.pread(fd, 32, 0).decode("ascii").strip()
+        if text.isdigit():
+            return f"pid {text}"
+    return "pid unknown"
+
+
+@contextlib.contextmanager
+def folder_lock(root: str | Path, create: bool = True) -> Iterator[None]:
+    """Hold ``root/.lock`` exclusively (``fcntl.flock``, non-blocking) inside the block.
+
+    Another process holding it is an :class:`OutputInUseError` naming its pid, raised before
+    anything is written. Re-entrant within one process (the CLI holds it for the whole command
+    and each stage takes it again). ``create`` makes the folder (and the lock file) first.
+    The lock file stays (deleting it would let two processes lock two different files).
+    """
+    root = Path(root)
+    key = _lock_key(root)
+    with _HELD_GUARD:
+        held = _HELD.get(key)
+        if held is not None:
+            held[1] += 1
+    if held is not None:
+        try:
+            yield
+        finally:
+            with _HELD_GUARD:
+                held[1] -= 1
+        return
+    if create:
+        root.mkdir(parents=True, exist_ok=True)
+    path = root / LOCK_NAME
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        holder = _lock_holder(fd)
+        os.close(fd)
+        if exc.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+            raise OutputInUseError(
+                f"{root} is in use by another damagemap command ({holder}); "
+                "wait for it to finish or use another --out"
+            ) from None
+        raise
+    with contextlib.suppress(OSError):  # The pid is informative only (a full disk may refuse it).
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    with _HELD_GUARD:
+        _HELD[key] = [fd, 1]
+    try:
+        yield
+    finally:
+        with _HELD_GUARD:
+            entry = _HELD[key]
+            entry[1] -= 1
+            if entry[1] == 0:
+                del _HELD[key]
+                os.close(fd)

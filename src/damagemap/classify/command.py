@@ -171,9 +171,37 @@ def _fmt(v: Any) -> str:
     "--seed", type=int, default=0, show_default=True, help="Seed of the split and the training."
 )
 @click.option(
+    "--method",
+    type=click.Choice(["cam", "segment"]),
+    default="cam",
+    show_default=True,
+    help="cam: classifier + class activation map (image labels); segment: pixel head (needs masks).",
+)
+@click.option(
     "--oblique",
     is_flag=True,
-    help="Oblique photos (with horizon): no vertical flips or 90-degree turns.",
+    help="With --method segment: also train on oblique views rendered from every training "
+    "photo and its mask (camera tilt 30-75 deg, horizon, haze; split by source photo). "
+    "With cam: the photos are oblique (no vertical flips or 90-degree turns).",
+)
+@click.option(
+    "--oblique-views",
+    type=int,
+    default=6,
+    show_default=True,
+    help="Oblique renders per photo (--oblique --method segment).",
+)
+@click.option(
+    "--oblique-views-per-epoch",
+    type=int,
+    default=2,
+    show_default=True,
+    help="Renders of each training photo shown per epoch (3x for flooded photos).",
+)
+@click.option(
+    "--render-cache",
+    type=click.Path(file_okay=False, path_type=Path),
+    help="Folder for the cached oblique renders (default: oblique-renders/ beside --out).",
 )
 @click.option("--half", is_flag=True, help="Store weights as float16.")
 @click.option("--resume", is_flag=True, help="Continue from NAME.ckpt.pt when the settings match.")
@@ -204,7 +232,11 @@ def train_command(
     patience: int,
     threshold: float,
     seed: int,
+    method: str,
     oblique: bool,
+    oblique_views: int,
+    oblique_views_per_epoch: int,
+    render_cache: Path | None,
     half: bool,
     resume: bool,
     time_budget: float | None,
@@ -213,10 +245,19 @@ def train_command(
     no_cache: bool,
     **data: Any,
 ) -> None:
-    """Fine-tune a flood classifier (seeded 80/10/10 split; metrics written with the model)."""
+    """Fine-tune a flood classifier or segmenter (seeded 80/10/10 split; metrics written with
+    the model).
+
+    \b
+    Examples:
+      damagemap train --floodnet data/floodnet --out flood.safetensors
+      damagemap train --floodnet data/floodnet --method segment --oblique --input-size 320 \\
+          --frozen-blocks 6 --out flood_segment.safetensors
+    """
     from damagemap.classify.train import TrainSettings, train_classifier
 
     dataset = load_dataset(**data)
+    segment_oblique = method == "segment" and oblique
     settings = TrainSettings(
         backbone=backbone,
         pretrained=pretrained,
@@ -229,8 +270,11 @@ def train_command(
         patience=patience,
         threshold=threshold,
         seed=seed,
-        vflip=not oblique,
-        rotate90=not oblique,
+        vflip=not oblique or method == "segment",
+        rotate90=not oblique or method == "segment",
+        method=method,
+        oblique_views=oblique_views if segment_oblique else 0,
+        oblique_views_per_epoch=oblique_views_per_epoch,
         half=half,
         resume=resume,
         time_budget_s=time_budget,
@@ -239,6 +283,15 @@ def train_command(
         cache_images=not no_cache,
     )
     click.echo(f"training on {dataset.counts()} ({dataset.source['kind']})", err=True)
+    if method == "segment":
+        from damagemap.classify.segment import train_segmenter
+
+        if oblique_views < 1:
+            raise click.UsageError("--oblique-views must be >= 1")
+        cache = render_cache or Path(out_model).parent / "oblique-renders"
+        result = train_segmenter(dataset, settings, out_model, cache if segment_oblique else None)
+        _echo_segment(result)
+        return
     result = train_classifier(dataset, settings, out_model)
     click.echo(f"model: {result.model_path}")
     click.echo(
@@ -251,6 +304,23 @@ def train_command(
                 f"  {name}: accuracy {_fmt(m['accuracy'])}%  precision {_fmt(m['precision'])}%  recall {_fmt(m['recall'])}%  "
                 f"F1 {_fmt(m['f1'])}%  ROC AUC {m['roc_auc'] if m['roc_auc'] is None else round(m['roc_auc'], 3)}  (n={m['n']}, positives={m['positives']})"
             )
+
+
+def _echo_segment(result: Any) -> None:
+    click.echo(f"model: {result.model_path}")
+    click.echo(
+        f"  split: {result.split_counts}; epochs run {result.epochs_run} (best {result.best_epoch}, stopped by {result.stopped_by}); {result.seconds:.0f} s"
+    )
+    for name, m in result.metrics.items():
+        if not isinstance(m, dict) or "photo" not in m:
+            continue
+        p = m["photo"]
+        click.echo(
+            f"  {name}: photos accuracy {_fmt(p['accuracy'])}% precision {_fmt(p['precision'])}% "
+            f"recall {_fmt(p['recall'])}%; pixels precision {_fmt(m['pixel_precision'])}% "
+            f"recall {_fmt(m['pixel_recall'])}% IoU {_fmt(m['pixel_iou'])}% "
+            f"(whole photo {_fmt(m['whole_photo_precision'])}%)  (n={p['n']}, flooded={p['positives']})"
+        )
 
 
 @click.command("evaluate-classifier")

@@ -49,6 +49,8 @@ class Sample:
     #: Stratum for the split; defaults to ``label``. LADI uses scheme A for every scheme so the
     #: three models share the same test photos, as in the paper's Table 3.
     stratum: int | None = None
+    #: Class ids of ``mask`` that are flood/water (FloodNet: 1, 3, 5); None = a 0/255 mask.
+    mask_classes: tuple[int, ...] | None = None
 
 
 @dataclass
@@ -111,34 +113,78 @@ def load_floodnet(root: str | Path) -> PhotoDataset:
     if not table.is_file():
         raise InputError(f"FloodNet labels not found: {table}")
     samples = []
+    escaped = 0  # rows whose image_id would leave the data root (../x, /abs)
     with open(table, newline="", encoding="utf-8") as fh:
         reader = csv.DictReader(fh)
         if reader.fieldnames is None or not {"image_id", "flooded"} <= set(reader.fieldnames):
             raise InputError(f"{table}: expected columns image_id, flooded[, has_mask]")
         for row in reader:
-            image_id = row["image_id"].strip()
-            path = next(
-                (
-                    root / "images" / f"{image_id}{ext}"
-                    for ext in (".jpg", ".png")
-                    if (root / "images" / f"{image_id}{ext}").is_file()
-                ),
-                None,
-            )
+            image_id = (row["image_id"] or "").strip()
+            inside = [_within_root(root / "images", f"{image_id}{ext}") for ext in (".jpg", ".png")]
+            if not image_id or any(c is None for c in inside):
+                escaped += 1
+                log.warning(
+                    "FloodNet image_id %r in labels.csv leaves %s (or is empty); skipped",
+                    image_id,
+                    root / "images",
+                )
+                continue
+            path = next((c for c in inside if c is not None and c.is_file()), None)
             if path is None:
                 log.warning("FloodNet photo %s listed in labels.csv is missing; skipped", image_id)
                 continue
-            mask = root / "masks" / f"{image_id}.png"
+            mask = _within_root(root / "masks", f"{image_id}.png")  # None: a link out
             samples.append(
-                Sample(image_id, path, int(row["flooded"]), mask=mask if mask.is_file() else None)
+                Sample(
+                    image_id,
+                    path,
+                    int(row["flooded"]),
+                    mask=mask if mask is not None and mask.is_file() else None,
+                    mask_classes=FLOODNET_WATER_CLASSES,
+                )
             )
     ds = PhotoDataset(
         samples,
         ["not_flooded", "flooded"],
         {"kind": "floodnet", "root": str(root), "licence": "CDLA-Permissive-1.0"},
     )
+    ds.source["paths_outside_root"] = escaped
     ds.source.update(ds.counts())
     return ds
+
+
+def water_pixels(sample: Sample, size: tuple[int, int]) -> np.ndarray:
+    """0/1 uint8 (H, W) of the pixels the mask calls flood or water (FloodNet classes 1, 3
+    and 5 in any photo; a 0/255 mask's foreground), at the mask's own size; zeros when the
+    sample has no mask (FloodNet: a photo without mask is one labelled not flooded).
+
+    This is the *pixel* target of the segmentation head: standing water in a photo labelled
+    not flooded is still water here; whether it is flood is the photo-level decision (see
+    :func:`flood_truth`)."""
+    w, h = size
+    if sample.mask is None:
+        return np.zeros((h, w), dtype=np.uint8)
+    with Image.open(sample.mask) as im:
+        arr = np.asarray(im if sample.mask_classes is not None else im.convert("L"))
+    if arr.ndim == 3:
+        arr = arr[..., 0]
+    out = np.isin(arr, sample.mask_classes) if sample.mask_classes is not None else arr > 127
+    return out.astype(np.uint8)
+
+
+def flood_truth(sample: Sample, size: tuple[int, int]) -> np.ndarray:
+    """0/1 uint8 flood truth of a photo for scoring damage pixels: the water/flood pixels of
+    a photo labelled flooded; nothing in a photo labelled not flooded (for FloodNet, water in
+    a photo not flooded is a pond, a river in its bed, a pool: not flood damage)."""
+    m = water_pixels(sample, size)
+    if sample.mask_classes is not None and sample.label == 0:
+        return np.zeros_like(m)
+    return m
+
+
+def flood_target(sample: Sample, size: tuple[int, int]) -> np.ndarray:
+    """The segmentation head's pixel target (see :func:`water_pixels`)."""
+    return water_pixels(sample, size)
 
 
 def flood_fraction(mask_path: Path) -> float:
@@ -179,6 +225,24 @@ def load_simulated(root: str | Path, min_flood_fraction: float = 0.05) -> PhotoD
     return ds
 
 
+def _within_root(root: Path, relative: str) -> Path | None:
+    """``root / relative`` when it stays inside ``root`` once resolved, else None.
+
+    Paths in a training table are data, not trusted: ``../x.jpg``, an absolute path (which
+    ``root / path`` would return as it is), a NUL byte or a symbolic link leading out of the
+    root all give None, and the row is skipped and counted (``paths_outside_root``).
+    """
+    if not relative or "\x00" in relative or Path(relative).is_absolute():
+        return None
+    candidate = root / relative
+    try:
+        resolved = candidate.resolve()
+        base = root.resolve()
+    except (OSError, RuntimeError, ValueError):
+        return None
+    return candidate if resolved.is_relative_to(base) else None
+
+
 def _s3_key(value: str) -> str:
     """``s3://ladi/Images/x.jpg`` or ``https://ladi.s3...amazonaws.com/Images/x.jpg`` -> ``Images/x.jpg``."""
     value = value.strip()
@@ -194,11 +258,14 @@ def read_ladi_metadata(path: str | Path) -> dict[str, dict[str, str]]:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"LADI metadata file not found: {path}")
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if reader.fieldnames is None or "url" not in reader.fieldnames:
-            raise InputError(f"{path}: expected a 'url' column (LADI images metadata)")
-        return {row["url"].strip(): row for row in reader if row.get("url")}
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            if reader.fieldnames is None or "url" not in reader.fieldnames:
+                raise InputError(f"{path}: expected a 'url' column (LADI images metadata)")
+            return {row["url"].strip(): row for row in reader if isinstance(row.get("url"), str)}
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"{path} is not a readable UTF-8 CSV file: {exc}") from None
 
 
 def load_ladi(
@@ -224,16 +291,23 @@ def load_ladi(
     meta = read_ladi_metadata(metadata) if metadata is not None else {}
     by_name: dict[str, list[Path]] = defaultdict(list)
     for p in _photos_in(root):
-        by_name[p.name].append(p)
+        if _within_root(root, p.relative_to(root).as_posix()) is not None:  # no link out
+            by_name[p.name].append(p)
     samples: list[Sample] = []
     missing = 0
+    escaped = 0  # rows whose s3_path/local_path would leave the root (../x, /abs, a link out)
     for url in sorted(answers):
         row = meta.get(url, {})
         key = _s3_key(row.get("s3_path") or url)
-        candidates = [root / key, root / "ladi" / key]
-        if row.get("local_path"):
-            candidates.insert(0, root / row["local_path"])
-        path = next((c for c in candidates if c.is_file()), None)
+        relatives = [key, f"ladi/{key}"]
+        if (row.get("local_path") or "").strip():
+            relatives.insert(0, row["local_path"].strip())
+        candidates = [_within_root(root, r) for r in relatives]
+        if not key or any(c is None for c in candidates):
+            escaped += 1
+            log.warning("LADI: the path of %s leaves %s (or is empty); skipped", url, root)
+            continue
+        path = next((c for c in candidates if c is not None and c.is_file()), None)
         if path is None:
             found = by_name.get(Path(key).name, [])
             path = found[0] if len(found) == 1 else None
@@ -264,6 +338,7 @@ def load_ladi(
             "scheme": scheme,
             "median_ratio": counts.median_ratio,
             "missing_photos": missing,
+            "paths_outside_root": escaped,
             "licence": "LADI (BSD-3-Clause / MIT); photos: Civil Air Patrol via FEMA",
         },
     )

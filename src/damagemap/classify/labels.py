@@ -62,19 +62,22 @@ def read_responses(path: str | Path) -> dict[str, dict[str, set[str]]]:
     if not path.is_file():
         raise InputError(f"LADI responses file not found: {path}")
     out: dict[str, dict[str, set[str]]] = defaultdict(lambda: defaultdict(set))
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh, delimiter="\t")
-        need = {"img_url", "WorkerId", "Answer"}
-        if reader.fieldnames is None or not need <= set(reader.fieldnames):
-            raise InputError(
-                f"{path}: expected tab-separated columns img_url, WorkerId, Answer; got {reader.fieldnames}"
-            )
-        for row in reader:
-            url = (row["img_url"] or "").strip()
-            if not url:
-                continue
-            worker = (row["WorkerId"] or "").strip()
-            out[url][worker].update(parse_answer(row["Answer"] or ""))
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh, delimiter="\t")
+            need = {"img_url", "WorkerId", "Answer"}
+            if reader.fieldnames is None or not need <= set(reader.fieldnames):
+                raise InputError(
+                    f"{path}: expected tab-separated columns img_url, WorkerId, Answer; got {reader.fieldnames}"
+                )
+            for row in reader:
+                url = (row["img_url"] or "").strip()
+                if not url:
+                    continue
+                worker = (row["WorkerId"] or "").strip()
+                out[url][worker].update(parse_answer(row["Answer"] or ""))
+    except (UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"{path} is not a readable UTF-8 TSV file: {exc}") from None
     if not out:
         raise InputError(f"{path} has no responses")
     return {u: dict(w) for u, w in out.items()}

@@ -10,6 +10,7 @@ as float16 to keep the shipped model small; they are cast back to float32 on loa
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +23,13 @@ from damagemap.workdir import atomic_path, write_json_atomic
 
 FORMAT = "damagemap-classifier"
 FORMAT_VERSION = 1
+
+
+METHODS = ("cam", "segment")
+
+
+def _num(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
 
 
 @dataclass
@@ -41,13 +49,24 @@ class ModelMeta:
     training: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     version: str = ""
+    #: "cam" (classifier + class activation map, the paper's) or "segment" (a pixel head).
+    method: str = "cam"
+    #: segment: a pixel is flood when its probability is >= this.
+    pixel_threshold: float = 0.5
+    #: segment: the photo's probability: "head" (the photo head) or "quantile" (the
+    #: ``photo_quantile`` quantile of its pixel probabilities).
+    photo_score: str = "head"
+    photo_quantile: float = 0.99
+    #: segment: decoder name (see :mod:`damagemap.classify.segment`).
+    decoder: str = ""
 
     def to_json(self) -> dict[str, Any]:
         from damagemap import __version__
 
-        return {
+        out: dict[str, Any] = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
+            "method": self.method,
             "backbone": self.backbone,
             "classes": self.classes,
             "positive_index": self.positive_index,
@@ -55,39 +74,129 @@ class ModelMeta:
             "input_size": self.input_size,
             "normalization": {"mean": self.mean, "std": self.std, "input_range": [0.0, 1.0]},
             "threshold": self.threshold,
-            "cam": "M_c = sum_k (w_pos - w_neg)_k f_k(x, y) on the last feature map; mask = M_c >= 0",
-            "training": self.training,
-            "metrics": self.metrics,
-            "version": self.version or __version__,
         }
+        if self.method == "cam":
+            out["cam"] = (
+                "M_c = sum_k (w_pos - w_neg)_k f_k(x, y) on the last feature map; mask = M_c >= 0"
+            )
+        else:
+            out["decoder"] = self.decoder
+            out["pixel_threshold"] = self.pixel_threshold
+            out["photo_score"] = self.photo_score
+            out["photo_quantile"] = self.photo_quantile
+            out["segment"] = (
+                "per-pixel flood/water probability (sigmoid of one logit); photo probability = "
+                "the photo head's sigmoid (photo_score head) or the photo_quantile quantile of "
+                "the pixel probabilities (photo_score quantile); mask = pixel probability >= "
+                "pixel_threshold when the photo probability >= threshold, else empty"
+            )
+        out.update(
+            {
+                "training": self.training,
+                "metrics": self.metrics,
+                "version": self.version or __version__,
+            }
+        )
+        return out
 
     @classmethod
-    def from_json(cls, data: dict[str, Any], where: str) -> ModelMeta:
+    def from_json(cls, data: Any, where: str) -> ModelMeta:
+        """Validate a model description; every problem is an :class:`InputError` naming
+        ``where`` and the field (never a traceback, never a silently useless model)."""
+        from damagemap.classify.backbones import BACKBONES
+
+        if not isinstance(data, dict):
+            raise InputError(
+                f"{where}: a model description must be a JSON object, not {type(data).__name__}"
+            )
         if data.get("format") != FORMAT:
             raise InputError(
                 f"{where} is not a damagemap classifier description (format {data.get('format')!r})"
             )
-        try:
-            norm = data["normalization"]
-            meta = cls(
-                backbone=str(data["backbone"]),
-                classes=[str(c) for c in data["classes"]],
-                positive_index=int(data["positive_index"]),
-                input_size=int(data["input_size"]),
-                mean=[float(v) for v in norm["mean"]],
-                std=[float(v) for v in norm["std"]],
-                threshold=float(data.get("threshold", 0.5)),
-                training=dict(data.get("training", {})),
-                metrics=dict(data.get("metrics", {})),
-                version=str(data.get("version", "")),
-            )
-        except (KeyError, TypeError, ValueError) as exc:
-            raise InputError(
-                f"{where}: missing or bad field in model description ({exc})"
-            ) from None
-        if not 0 <= meta.positive_index < len(meta.classes):
-            raise InputError(f"{where}: positive_index out of range")
-        return meta
+
+        def bad(name: str, why: str) -> InputError:
+            return InputError(f"{where}: field {name!r} {why}")
+
+        for name in ("backbone", "classes", "positive_index", "input_size", "normalization"):
+            if name not in data:
+                raise bad(name, "is missing")
+        method = data.get("method", "cam")
+        if method not in METHODS:
+            raise bad("method", f"must be one of {', '.join(METHODS)}, got {method!r}")
+        backbone = data["backbone"]
+        if backbone not in BACKBONES:
+            raise bad("backbone", f"must be one of {', '.join(BACKBONES)}, got {backbone!r}")
+        classes = data["classes"]
+        if (
+            not isinstance(classes, list)
+            or len(classes) < 2
+            or not all(isinstance(c, str) and c for c in classes)
+            or len(set(classes)) != len(classes)
+        ):
+            raise bad("classes", "must be a list of at least 2 distinct class names")
+        pos = data["positive_index"]
+        if not isinstance(pos, int) or isinstance(pos, bool) or not 0 <= pos < len(classes):
+            raise bad("positive_index", f"must be an index into classes (0..{len(classes) - 1})")
+        size = data["input_size"]
+        if not isinstance(size, int) or isinstance(size, bool) or size < 32:
+            raise bad("input_size", "must be an integer >= 32")
+        norm = data["normalization"]
+        if not isinstance(norm, dict):
+            raise bad("normalization", "must be an object with mean and std")
+        for name in ("mean", "std"):
+            v = norm.get(name)
+            if not (isinstance(v, list) and len(v) == 3 and all(_num(x) for x in v)):
+                raise bad(f"normalization.{name}", "must be a list of 3 finite numbers (R, G, B)")
+        if not all(x > 0 for x in norm["std"]):
+            raise bad("normalization.std", "must be > 0")
+
+        def prob_field(name: str, default: float, lo_open: bool = False) -> float:
+            v = data.get(name, default)
+            ok = _num(v) and (v > 0.0 if lo_open else v >= 0.0) and v <= 1.0
+            if not ok:
+                raise bad(
+                    name, f"must be a finite number in {'(0' if lo_open else '[0'}, 1], got {v!r}"
+                )
+            return float(v)
+
+        threshold = prob_field("threshold", 0.5)
+        pixel_threshold = prob_field("pixel_threshold", 0.5)
+        quantile = prob_field("photo_quantile", 0.99, lo_open=True)
+        for name in ("training", "metrics"):
+            if not isinstance(data.get(name, {}), dict):
+                raise bad(name, "must be an object")
+        decoder = data.get("decoder", "")
+        photo_score = data.get("photo_score", "head")
+        if method == "segment":
+            from damagemap.classify.segment import PHOTO_SCORES
+
+            if photo_score not in PHOTO_SCORES:
+                raise bad(
+                    "photo_score", f"must be one of {', '.join(PHOTO_SCORES)}, got {photo_score!r}"
+                )
+            if len(classes) != 2:
+                raise bad("classes", "a segment model has exactly 2 classes")
+            from damagemap.classify.segment import DECODERS
+
+            if decoder not in DECODERS:
+                raise bad("decoder", f"must be one of {', '.join(DECODERS)}, got {decoder!r}")
+        return cls(
+            backbone=str(backbone),
+            classes=[str(c) for c in classes],
+            positive_index=int(pos),
+            input_size=int(size),
+            mean=[float(v) for v in norm["mean"]],
+            std=[float(v) for v in norm["std"]],
+            threshold=threshold,
+            training=dict(data.get("training", {})),
+            metrics=dict(data.get("metrics", {})),
+            version=str(data.get("version", "")),
+            method=str(method),
+            pixel_threshold=pixel_threshold,
+            photo_score=str(photo_score),
+            photo_quantile=quantile,
+            decoder=str(decoder),
+        )
 
 
 def meta_path(weights_path: Path) -> Path:
@@ -126,13 +235,19 @@ def load_meta(path: str | Path) -> ModelMeta:
         )
     try:
         data = json.loads(mp.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{mp} is not valid JSON: {exc}") from None
+    except RecursionError:  # e.g. [[[[...]]]] 100 000 deep
+        raise InputError(f"{mp} is not valid JSON: nested too deeply") from None
     return ModelMeta.from_json(data, str(mp))
 
 
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[Any, ModelMeta]:
-    """(FloodClassifier in eval mode, metadata) from a model file."""
+    """(network in eval mode, metadata) from a model file: a :class:`FloodClassifier` for
+    method ``cam``, a :class:`~damagemap.classify.segment.FloodSegmenter` for ``segment``.
+
+    The weights must match the description exactly (names and shapes) and be finite.
+    """
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -142,17 +257,29 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[An
     if not path.is_file():
         raise InputError(f"model file not found: {path}")
     meta = load_meta(path)
-    model = FloodClassifier(meta.backbone, num_classes=len(meta.classes))
+    model: Any
+    if meta.method == "segment":
+        from damagemap.classify.segment import FloodSegmenter
+
+        model = FloodSegmenter(meta.backbone, decoder=meta.decoder)
+    else:
+        model = FloodClassifier(meta.backbone, num_classes=len(meta.classes))
     try:
         state = load_file(str(path))
     except (SafetensorError, OSError) as exc:
         raise InputError(f"cannot read model weights {path}: {exc}") from None
     state = {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()}
+    nonfinite = [
+        k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()
+    ]
+    if nonfinite:
+        raise InputError(f"{path}: weights {nonfinite[:3]} contain NaN or infinite values")
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as exc:
         raise InputError(
-            f"{path} does not match its description ({meta.backbone}): {str(exc)[:300]}"
+            f"{path} does not match its description {meta_path(path).name} "
+            f"({meta.method}, {meta.backbone}, {len(meta.classes)} classes): {str(exc)[:300]}"
         ) from None
     model.mean.copy_(torch.tensor(meta.mean).view(1, 3, 1, 1))
     model.std.copy_(torch.tensor(meta.std).view(1, 3, 1, 1))

@@ -107,6 +107,14 @@ class TrainSettings:
     half: bool = False
     #: Resume from the checkpoint beside the output model when its settings match.
     resume: bool = False
+    #: "cam" (classifier + class activation map) or "segment" (pixel head, needs masks; see
+    #: :mod:`damagemap.classify.segment`).
+    method: str = "cam"
+    #: segment: oblique renders per source photo (0 = nadir only; see
+    #: :mod:`damagemap.classify.oblique`) and how many of them an epoch shows per photo
+    #: (three times as many for a flooded photo, capped at all of them).
+    oblique_views: int = 0
+    oblique_views_per_epoch: int = 2
 
     def __post_init__(self) -> None:
         _check(self.backbone in BACKBONES, f"backbone must be one of {', '.join(BACKBONES)}")
@@ -129,6 +137,11 @@ class TrainSettings:
         _check(self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda")
         _check(self.num_threads >= 0, "num_threads must be >= 0")
         _check(self.time_budget_s is None or self.time_budget_s > 0, "time_budget_s must be > 0")
+        _check(self.method in ("cam", "segment"), "method must be cam or segment")
+        _check(
+            self.oblique_views >= 0 and self.oblique_views_per_epoch >= 1,
+            "oblique_views must be >= 0, oblique_views_per_epoch >= 1",
+        )
 
     def key(self) -> str:
         """Hash of the settings that change what is trained (resume refuses a mismatch)."""

@@ -1,16 +1,27 @@
-"""Structure from motion with pycolmap: database, features, pairs, matching and mapping.
+"""Structure from motion with pycolmap: features, pairs + matches, mapping, each cached.
 
-Everything here is expensive and depends only on the photos and the SfM-relevant settings
-(SIFT, pairing, mapper, GPS sigma), so its result is cached in ``OUT/sfm/cache-KEY/`` where
-KEY hashes exactly those inputs (:func:`sfm_key`). Changing a homography or footprint filter
-therefore reruns the georeference stage in seconds.
+Everything here is expensive and depends only on the photos and the SfM-relevant settings.
+The work is split in three levels, each cached in its own folder under ``OUT/sfm/`` and keyed
+by exactly what it depends on, so a change redoes only the levels below it:
 
-Cache folder layout (built in a temporary folder, renamed into place when complete):
+1. ``features-KEY/``  SIFT keypoints + descriptors and the cameras (``database.db``). KEY = the
+   photos' bytes and optics + the SIFT settings (:data:`FEATURE_FIELDS`). GPS is not in it.
+2. ``matches-KEY/``   the features database plus the matched, verified pairs (``pairs.txt``).
+   KEY = the features key + the photos' GPS positions + the pairing settings
+   (:data:`PAIR_FIELDS`): a pairing change re-matches but never re-extracts.
+3. ``cache-KEY/``     raw models of the mapper (``models/K/``) and ``manifest.json``. KEY = the
+   matches key + the mapper settings (:data:`MAPPER_FIELDS`, GPS sigma, seed): a mapper
+   change re-maps but never re-matches.
 
-- ``database.db``  COLMAP database (cameras, keypoints, matches, CARTESIAN pose priors);
-- ``pairs.txt``    the image pairs that were matched;
-- ``models/K/``    raw models of the mapper (every connected component, largest first);
-- ``manifest.json`` local frame (EPSG, origin), per-photo diagnostics, timings. Written last.
+Each folder is built in a temporary folder and renamed into place when complete, with its
+``manifest.json`` written last; a mapper that fails raises :class:`MapperError` and caches
+nothing at its level (the features and matches stay cached), so a rerun retries it.
+
+Pairs: the capture-order window first (matched with relative poses), whose verified pairs,
+scaled by their GPS baselines, give each photo's distance to what it sees (a robust ground
+estimate that needs no DEM and no ground elevation); then GPS neighbours ranked by the
+overlap of their estimated views; then, for photos left with too few verified pairs, the next
+candidates (:func:`select_pairs`, :func:`view_ranges`).
 
 Coordinates: pose priors are written in the local UTM frame minus ``origin`` (metres, z =
 EXIF altitude), so the mapper's models come out roughly metric and near the GPS positions;
@@ -25,6 +36,8 @@ import math
 import shutil
 import sys
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,28 +54,53 @@ from damagemap.progress import is_quiet, log
 from damagemap.workdir import WorkDir, atomic_path
 
 #: Bump when the cache layout or the SfM recipe changes, so old caches are not reused.
-SFM_VERSION = 2
+SFM_VERSION = 3
 
-#: Fields of GeoreferenceSettings that change the SfM result (everything else is cheap).
-SFM_FIELDS = (
+#: Settings the features (level 1) depend on.
+FEATURE_FIELDS = (
     "sift_max_image_size",
     "sift_max_num_features",
+    "sift_first_octave",
+    "sift_peak_threshold",
+)
+#: Settings the pairs and matches (level 2) depend on, besides the features and GPS.
+PAIR_FIELDS = (
     "sequential_overlap",
     "gps_radius_factor",
     "gps_radius_max_m",
     "gps_max_neighbors",
+    "pair_min_verified",
+    "pair_extra_neighbors",
+    "ground_elevation_m",
+)
+#: Settings the mapping (level 3) depends on, besides the matches.
+MAPPER_FIELDS = (
     "gps_sigma_horizontal_m",
     "gps_sigma_vertical_m",
-    "ground_elevation_m",
     "mapper",
     "min_model_size",
+    "mapper_ba_ratio",
+    "mapper_ba_max_iterations",
+    "mapper_ba_max_refinements",
+    "mapper_ignore_redundant_points",
     "seed",
 )
+#: Every field of GeoreferenceSettings that changes the SfM result (everything else is cheap).
+SFM_FIELDS = FEATURE_FIELDS + PAIR_FIELDS + MAPPER_FIELDS
 
 #: Focal length (pixels) = this x the long side when the EXIF gives none (COLMAP's default).
 DEFAULT_FOCAL_FACTOR = 1.2
 #: Diagonal of a 35 mm frame (mm); the 35 mm-equivalent focal length refers to it.
 FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
+#: A pair counts as verified (an edge of the view graph) with at least this many inliers.
+MIN_VERIFIED_INLIERS = 15
+#: Photos per SIFT extraction call and pairs per matching call (the progress bars' steps).
+EXTRACT_BATCH = 8
+MATCH_BATCH = 48
+
+
+class MapperError(RuntimeError):
+    """COLMAP's mapper failed (its message is kept); nothing is cached, a rerun retries."""
 
 
 @dataclass
@@ -115,37 +153,68 @@ def camera_group_key(photo: PhotoRecord) -> tuple[Any, ...]:
     return (photo.make or "", photo.model or "", focal, photo.width, photo.height)
 
 
-def sfm_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> str:
-    """Hash of the SfM inputs: photo identities and positions plus the SfM settings only."""
+def _optics_fingerprint(p: PhotoRecord) -> list[Any]:
+    """What the features of one photo depend on: its bytes and optics (no GPS)."""
+    return [
+        p.image,
+        p.sha256,
+        p.focal_mm,
+        p.focal_35mm,
+        p.sensor_width_mm,
+        p.make,
+        p.model,
+        p.width,
+        p.height,
+    ]
+
+
+def features_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> str:
+    """Level 1: the photos' bytes and optics + the SIFT settings."""
     return hash_jsonable(
         {
             "version": SFM_VERSION,
-            "settings": {name: getattr(settings, name) for name in SFM_FIELDS},
-            "photos": [[*_photo_fingerprint(p), p.width, p.height] for p in photos],
+            "settings": {name: getattr(settings, name) for name in FEATURE_FIELDS},
+            "photos": [_optics_fingerprint(p) for p in photos],
         }
     )
-
-
-def _photo_fingerprint(p: PhotoRecord) -> list[Any]:
-    """What the features and pose priors of one photo depend on (its bytes, GPS and optics)."""
-    return [p.image, p.sha256, p.lat, p.lon, p.alt, p.focal_mm, p.focal_35mm, p.sensor_width_mm]
-
-
-#: SfM fields that only affect mapping: the features and matches can be reused across them.
-MAPPER_FIELDS = ("mapper", "min_model_size")
 
 
 def matching_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> str:
-    """Hash of what the database (features, priors, matches) depends on: no mapper fields."""
+    """Level 2: the features key + GPS positions (pairs come from them) + pairing settings."""
     return hash_jsonable(
         {
             "version": SFM_VERSION,
-            "settings": {
-                name: getattr(settings, name) for name in SFM_FIELDS if name not in MAPPER_FIELDS
-            },
-            "photos": [_photo_fingerprint(p) for p in photos],
+            "features": features_key(photos, settings),
+            "settings": {name: getattr(settings, name) for name in PAIR_FIELDS},
+            "gps": [[p.lat, p.lon, p.alt] for p in photos],
         }
     )
+
+
+def sfm_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> str:
+    """Level 3 (the mapping, ``cache-KEY``): the matches key + the mapper settings."""
+    return hash_jsonable(
+        {
+            "version": SFM_VERSION,
+            "matches": matching_key(photos, settings),
+            "settings": {name: getattr(settings, name) for name in MAPPER_FIELDS},
+        }
+    )
+
+
+# -- timings ----------------------------------------------------------------------------------
+
+
+@contextmanager
+def timed(timings: dict[str, dict[str, float]], step: str) -> Iterator[None]:
+    """Add wall and CPU seconds (this process, all its threads, COLMAP's included) to a step."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    try:
+        yield
+    finally:
+        entry = timings.setdefault(step, {"wall_s": 0.0, "cpu_s": 0.0})
+        entry["wall_s"] = round(entry["wall_s"] + time.perf_counter() - w0, 3)
+        entry["cpu_s"] = round(entry["cpu_s"] + time.process_time() - c0, 3)
 
 
 # -- pairs ------------------------------------------------------------------------------------
@@ -156,45 +225,151 @@ def half_fov_rad(intr: Intrinsics) -> float:
     return math.atan(math.hypot(intr.width, intr.height) / (2.0 * intr.focal_px))
 
 
-def gps_pair_radius(height_m: float, half_fov: float, settings: GeoreferenceSettings) -> float:
-    """Distance within which two photos may overlap.
+def altitude_range(height_m: float, half_fov: float) -> float:
+    """Fallback view range (metres) from a height above the ground when no pair measured it.
 
-    A nadir photo sees ``h tan(fov/2)`` around its nadir point; an oblique one sees farther,
-    up to about ``h tan(45 deg + fov/2)`` for a 45 degree tilt, so the radius adds that reach.
-    Two photos overlap when their views meet, hence the factor (1.5 by default) on one reach.
+    The distance from the camera to the far edge of a view tilted 45 degrees off nadir (an
+    oblique photo sees far); capped at an 80 degree ray.
     """
-    reach = height_m * (
-        math.tan(half_fov) + math.tan(min(math.radians(45.0) + half_fov, math.radians(80.0)))
-    )
-    return float(min(settings.gps_radius_max_m, settings.gps_radius_factor * reach))
+    return float(height_m / math.cos(min(math.radians(45.0) + half_fov, math.radians(80.0))))
+
+
+def gps_pair_radius(range_a: float, range_b: float, settings: GeoreferenceSettings) -> float:
+    """Largest GPS distance at which two photos with these view ranges may overlap.
+
+    Every ground point a photo sees lies within its view range (3D distance >= horizontal
+    distance) of its GPS position, so two views can only share ground when the photos are
+    closer than the sum of their ranges (times ``gps_radius_factor``, capped).
+    """
+    return float(min(settings.gps_radius_max_m, settings.gps_radius_factor * (range_a + range_b)))
+
+
+def view_overlap(d: np.ndarray, ra: float | np.ndarray, rb: float | np.ndarray) -> np.ndarray:
+    """Share of the smaller view disk covered by the other (disks of radius = view range).
+
+    Without camera orientations (no IMU) a view is estimated as the disk of its range around
+    the GPS position; the lens area of two disks at distance ``d`` over the smaller disk.
+    """
+    d = np.asarray(d, float)
+    ra = np.broadcast_to(np.asarray(ra, float), d.shape)
+    rb = np.broadcast_to(np.asarray(rb, float), d.shape)
+    small = np.minimum(ra, rb)
+    out = np.zeros(d.shape)
+    inside = d <= np.abs(ra - rb)
+    out[inside] = 1.0
+    part = (~inside) & (d < ra + rb) & (d > 0)
+    if part.any():
+        dd, a, b = d[part], ra[part], rb[part]
+        ca = np.clip((dd**2 + a**2 - b**2) / (2 * dd * a), -1.0, 1.0)
+        cb = np.clip((dd**2 + b**2 - a**2) / (2 * dd * b), -1.0, 1.0)
+        lens = (
+            a**2 * np.arccos(ca)
+            + b**2 * np.arccos(cb)
+            - 0.5
+            * np.sqrt(np.clip((-dd + a + b) * (dd + a - b) * (dd - a + b) * (dd + a + b), 0, None))
+        )
+        out[part] = lens / (math.pi * small[part] ** 2)
+    return np.clip(out, 0.0, 1.0)
+
+
+def sequential_pairs(n: int, overlap: int) -> list[tuple[int, int]]:
+    """The capture-order window: each photo with the next ``overlap`` photos."""
+    return [(i, j) for i in range(n) for j in range(i + 1, min(n, i + 1 + overlap))]
 
 
 def select_pairs(
     positions: np.ndarray,
-    heights_m: np.ndarray,
-    half_fovs: np.ndarray,
+    ranges_m: np.ndarray,
     settings: GeoreferenceSettings,
+    exclude: set[tuple[int, int]] | None = None,
+    per_photo: int | None = None,
+    only: set[int] | None = None,
 ) -> list[tuple[int, int]]:
-    """Pairs (i < j) from capture order (sequential window) and GPS proximity.
+    """GPS pairs (i < j) ranked by view overlap: each photo's best ``per_photo`` candidates.
 
-    ``positions`` are local metric (N, 3) in capture order; ``heights_m`` the photos' heights
-    above the ground (or above the lowest photo when the ground is unknown).
+    ``positions`` are local metric (N, 3); ``ranges_m`` each photo's view range (metres).
+    Candidates are the photos within :func:`gps_pair_radius`; pairs in ``exclude`` (already
+    matched) are skipped without using up a slot; ``only`` restricts the photos that pick.
     """
     n = len(positions)
+    k = settings.gps_max_neighbors if per_photo is None else per_photo
+    exclude = exclude or set()
+    if n < 2 or k <= 0:
+        return []
+    xy = positions[:, :2]
+    tree = cKDTree(xy)
+    r_max = float(np.max(ranges_m))
     pairs: set[tuple[int, int]] = set()
-    for i in range(n):
-        for j in range(i + 1, min(n, i + 1 + settings.sequential_overlap)):
-            pairs.add((i, j))
-    if n >= 2 and settings.gps_max_neighbors > 0:
-        tree = cKDTree(positions[:, :2])
-        k = min(n, settings.gps_max_neighbors + 1)
-        for i in range(n):
-            radius = gps_pair_radius(float(heights_m[i]), float(half_fovs[i]), settings)
-            dists, idx = tree.query(positions[i, :2], k=k, distance_upper_bound=radius)
-            for d, j in zip(np.atleast_1d(dists), np.atleast_1d(idx), strict=True):
-                if math.isfinite(d) and int(j) != i and int(j) < n:
-                    pairs.add((min(i, int(j)), max(i, int(j))))
+    for i in range(n) if only is None else sorted(only):
+        reach = gps_pair_radius(float(ranges_m[i]), r_max, settings)
+        cand = np.array([j for j in tree.query_ball_point(xy[i], reach) if j != i], int)
+        if cand.size == 0:
+            continue
+        d = np.linalg.norm(xy[cand] - xy[i], axis=1)
+        limit = np.array(
+            [gps_pair_radius(float(ranges_m[i]), float(ranges_m[j]), settings) for j in cand]
+        )
+        keep = d <= limit
+        cand, d = cand[keep], d[keep]
+        score = view_overlap(d, float(ranges_m[i]), ranges_m[cand])
+        # Best overlap first; ties (equal disks) by distance.
+        order = np.lexsort((d, -score))
+        taken = 0
+        for j in cand[order]:
+            pair = (min(i, int(j)), max(i, int(j)))
+            if pair in exclude:
+                continue
+            if pair not in pairs:
+                pairs.add(pair)
+            taken += 1
+            if taken >= k:
+                break
     return sorted(pairs)
+
+
+def pair_depths(
+    tvg: Any,
+    kp1: np.ndarray,
+    kp2: np.ndarray,
+    intr1: Intrinsics,
+    intr2: Intrinsics,
+    baseline_m: float,
+) -> np.ndarray:
+    """Distances (metres) from photo 1 to its matched points, scaled by the GPS baseline.
+
+    Relative pose from COLMAP's two-view geometry (unit baseline), inlier matches triangulated
+    by the midpoint method in closed form; empty when the geometry is unusable.
+    """
+    matches = np.asarray(tvg.inlier_matches, int).reshape(-1, 2)
+    if len(matches) < 8 or baseline_m <= 0:
+        return np.zeros(0)
+    pose = tvg.cam2_from_cam1
+    rot = np.asarray(pose.rotation.matrix(), float)
+    t = np.asarray(pose.translation, float).reshape(3)
+    norm_t = float(np.linalg.norm(t))
+    if not np.isfinite(norm_t) or norm_t < 1e-9:
+        return np.zeros(0)
+
+    def rays(kp: np.ndarray, intr: Intrinsics) -> np.ndarray:
+        xy = kp[:, :2] - np.array([intr.width / 2.0, intr.height / 2.0])
+        return np.column_stack([xy / intr.focal_px, np.ones(len(xy))])
+
+    r1 = rays(kp1[matches[:, 0]], intr1)
+    r2 = rays(kp2[matches[:, 1]], intr2)
+    a = r1 @ rot.T  # R r1: ray 1 in camera 2's frame.
+    # d1 a - d2 r2 = -t, least squares per match: [a, -r2] [d1, d2]^T = -t.
+    aa = np.einsum("ij,ij->i", a, a)
+    bb = np.einsum("ij,ij->i", r2, r2)
+    ab = np.einsum("ij,ij->i", a, r2)
+    at = a @ t
+    bt = r2 @ t
+    det = aa * bb - ab * ab
+    ok = det > 1e-12
+    d1 = np.where(ok, (-at * bb + ab * bt) / np.where(ok, det, 1.0), np.nan)
+    d2 = np.where(ok, (aa * bt - ab * at) / np.where(ok, det, 1.0), np.nan)
+    good = ok & (d1 > 0) & (d2 > 0)
+    dist = d1[good] * np.linalg.norm(r1[good], axis=1) * (baseline_m / norm_t)
+    return dist[np.isfinite(dist)]
 
 
 # -- results -----------------------------------------------------------------------------------
@@ -214,34 +389,49 @@ class SfmResult:
     photo_info: dict[str, dict[str, Any]]
     stats: dict[str, Any] = field(default_factory=dict)
     cached: bool = False
+    #: Wall and CPU seconds per step (extract, match, map), each with "cached" when reused.
+    timings: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+
+def _read_manifest(folder: Path, key: str) -> dict[str, Any] | None:
+    path = folder / "manifest.json"
+    if not path.exists():
+        return None
+    try:
+        manifest: dict[str, Any] = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        log.warning("georeference: ignoring damaged SfM cache %s (%s)", folder, exc)
+        return None
+    if manifest.get("key") != key:
+        return None
+    return manifest
 
 
 def _load_cache(cache_dir: Path, key: str) -> SfmResult | None:
-    manifest_path = cache_dir / "manifest.json"
-    if not manifest_path.exists():
+    manifest = _read_manifest(cache_dir, key)
+    if manifest is None:
         return None
     try:
-        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-        if manifest.get("key") != key:
-            return None
         recs = []
         for name in manifest["models"]:
             rec = pycolmap.Reconstruction()
             rec.read(str(cache_dir / "models" / name))
             recs.append(rec)
+        timings = {k: {**v, "cached": True} for k, v in manifest.get("timings", {}).items()}
+        return SfmResult(
+            key=key,
+            cache_dir=cache_dir,
+            epsg=int(manifest["epsg"]),
+            origin=np.asarray(manifest["origin"], float),
+            reconstructions=recs,
+            photo_info=manifest["photo_info"],
+            stats=manifest.get("stats", {}),
+            cached=True,
+            timings=timings,
+        )
     except (OSError, ValueError, KeyError, RuntimeError) as exc:
         log.warning("georeference: ignoring damaged SfM cache %s (%s)", cache_dir, exc)
         return None
-    return SfmResult(
-        key=key,
-        cache_dir=cache_dir,
-        epsg=int(manifest["epsg"]),
-        origin=np.asarray(manifest["origin"], float),
-        reconstructions=recs,
-        photo_info=manifest["photo_info"],
-        stats=manifest.get("stats", {}),
-        cached=True,
-    )
 
 
 def run_sfm(
@@ -251,7 +441,12 @@ def run_sfm(
     frame: LocalFrame,
     settings: GeoreferenceSettings,
 ) -> SfmResult:
-    """Features, pairs, matching and mapping for ``photos`` (capture order), cached by key."""
+    """Features, pairs + matches and mapping for ``photos`` (capture order), each level cached.
+
+    A pure function of its inputs (the photos, their GPS, the settings): a tile of a large
+    flight calls it with its own photos and gets its own keys. Raises :class:`MapperError`
+    when COLMAP's mapper fails (nothing cached at the mapping level).
+    """
     key = sfm_key(photos, settings)
     cache_dir = work.sfm_cache_dir(key)
     cached = _load_cache(cache_dir, key)
@@ -260,9 +455,15 @@ def run_sfm(
         return cached
     # Older caches (other settings) stay until the user deletes them: switching back is free.
     work.sfm_dir.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, dict[str, Any]] = {}
+    feats = _features(work, images_dir, photos, settings, timings)
+    positions = _local_positions(photos, frame)
+    matches = _matches(work, feats, photos, positions, settings, timings)
     with atomic_path(cache_dir) as tmp:
         tmp.mkdir(parents=True)
-        result = _build(tmp, images_dir, photos, frame, settings, key)
+        result = _mapping(
+            tmp, images_dir, photos, frame, positions, matches, settings, key, timings
+        )
     result.cache_dir = cache_dir
     return result
 
@@ -276,139 +477,495 @@ def _local_positions(photos: list[PhotoRecord], frame: LocalFrame) -> np.ndarray
     return np.column_stack([np.atleast_1d(x), np.atleast_1d(y), alts])
 
 
-def _build(
-    folder: Path,
-    images_dir: Path,
-    photos: list[PhotoRecord],
-    frame: LocalFrame,
-    settings: GeoreferenceSettings,
-    key: str,
-) -> SfmResult:
-    timings: dict[str, float] = {}
-    db_path = folder / "database.db"
+def _quiet_colmap() -> None:
     if not log.isEnabledFor(logging.DEBUG):
         # COLMAP logs every photo and every BA iteration; keep that for --verbose.
         pycolmap.logging.minloglevel = 1
-    positions = _local_positions(photos, frame)
-    origin = np.round(positions.mean(axis=0), 0)
-    rel = positions - origin
-
-    match_key = matching_key(photos, settings)
-    db_info = _reuse_database(folder, match_key)
-    reused = db_info is not None
-    if db_info is None:
-        db_info = _database(folder, images_dir, photos, positions, rel, settings)
-    timings.update(db_info["timings"])
-    n_verified = int(db_info["verified_pairs"])
-
-    # 4. Mapping: every connected component (multiple_models), GPS position priors.
-    t0 = time.perf_counter()
-    models_dir = folder / "models"
-    models_dir.mkdir()
-    raw: list[pycolmap.Reconstruction] = []
-    if n_verified > 0:
-        raw = _map(db_path, images_dir, models_dir / "raw", settings, len(photos))
-    raw.sort(key=lambda r: r.num_reg_images(), reverse=True)
-    names = []
-    for k, rec in enumerate(raw):
-        path = models_dir / str(k)
-        path.mkdir()
-        rec.write(str(path))
-        names.append(str(k))
-    shutil.rmtree(models_dir / "raw", ignore_errors=True)
-    timings["mapping_s"] = time.perf_counter() - t0
-
-    photo_info = db_info["photo_info"]
-    stats = {
-        "pairs": db_info["pairs"],
-        "verified_pairs": n_verified,
-        "models": [r.num_reg_images() for r in raw],
-        "camera_groups": db_info["camera_groups"],
-        "reused_matches": reused,
-        **{k: round(v, 2) for k, v in timings.items()},
-    }
-    manifest = {
-        "key": key,
-        "match_key": match_key,
-        "database": db_info,
-        "epsg": frame.epsg,
-        "origin": origin.tolist(),
-        "models": names,
-        "photo_info": photo_info,
-        "stats": stats,
-    }
-    (folder / "manifest.json").write_text(json.dumps(manifest, indent=1), encoding="utf-8")
-    return SfmResult(key, folder, frame.epsg, origin, raw, photo_info, stats, cached=False)
 
 
-def _database(
-    folder: Path,
+def _bar(total: int, desc: str, unit: str) -> tqdm[Any]:
+    return tqdm(total=total, desc=desc, unit=unit, disable=is_quiet(), leave=False, file=sys.stderr)
+
+
+# -- level 1: features ------------------------------------------------------------------------
+
+
+@dataclass
+class _Level:
+    """A finished cache level: its folder and manifest."""
+
+    folder: Path
+    manifest: dict[str, Any]
+
+
+def _features(
+    work: WorkDir,
     images_dir: Path,
     photos: list[PhotoRecord],
-    positions: np.ndarray,
-    rel: np.ndarray,
     settings: GeoreferenceSettings,
+    timings: dict[str, dict[str, Any]],
+) -> _Level:
+    key = features_key(photos, settings)
+    folder = work.sfm_dir / f"features-{key}"
+    manifest = _read_manifest(folder, key)
+    if manifest is not None and (folder / "database.db").is_file():
+        log.info("georeference: reusing cached SIFT features %s", folder.name)
+        timings["extract"] = {**manifest["timings"]["extract"], "cached": True}
+        return _Level(folder, manifest)
+    _quiet_colmap()
+    with atomic_path(folder) as tmp:
+        tmp.mkdir(parents=True)
+        step: dict[str, dict[str, float]] = {}
+        with timed(step, "extract"):
+            manifest = _extract(tmp / "database.db", images_dir, photos, settings)
+        manifest["key"] = key
+        manifest["timings"] = step
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+    timings["extract"] = {**step["extract"], "cached": False}
+    return _Level(folder, manifest)
+
+
+def _extract(
+    db_path: Path, images_dir: Path, photos: list[PhotoRecord], settings: GeoreferenceSettings
 ) -> dict[str, Any]:
-    """Steps 1-3 (features, pose priors, pairs + matching) into ``folder/database.db``."""
-    timings: dict[str, float] = {}
-    db_path = folder / "database.db"
-    # 1. Features, one extraction call per camera group so each group shares one camera whose
-    #    focal length starts at the EXIF value.
-    t0 = time.perf_counter()
+    """SIFT per camera group, in batches (progress), every batch on the group's one camera."""
     groups: dict[tuple[Any, ...], list[PhotoRecord]] = {}
     for p in photos:
         groups.setdefault(camera_group_key(p), []).append(p)
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = settings.sift_max_image_size
     extraction.sift.max_num_features = settings.sift_max_num_features
+    extraction.sift.first_octave = settings.sift_first_octave
+    extraction.sift.peak_threshold = settings.sift_peak_threshold
     extraction.num_threads = settings.num_threads
     extraction.use_gpu = False
-    intr_by_image: dict[str, Intrinsics] = {}
-    default_focal_cams: list[str] = []
-    # COLMAP extracts a whole camera group per call, so progress is logged per step.
+    intrinsics: dict[str, dict[str, Any]] = {}
+    default_focal: set[str] = set()
     log.info(
         "georeference: SIFT features on %d photos (%d camera group(s), long side <= %d px)",
         len(photos),
         len(groups),
         settings.sift_max_image_size,
     )
-    for members in groups.values():
-        # The group's median focal length (per-file EXIF sensor sizes can disagree slightly).
-        candidates = [intrinsics_for(m) for m in members]
-        intr = sorted(candidates, key=lambda c: c.focal_px)[len(candidates) // 2]
-        reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "SIMPLE_RADIAL"
-        if intr.width > 0 and intr.height > 0:
-            reader.camera_params = f"{intr.focal_px},{intr.width / 2},{intr.height / 2},0"
-        if not intr.has_prior:
-            default_focal_cams.extend(m.image for m in members)
-        for m in members:
-            intr_by_image[m.image] = intr
-        pycolmap.extract_features(
-            db_path,
-            images_dir,
-            image_names=[m.image for m in members],
-            camera_mode=pycolmap.CameraMode.SINGLE,
-            reader_options=reader,
-            extraction_options=extraction,
-            device=pycolmap.Device.cpu,
-        )
-    timings["features_s"] = time.perf_counter() - t0
-
-    # 2. Pose priors: replace the extractor's WGS84 priors by CARTESIAN local ones with the
-    #    configured GPS covariance (the extractor leaves the covariance undefined).
+    with _bar(len(photos), "SIFT features", "photo") as bar:
+        for members in groups.values():
+            # The group's median focal length (per-file EXIF sensor sizes can disagree slightly).
+            candidates = [intrinsics_for(m) for m in members]
+            intr = sorted(candidates, key=lambda c: c.focal_px)[len(candidates) // 2]
+            reader = pycolmap.ImageReaderOptions()
+            reader.camera_model = "SIMPLE_RADIAL"
+            if intr.width > 0 and intr.height > 0:
+                reader.camera_params = f"{intr.focal_px},{intr.width / 2},{intr.height / 2},0"
+            if not intr.has_prior:
+                default_focal.update(m.image for m in members)
+            for m in members:
+                intrinsics[m.image] = intr.__dict__.copy()
+            for start in range(0, len(members), EXTRACT_BATCH):
+                batch = members[start : start + EXTRACT_BATCH]
+                pycolmap.extract_features(
+                    db_path,
+                    images_dir,
+                    image_names=[m.image for m in batch],
+                    camera_mode=pycolmap.CameraMode.SINGLE,
+                    reader_options=reader,
+                    extraction_options=extraction,
+                    device=pycolmap.Device.cpu,
+                )
+                if start == 0:
+                    # Later batches of the group join the camera the first one created.
+                    db = pycolmap.Database.open(db_path)
+                    try:
+                        first = db.read_image_with_name(batch[0].image)
+                        if first is not None:
+                            reader.existing_camera_id = int(first.camera_id)
+                    finally:
+                        db.close()
+                bar.update(len(batch))
     db = pycolmap.Database.open(db_path)
     try:
         images = {im.name: im for im in db.read_all_images()}
         keypoints = {name: db.num_keypoints_for_image(im.image_id) for name, im in images.items()}
-        if default_focal_cams:
+        if default_focal:
             # A guessed focal length must be free to move: no prior on it.
             for cam in db.read_all_cameras():
-                if any(
-                    images[n].camera_id == cam.camera_id for n in default_focal_cams if n in images
-                ):
+                if any(images[n].camera_id == cam.camera_id for n in default_focal if n in images):
                     cam.has_prior_focal_length = False
                     db.update_camera(cam)
+    finally:
+        db.close()
+    return {
+        "camera_groups": len(groups),
+        "intrinsics": intrinsics,
+        "keypoints": {p.image: int(keypoints.get(p.image, 0)) for p in photos},
+    }
+
+
+# -- level 2: pairs + matches -----------------------------------------------------------------
+
+
+def _matches(
+    work: WorkDir,
+    feats: _Level,
+    photos: list[PhotoRecord],
+    positions: np.ndarray,
+    settings: GeoreferenceSettings,
+    timings: dict[str, dict[str, Any]],
+) -> _Level:
+    key = matching_key(photos, settings)
+    folder = work.sfm_dir / f"matches-{key}"
+    manifest = _read_manifest(folder, key)
+    if manifest is not None and (folder / "database.db").is_file():
+        log.info("georeference: reusing cached matches %s", folder.name)
+        timings["match"] = {**manifest["timings"]["match"], "cached": True}
+        return _Level(folder, manifest)
+    _quiet_colmap()
+    with atomic_path(folder) as tmp:
+        tmp.mkdir(parents=True)
+        step: dict[str, dict[str, float]] = {}
+        with timed(step, "match"):
+            shutil.copy2(feats.folder / "database.db", tmp / "database.db")
+            manifest = _match(tmp, photos, positions, feats.manifest, settings)
+        manifest["key"] = key
+        manifest["features"] = feats.folder.name
+        manifest["timings"] = step
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+    timings["match"] = {**step["match"], "cached": False}
+    return _Level(folder, manifest)
+
+
+def _match_pairs(
+    db_path: Path,
+    folder: Path,
+    names: list[tuple[str, str]],
+    settings: GeoreferenceSettings,
+    bar: tqdm[Any],
+    relative_pose: bool,
+) -> None:
+    """COLMAP matching + geometric verification of ``names``, in batches (progress bar)."""
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = settings.num_threads
+    matching.use_gpu = False
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.compute_relative_pose = relative_pose
+    verification.ransac.random_seed = settings.seed
+    batch_path = folder / "pairs-batch.txt"
+    for start in range(0, len(names), MATCH_BATCH):
+        batch = names[start : start + MATCH_BATCH]
+        batch_path.write_text("".join(f"{a} {b}\n" for a, b in batch), encoding="utf-8")
+        pycolmap.match_image_pairs(
+            db_path,
+            matching_options=matching,
+            pairing_options=pycolmap.ImportedPairingOptions(match_list_path=batch_path),
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
+        )
+        bar.update(len(batch))
+    batch_path.unlink(missing_ok=True)
+
+
+def _verified(db: pycolmap.Database) -> dict[tuple[int, int], int]:
+    """Verified pairs (image ids, sorted) -> inliers."""
+    pair_ids, inliers = db.read_two_view_geometry_num_inliers()
+    out = {}
+    for pid, count in zip(pair_ids, inliers, strict=True):
+        if count >= MIN_VERIFIED_INLIERS:
+            a, b = pycolmap.pair_id_to_image_pair(pid)
+            out[(min(a, b), max(a, b))] = int(count)
+    return out
+
+
+def view_ranges(
+    db: pycolmap.Database,
+    photos: list[PhotoRecord],
+    positions: np.ndarray,
+    intrinsics: dict[str, Intrinsics],
+    ids: dict[str, int],
+    settings: GeoreferenceSettings,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    """Each photo's view range (metres): the 90th percentile distance to what it sees.
+
+    Measured on the verified capture-order pairs (relative pose, triangulated, scaled by the
+    GPS baseline; pairs shorter than 2 GPS sigmas are skipped as unscaled); the median over
+    a photo's pairs, else the flight's median, else :func:`altitude_range` from the height
+    above ``ground_elevation_m`` (or 150 m). This is the robust ground estimate: the GPS
+    altitude is above sea level and says nothing about the ground.
+    """
+    n = len(photos)
+    per_photo: list[list[float]] = [[] for _ in range(n)]
+    index = {p.image: i for i, p in enumerate(photos)}
+    name_of = {v: k for k, v in ids.items()}
+    pair_ids, geoms = db.read_two_view_geometries()
+    kp_cache: dict[int, np.ndarray] = {}
+
+    def kps(image_id: int) -> np.ndarray:
+        if image_id not in kp_cache:
+            kp_cache[image_id] = np.asarray(db.read_keypoints(image_id), float)
+        return kp_cache[image_id]
+
+    used = 0
+    for pid, tvg in zip(pair_ids, geoms, strict=True):
+        a, b = pycolmap.pair_id_to_image_pair(pid)
+        if a not in name_of or b not in name_of:
+            continue
+        ia, ib = index.get(name_of[a]), index.get(name_of[b])
+        if ia is None or ib is None or len(tvg.inlier_matches) < MIN_VERIFIED_INLIERS:
+            continue
+        baseline = float(np.linalg.norm(positions[ia, :2] - positions[ib, :2]))
+        if baseline < 2.0 * settings.gps_sigma_horizontal_m:
+            continue
+        try:
+            depths = pair_depths(
+                tvg, kps(a), kps(b), intrinsics[name_of[a]], intrinsics[name_of[b]], baseline
+            )
+        except (RuntimeError, ValueError, IndexError):
+            continue
+        if len(depths) < 8:
+            continue
+        p90 = float(np.percentile(depths, 90))
+        # Both photos see about the same ground from about the same distance.
+        per_photo[ia].append(p90)
+        per_photo[ib].append(p90)
+        used += 1
+    measured = np.array([np.median(v) if v else np.nan for v in per_photo])
+    source = "pairs"
+    if np.isfinite(measured).any():
+        flight = float(np.nanmedian(measured))
+        # A single bad pair should not make a photo see 10x farther than its flight.
+        measured = np.clip(measured, flight / 3.0, flight * 3.0)
+        ranges = np.where(np.isfinite(measured), measured, flight)
+    else:
+        ground = settings.ground_elevation_m
+        heights = positions[:, 2] - ground if ground is not None else np.full(n, 150.0)
+        heights = np.clip(np.nan_to_num(heights, nan=150.0), 30.0, None)
+        ranges = np.array(
+            [
+                altitude_range(float(h), half_fov_rad(intrinsics[p.image]))
+                for h, p in zip(heights, photos, strict=True)
+            ]
+        )
+        source = "ground_elevation_m" if ground is not None else "assumed 150 m above ground"
+    info = {
+        "range_source": source,
+        "range_pairs": used,
+        "range_median_m": round(float(np.median(ranges)), 2),
+        "range_min_m": round(float(np.min(ranges)), 2),
+        "range_max_m": round(float(np.max(ranges)), 2),
+    }
+    return ranges, info
+
+
+def _match(
+    folder: Path,
+    photos: list[PhotoRecord],
+    positions: np.ndarray,
+    feats: dict[str, Any],
+    settings: GeoreferenceSettings,
+) -> dict[str, Any]:
+    """Pairs in three rounds (capture order, view overlap, weak photos), matched and verified."""
+    db_path = folder / "database.db"
+    db = pycolmap.Database.open(db_path)
+    try:
+        ids = {im.name: int(im.image_id) for im in db.read_all_images()}
+    finally:
+        db.close()
+    intr = {name: Intrinsics(**v) for name, v in feats["intrinsics"].items()}
+    n = len(photos)
+    present = [p.image in ids for p in photos]
+
+    def names_of(pairs: list[tuple[int, int]]) -> list[tuple[str, str]]:
+        return [(photos[i].image, photos[j].image) for i, j in pairs if present[i] and present[j]]
+
+    rounds: dict[str, int] = {}
+    matched: set[tuple[int, int]] = set()
+    seq = sequential_pairs(n, settings.sequential_overlap)
+    log.info("georeference: matching photo pairs (capture order, then view overlap)")
+    with _bar(len(seq), "matching pairs", "pair") as bar:
+        # Round 1: capture order, with relative poses (they measure the view ranges).
+        _match_pairs(db_path, folder, names_of(seq), settings, bar, relative_pose=True)
+        matched.update(seq)
+        rounds["sequential"] = len(seq)
+        db = pycolmap.Database.open(db_path)
+        try:
+            ranges, range_info = view_ranges(db, photos, positions, intr, ids, settings)
+        finally:
+            db.close()
+        # Round 2: GPS neighbours by view overlap.
+        gps = select_pairs(positions, ranges, settings, exclude=matched)
+        bar.total = len(seq) + len(gps)
+        bar.refresh()
+        _match_pairs(db_path, folder, names_of(gps), settings, bar, relative_pose=False)
+        matched.update(gps)
+        rounds["view_overlap"] = len(gps)
+        # Round 3: photos with too few verified pairs get the next candidates.
+        weak = _weak_photos(db_path, photos, ids, settings.pair_min_verified)
+        extra: list[tuple[int, int]] = []
+        if weak and settings.pair_extra_neighbors > 0:
+            extra = select_pairs(
+                positions,
+                ranges,
+                settings,
+                exclude=matched,
+                per_photo=settings.pair_extra_neighbors,
+                only=weak,
+            )
+            bar.total = len(seq) + len(gps) + len(extra)
+            bar.refresh()
+            _match_pairs(db_path, folder, names_of(extra), settings, bar, relative_pose=False)
+            matched.update(extra)
+        rounds["weak_photos"] = len(weak)
+        rounds["extra"] = len(extra)
+    all_pairs = sorted(matched)
+    (folder / "pairs.txt").write_text(
+        "".join(f"{a} {b}\n" for a, b in names_of(all_pairs)), encoding="utf-8"
+    )
+
+    db = pycolmap.Database.open(db_path)
+    try:
+        verified_pairs = _verified(db)
+    finally:
+        db.close()
+    id_to_name = {v: k for k, v in ids.items()}
+    verified: dict[str, int] = dict.fromkeys(ids, 0)
+    for a, b in verified_pairs:
+        for iid in (a, b):
+            if iid in id_to_name:
+                verified[id_to_name[iid]] += 1
+    degrees = [verified.get(p.image, 0) for p in photos]
+    return {
+        "pairs": len(all_pairs),
+        "verified_pairs": len(verified_pairs),
+        "pairs_per_photo": round(2.0 * len(all_pairs) / max(n, 1), 2),
+        "verified_per_photo_median": float(np.median(degrees)) if degrees else 0.0,
+        "photos_below_min_verified": int(sum(1 for d in degrees if d < settings.pair_min_verified)),
+        "rounds": rounds,
+        **range_info,
+        "verified": verified,
+    }
+
+
+def _weak_photos(
+    db_path: Path, photos: list[PhotoRecord], ids: dict[str, int], min_verified: int
+) -> set[int]:
+    db = pycolmap.Database.open(db_path)
+    try:
+        verified = _verified(db)
+    finally:
+        db.close()
+    degree: dict[int, int] = {}
+    for a, b in verified:
+        degree[a] = degree.get(a, 0) + 1
+        degree[b] = degree.get(b, 0) + 1
+    return {
+        i
+        for i, p in enumerate(photos)
+        if p.image in ids and degree.get(ids[p.image], 0) < min_verified
+    }
+
+
+# -- level 3: mapping -------------------------------------------------------------------------
+
+
+def _mapping(
+    folder: Path,
+    images_dir: Path,
+    photos: list[PhotoRecord],
+    frame: LocalFrame,
+    positions: np.ndarray,
+    matches: _Level,
+    settings: GeoreferenceSettings,
+    key: str,
+    timings: dict[str, dict[str, Any]],
+) -> SfmResult:
+    origin = np.round(positions.mean(axis=0), 0)
+    rel = positions - origin
+    step: dict[str, dict[str, float]] = {}
+    m = matches.manifest
+    with timed(step, "map"):
+        db_path = folder / "database.db"
+        shutil.copy2(matches.folder / "database.db", db_path)
+        _write_priors(db_path, photos, rel, settings)
+        models_dir = folder / "models"
+        models_dir.mkdir()
+        raw: list[pycolmap.Reconstruction] = []
+        if int(m["verified_pairs"]) > 0:
+            raw = _map(db_path, images_dir, models_dir / "raw", settings, len(photos))
+        raw.sort(key=lambda r: r.num_reg_images(), reverse=True)
+        names = []
+        for k, rec in enumerate(raw):
+            path = models_dir / str(k)
+            path.mkdir()
+            rec.write(str(path))
+            names.append(str(k))
+        shutil.rmtree(models_dir / "raw", ignore_errors=True)
+        # The models hold everything later steps need; the database copy is not kept.
+        db_path.unlink()
+    timings["map"] = {**step["map"], "cached": False}
+
+    feat_manifest = _read_manifest(
+        matches.folder.parent / str(m.get("features", "")), features_key(photos, settings)
+    )
+    keypoints = (feat_manifest or {}).get("keypoints", {})
+    intrinsics = (feat_manifest or {}).get("intrinsics", {})
+    photo_info = {
+        p.image: {
+            "keypoints": int(keypoints.get(p.image, 0)),
+            "verified_pairs": int(m["verified"].get(p.image, 0)),
+            "focal_source": intrinsics.get(p.image, {}).get("source"),
+            "focal_px_prior": round(float(intrinsics.get(p.image, {}).get("focal_px", 0.0)), 2),
+        }
+        for p in photos
+    }
+    stats = {
+        "pairs": m["pairs"],
+        "verified_pairs": m["verified_pairs"],
+        "pairs_per_photo": m["pairs_per_photo"],
+        "verified_per_photo_median": m["verified_per_photo_median"],
+        "photos_below_min_verified": m["photos_below_min_verified"],
+        "pair_rounds": m["rounds"],
+        "view_range_m": {
+            "source": m["range_source"],
+            "pairs": m["range_pairs"],
+            "median": m["range_median_m"],
+            "min": m["range_min_m"],
+            "max": m["range_max_m"],
+        },
+        "models": [r.num_reg_images() for r in raw],
+        "camera_groups": (feat_manifest or {}).get("camera_groups"),
+        "features_folder": m.get("features"),
+        "matches_folder": matches.folder.name,
+        "reused_features": bool(timings.get("extract", {}).get("cached")),
+        "reused_matches": bool(timings.get("match", {}).get("cached")),
+        # Kept for older readers (benchmarks): seconds per step.
+        "features_s": timings.get("extract", {}).get("wall_s", 0.0),
+        "matching_s": timings.get("match", {}).get("wall_s", 0.0),
+        "mapping_s": step["map"]["wall_s"],
+    }
+    manifest = {
+        "key": key,
+        "matches": matches.folder.name,
+        "epsg": frame.epsg,
+        "origin": origin.tolist(),
+        "models": names,
+        "photo_info": photo_info,
+        "stats": stats,
+        "timings": {
+            k: {kk: vv for kk, vv in v.items() if kk != "cached"} for k, v in timings.items()
+        },
+    }
+    (folder / "manifest.json").write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+    return SfmResult(
+        key, folder, frame.epsg, origin, raw, photo_info, stats, cached=False, timings=timings
+    )
+
+
+def _write_priors(
+    db_path: Path, photos: list[PhotoRecord], rel: np.ndarray, settings: GeoreferenceSettings
+) -> None:
+    """CARTESIAN local pose priors with the configured GPS covariance (replacing the
+    extractor's WGS84 ones, whose covariance is undefined)."""
+    db = pycolmap.Database.open(db_path)
+    try:
+        images = {im.name: im for im in db.read_all_images()}
         db.clear_pose_priors()
         cov = np.diag(
             [
@@ -430,100 +987,29 @@ def _database(
     finally:
         db.close()
 
-    # 3. Pairs from capture order and GPS proximity, then matching + geometric verification.
-    t0 = time.perf_counter()
-    if settings.ground_elevation_m is not None:
-        heights = positions[:, 2] - settings.ground_elevation_m
-    else:
-        # Unknown ground: the EXIF altitude is above sea level; using it as the height errs on
-        # the side of a larger radius (more pairs), which the neighbour cap keeps bounded.
-        heights = positions[:, 2]
-    heights = np.clip(np.nan_to_num(heights, nan=100.0), 30.0, None)
-    half_fovs = np.array(
-        [
-            half_fov_rad(intr_by_image[p.image]) if intr_by_image[p.image].focal_px > 0 else 0.6
-            for p in photos
-        ]
-    )
-    pair_idx = select_pairs(positions, heights, half_fovs, settings)
-    pairs_path = folder / "pairs.txt"
-    pairs_path.write_text(
-        "".join(
-            f"{photos[i].image} {photos[j].image}\n"
-            for i, j in pair_idx
-            if photos[i].image in images and photos[j].image in images
-        ),
-        encoding="utf-8",
-    )
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = settings.num_threads
-    matching.use_gpu = False
-    log.info(
-        "georeference: matching %d photo pairs (capture order + GPS neighbours)", len(pair_idx)
-    )
-    if pair_idx:
-        pycolmap.match_image_pairs(
-            db_path,
-            matching_options=matching,
-            pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs_path),
-            device=pycolmap.Device.cpu,
-        )
-    timings["matching_s"] = time.perf_counter() - t0
 
-    db = pycolmap.Database.open(db_path)
-    try:
-        id_to_name = {im.image_id: im.name for im in db.read_all_images()}
-        verified: dict[str, int] = dict.fromkeys(id_to_name.values(), 0)
-        pair_ids, inliers = db.read_two_view_geometry_num_inliers()
-        n_verified = 0
-        for pid, count in zip(pair_ids, inliers, strict=True):
-            if count < 15:
-                continue
-            a, b = pycolmap.pair_id_to_image_pair(pid)
-            n_verified += 1
-            for iid in (a, b):
-                if iid in id_to_name:
-                    verified[id_to_name[iid]] += 1
-    finally:
-        db.close()
-
-    return {
-        "timings": timings,
-        "pairs": len(pair_idx),
-        "verified_pairs": n_verified,
-        "camera_groups": len(groups),
-        "photo_info": {
-            p.image: {
-                "keypoints": int(keypoints.get(p.image, 0)),
-                "verified_pairs": int(verified.get(p.image, 0)),
-                "focal_source": intr_by_image[p.image].source,
-                "focal_px_prior": round(intr_by_image[p.image].focal_px, 2),
-            }
-            for p in photos
-        },
-    }
-
-
-def _reuse_database(folder: Path, match_key: str) -> dict[str, Any] | None:
-    """Copy the matched database of a sibling cache with the same features/matching key.
-
-    Changing only the mapper (or the minimum model size) then redoes only the mapping.
-    """
-    for manifest_path in sorted(folder.parent.glob("cache-*/manifest.json")):
-        try:
-            manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            continue
-        if manifest.get("match_key") != match_key or "database" not in manifest:
-            continue
-        src = manifest_path.parent
-        shutil.copy2(src / "database.db", folder / "database.db")
-        if (src / "pairs.txt").exists():
-            shutil.copy2(src / "pairs.txt", folder / "pairs.txt")
-        log.info("georeference: reusing features and matches of %s", src.name)
-        info: dict[str, Any] = manifest["database"]
-        return info
-    return None
+def mapper_options(
+    settings: GeoreferenceSettings, n_photos: int
+) -> pycolmap.IncrementalPipelineOptions:
+    """Incremental mapper with GPS priors and the configured global-BA schedule."""
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.use_prior_position = True
+    # GPS blunders (a stale fix) should not drag a whole model: robust prior loss.
+    opts.use_robust_loss_on_prior_position = True
+    opts.multiple_models = True
+    opts.min_model_size = max(2, min(settings.min_model_size, n_photos))
+    opts.num_threads = settings.num_threads
+    opts.random_seed = settings.seed
+    opts.extract_colors = False
+    opts.mapper.init_min_num_inliers = 50 if n_photos < 10 else 100
+    # Global BA only when the model grew by this ratio (COLMAP: 1.1), capped iterations and
+    # refinements; the GPS priors already hold the model, so fewer global BAs lose nothing.
+    opts.ba_global_frames_ratio = settings.mapper_ba_ratio
+    opts.ba_global_points_ratio = settings.mapper_ba_ratio
+    opts.ba_global_max_num_iterations = settings.mapper_ba_max_iterations
+    opts.ba_global_max_refinements = settings.mapper_ba_max_refinements
+    opts.mapper.ba_global_ignore_redundant_points3D = settings.mapper_ignore_redundant_points
+    return opts
 
 
 def _map(
@@ -531,8 +1017,8 @@ def _map(
 ) -> list[pycolmap.Reconstruction]:
     out.mkdir(parents=True, exist_ok=True)
     min_size = max(2, min(settings.min_model_size, n_photos))
+    log.info("georeference: %s mapping of %d photos", settings.mapper, n_photos)
     try:
-        log.info("georeference: %s mapping of %d photos", settings.mapper, n_photos)
         if settings.mapper == "global":
             gopts = pycolmap.GlobalPipelineOptions()
             gopts.min_model_size = min_size
@@ -540,33 +1026,15 @@ def _map(
             gopts.random_seed = settings.seed
             recs = pycolmap.global_mapping(db_path, images_dir, out, options=gopts)
         else:
-            opts = pycolmap.IncrementalPipelineOptions()
-            opts.use_prior_position = True
-            # GPS blunders (a stale fix) should not drag a whole model: robust prior loss.
-            opts.use_robust_loss_on_prior_position = True
-            opts.multiple_models = True
-            opts.min_model_size = min_size
-            opts.num_threads = settings.num_threads
-            opts.random_seed = settings.seed
-            opts.extract_colors = False
-            opts.mapper.init_min_num_inliers = 50 if n_photos < 10 else 100
+            opts = mapper_options(settings, n_photos)
             # The mapper calls back once per registered photo: drive a progress bar with it.
-            with tqdm(
-                total=n_photos,
-                desc="registering photos",
-                unit="photo",
-                disable=is_quiet(),
-                leave=False,
-                file=sys.stderr,
-            ) as bar:
+            with _bar(n_photos, "registering photos", "photo") as bar:
+                callback: Callable[[], None] = lambda: bar.update(1)  # noqa: E731
                 recs = pycolmap.incremental_mapping(
-                    db_path,
-                    images_dir,
-                    out,
-                    options=opts,
-                    next_image_callback=lambda: bar.update(1),
+                    db_path, images_dir, out, options=opts, next_image_callback=callback
                 )
-    except RuntimeError as exc:  # COLMAP raises on degenerate input (e.g. no initial pair).
-        log.warning("georeference: mapper failed: %s", exc)
-        return []
+    except (RuntimeError, ValueError) as exc:
+        # COLMAP raises on degenerate input (no initial pair) and on internal failures; this
+        # is not a result to cache: the stage records the message and a rerun retries.
+        raise MapperError(f"COLMAP's {settings.mapper} mapper failed: {exc}") from exc
     return [r for r in recs.values() if r.num_reg_images() >= 2]

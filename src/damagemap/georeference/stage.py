@@ -19,11 +19,13 @@ import pycolmap
 
 from damagemap.config import GeoreferenceSettings
 from damagemap.dem import CameraModel, Dem, DemTie, Surface, tie_to_dem
+from damagemap.errors import InputError
 from damagemap.geo import LocalFrame, feature, write_geojson
 from damagemap.georeference import upright
 from damagemap.georeference.footprint import Footprint, FootprintFilters, assess, assess_dem
 from damagemap.georeference.homography import HomographyFit, fit_homography
-from damagemap.georeference.sfm import SfmResult, run_sfm
+from damagemap.georeference.sfm import MapperError, SfmResult, run_sfm, timed
+from damagemap.georeference.tiles import Tile, centrality, partition
 from damagemap.ingest import PhotoRecord, load_photos
 from damagemap.progress import log, track
 from damagemap.workdir import WorkDir, atomic_path
@@ -72,6 +74,11 @@ class ModelReport:
     ba: str | None = None
     error: str | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    #: The georegistered model (not written into georeference.json).
+    reconstruction: pycolmap.Reconstruction | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if k != "reconstruction"}
 
 
 def _filters(settings: GeoreferenceSettings) -> FootprintFilters:
@@ -251,7 +258,9 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
             results[p.image].status = MISSING_FILE
             results[p.image].reason = f"file not found in {images_dir}"
     models: list[ModelReport] = []
-    sfm: SfmResult | None = None
+    units: list[SfmUnit] = []
+    timings: dict[str, dict[str, Any]] = {}
+    mapper_error: str | None = None
     lons = [float(p.lon) for p in photos if p.lon is not None]
     lats = [float(p.lat) for p in photos if p.lat is not None]
     frame = LocalFrame.for_points(lons, lats) if photos else None
@@ -283,12 +292,38 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
                 r.status = NO_GPS_BASELINE
                 r.reason = f"all photos within {spread:.1f} m of each other: GPS cannot fix scale and orientation"
         else:
-            sfm = run_sfm(work, Path(images_dir), photos, frame, settings)
-            _process_models(sfm, photos, results, models, settings, rng, dem)
+            try:
+                units = _run_units(work, Path(images_dir), photos, frame, settings)
+            except MapperError as exc:
+                mapper_error = str(exc)
+                for r in results.values():
+                    if r.status == NOT_REGISTERED:
+                        r.reason = mapper_error
+            else:
+                with timed(timings, "register"):
+                    _process_units(units, photos, results, models, settings, rng, dem)
 
+    timings = {**_sum_timings(units), **timings}
     _write_outputs(
-        work, frame, sfm, all_records, results, models, settings, time.perf_counter() - start, dem
+        work,
+        frame,
+        units,
+        all_records,
+        results,
+        models,
+        settings,
+        time.perf_counter() - start,
+        dem,
+        timings,
+        mapper_error,
     )
+    if mapper_error is not None:
+        # Not a result: no completion marker (the stage raises), the mapping level of the SfM
+        # cache was not written, so a rerun (or --force georeference) retries the mapper.
+        raise InputError(
+            f"georeference: {mapper_error} (recorded in {work.georeference_json}; features and "
+            "matches stay cached, rerun the same command to retry the mapping)"
+        )
     counts: dict[str, int] = {}
     for r in results.values():
         counts[r.status] = counts.get(r.status, 0) + 1
@@ -303,8 +338,108 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
         "used": counts.get("used", 0),
         "statuses": counts,
         "gps_residual_median_m": round(float(np.median(res)), 2) if res else None,
-        "sfm_cached": bool(sfm.cached) if sfm else False,
+        "sfm_cached": bool(units) and all(u.sfm.cached for u in units),
+        "tiles": len(units) if len(units) > 1 else 0,
+        "timings": {
+            step: {"wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "cached": t.get("cached", False)}
+            for step, t in timings.items()
+        },
     }
+
+
+@dataclass
+class SfmUnit:
+    """One SfM unit of work: the whole flight, or one tile of a large flight."""
+
+    photos: list[PhotoRecord]
+    sfm: SfmResult
+    tile: Tile | None = None
+
+
+def _run_units(
+    work: WorkDir,
+    images_dir: Path,
+    photos: list[PhotoRecord],
+    frame: LocalFrame,
+    settings: GeoreferenceSettings,
+) -> list[SfmUnit]:
+    """The SfM of the whole flight, or of each tile when the flight is large (tiles.py)."""
+    if settings.tile_min_photos <= 0 or len(photos) <= settings.tile_min_photos:
+        return [SfmUnit(photos, run_sfm(work, images_dir, photos, frame, settings))]
+    x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
+    tiles = partition(
+        np.column_stack([np.atleast_1d(x), np.atleast_1d(y)]),
+        settings.tile_size,
+        settings.tile_overlap,
+    )
+    log.info(
+        "georeference: %d photos cut into %d tiles of <= %d photos (+%.0f %% overlap)",
+        len(photos),
+        len(tiles),
+        settings.tile_size,
+        100 * settings.tile_overlap,
+    )
+    units = []
+    for tile in tiles:
+        members = [photos[i] for i in tile.members]
+        log.info("georeference: tile %d/%d (%d photos)", tile.index + 1, len(tiles), len(members))
+        units.append(SfmUnit(members, run_sfm(work, images_dir, members, frame, settings), tile))
+    return units
+
+
+def _sum_timings(units: list[SfmUnit]) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
+    for u in units:
+        for step, t in u.sfm.timings.items():
+            e = out.setdefault(step, {"wall_s": 0.0, "cpu_s": 0.0, "cached": True})
+            e["wall_s"] = round(e["wall_s"] + float(t.get("wall_s", 0.0)), 3)
+            e["cpu_s"] = round(e["cpu_s"] + float(t.get("cpu_s", 0.0)), 3)
+            e["cached"] = bool(e["cached"] and t.get("cached", False))
+    return out
+
+
+def _process_units(
+    units: list[SfmUnit],
+    photos: list[PhotoRecord],
+    results: dict[str, PhotoResult],
+    models: list[ModelReport],
+    settings: GeoreferenceSettings,
+    rng: np.random.Generator,
+    dem: Dem | None,
+) -> None:
+    """Georegister every unit's models; with tiles, keep each photo from its most central
+    tile among those that registered it in a model at least half the size of its largest
+    (else any that registered it; else the most central tile's status)."""
+    if len(units) == 1:
+        _process_models(units[0].sfm, units[0].photos, results, models, settings, rng, dem)
+        return
+    per_tile: list[dict[str, PhotoResult]] = []
+    for u in units:
+        own = {p.image: PhotoResult(p, NOT_REGISTERED) for p in u.photos}
+        _process_models(u.sfm, u.photos, own, models, settings, rng, dem, tile=u.tile)
+        per_tile.append(own)
+    frame = LocalFrame(units[0].sfm.epsg)
+    for p in photos:
+        x, y = frame.to_local([p.lon], [p.lat])
+        px, py = float(np.atleast_1d(x)[0]), float(np.atleast_1d(y)[0])
+        options = [
+            (centrality(u.tile, px, py), k)
+            for k, u in enumerate(units)
+            if u.tile is not None and p.image in per_tile[k]
+        ]
+        # Registered size of the photo's model in each tile (0 = not registered there).
+        size = {
+            k: models[m].registered if (m := per_tile[k][p.image].model) is not None else 0
+            for _, k in options
+        }
+        # A tile that cut the photo's line into a short piece registers it in a small model
+        # (weaker georegistration): prefer tiles whose model is at least half the largest.
+        largest = max(size.values(), default=0)
+        options.sort(key=lambda o: (size[o[1]] < 0.5 * largest, o[0]))
+        registered = [k for _, k in options if size[k] > 0]
+        best = registered[0] if registered else (options[0][1] if options else None)
+        if best is not None:
+            results[p.image] = per_tile[best][p.image]
 
 
 def _process_models(
@@ -315,6 +450,7 @@ def _process_models(
     settings: GeoreferenceSettings,
     rng: np.random.Generator,
     dem: Dem | None = None,
+    tile: Tile | None = None,
 ) -> None:
     frame = LocalFrame(sfm.epsg)
     x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
@@ -327,14 +463,17 @@ def _process_models(
     filters = _filters(settings)
     shift = np.array([[1.0, 0.0, sfm.origin[0]], [0.0, 1.0, sfm.origin[1]], [0.0, 0.0, 1.0]])
 
-    for k, rec in enumerate(sfm.reconstructions):
+    for rec in sfm.reconstructions:
+        k = len(models)  # Model index across tiles.
         # A photo in several overlapping models belongs to the largest (models are sorted).
         names = [
             im.name
             for im in rec.images.values()
             if im.has_pose and im.name in results and results[im.name].model is None
         ]
-        report = ModelReport(index=k, registered=len(names))
+        report = ModelReport(index=k, registered=len(names), reconstruction=rec)
+        if tile is not None:
+            report.extra["tile"] = tile.index
         models.append(report)
         if len(names) < 2:
             report.error = "no photos left that are not in a larger model"
@@ -502,28 +641,39 @@ def _stats(values: list[float]) -> dict[str, float | None]:
 def _write_outputs(
     work: WorkDir,
     frame: LocalFrame | None,
-    sfm: SfmResult | None,
+    units: list[SfmUnit],
     all_records: list[PhotoRecord],
     results: dict[str, PhotoResult],
     models: list[ModelReport],
     settings: GeoreferenceSettings,
     seconds: float,
     dem: Dem | None = None,
+    timings: dict[str, dict[str, Any]] | None = None,
+    mapper_error: str | None = None,
 ) -> None:
     # 1. Georegistered COLMAP models (a new folder replaces the old one atomically).
-    if sfm is not None and sfm.reconstructions:
+    if any(m.reconstruction is not None and m.error is None for m in models):
+        origins: dict[str, list[float]] = {}
+        model_origin = {}
+        for u in units:
+            for rec in u.sfm.reconstructions:
+                model_origin[id(rec)] = u.sfm.origin.tolist()
         with atomic_path(work.sfm_model_dir) as tmp:
             tmp.mkdir(parents=True)
-            for k, rec in enumerate(sfm.reconstructions):
-                if k < len(models) and models[k].error is None:
-                    (tmp / str(k)).mkdir()
-                    rec.write(str(tmp / str(k)))
+            for m in models:
+                if m.reconstruction is not None and m.error is None:
+                    (tmp / str(m.index)).mkdir()
+                    m.reconstruction.write(str(tmp / str(m.index)))
+                    origins[str(m.index)] = model_origin.get(id(m.reconstruction), [0, 0, 0])
+            first = next(iter(origins.values()))
             (tmp / "frame.json").write_text(
                 json.dumps(
                     {
-                        "crs": f"EPSG:{sfm.epsg}",
-                        "origin": sfm.origin.tolist(),
-                        "note": "model coordinates = local - origin",
+                        "crs": f"EPSG:{units[0].sfm.epsg}",
+                        "origin": first,
+                        # Tiles each have their own origin (equal to "origin" without tiles).
+                        "origins": origins,
+                        "note": "model coordinates = local - origin (of that model)",
                     }
                 ),
                 encoding="utf-8",
@@ -566,7 +716,7 @@ def _write_outputs(
             "dem_offset_m": r.dem_offset_m,
         }
         features.append(feature(geom, props))
-    write_geojson(work.footprints_geojson, features, extra={"crs_local": crs})
+    write_geojson(work.footprints_geojson, features, extra={"local_crs": crs})
 
     # 3. georeference.json
     registered = [r for r in results.values() if r.model is not None]
@@ -576,6 +726,10 @@ def _write_outputs(
     for r in results.values():
         status_counts[r.status] = status_counts.get(r.status, 0) + 1
     main = next((m for m in models if m.error is None), None)
+    info: dict[str, dict[str, Any]] = {}
+    for u in units:
+        for name, v in u.sfm.photo_info.items():
+            info.setdefault(name, v)
     doc = {
         "crs": crs,
         "total": len(results),
@@ -595,10 +749,16 @@ def _write_outputs(
         "collinearity": main.collinearity if main else None,
         "plane_tilt_before_deg": tilts_b[0] if tilts_b else None,
         "plane_tilt_after_deg": tilts_a[0] if tilts_a else None,
-        "models": [m.__dict__ for m in models],
-        "sfm": None
-        if sfm is None
-        else {"key": sfm.key, "cached": sfm.cached, "folder": sfm.cache_dir.name, **sfm.stats},
+        "models": [m.to_json() for m in models],
+        "sfm": _sfm_doc(units),
+        "tiles": [
+            {**u.tile.to_json(), "key": u.sfm.key, "cached": u.sfm.cached, **u.sfm.stats}
+            for u in units
+            if u.tile is not None
+        ],
+        # Wall and CPU seconds per sub-step; "cached" steps were reused (their recorded cost).
+        "timings": timings or {},
+        "mapper_error": mapper_error,
         "seconds": round(seconds, 2),
         "ground": "plane fitted to the 3D points (RANSAC)"
         if dem is None
@@ -619,9 +779,7 @@ def _write_outputs(
                 "status": r.status,
                 "reason": r.reason,
                 "model": r.model,
-                "focal_source": (
-                    sfm.photo_info.get(r.photo.image, {}).get("focal_source") if sfm else None
-                ),
+                "focal_source": info.get(r.photo.image, {}).get("focal_source"),
             }
             for r in results.values()
         ],
@@ -630,6 +788,25 @@ def _write_outputs(
 
     # 4. Statuses into images.geojson (ingest's own status is kept).
     _update_images_geojson(work, all_records, results)
+
+
+def _sfm_doc(units: list[SfmUnit]) -> dict[str, Any] | None:
+    if not units:
+        return None
+    if len(units) == 1:
+        sfm = units[0].sfm
+        return {"key": sfm.key, "cached": sfm.cached, "folder": sfm.cache_dir.name, **sfm.stats}
+    stats = [u.sfm.stats for u in units]
+    return {
+        "tiles": len(units),
+        "cached": all(u.sfm.cached for u in units),
+        "pairs": sum(int(s.get("pairs", 0)) for s in stats),
+        "verified_pairs": sum(int(s.get("verified_pairs", 0)) for s in stats),
+        "models": [n for s in stats for n in s.get("models", [])],
+        "features_s": round(sum(float(s.get("features_s", 0.0)) for s in stats), 2),
+        "matching_s": round(sum(float(s.get("matching_s", 0.0)) for s in stats), 2),
+        "mapping_s": round(sum(float(s.get("mapping_s", 0.0)) for s in stats), 2),
+    }
 
 
 def _update_images_geojson(

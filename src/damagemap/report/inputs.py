@@ -15,11 +15,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
 from damagemap.errors import DamagemapError
 from damagemap.geo import WGS84, LocalFrame, feature_geometry, read_geojson, transform_geometry
+from damagemap.ingest import STATUS_IGNORED
 from damagemap.progress import log
 from damagemap.workdir import WorkDir
 
@@ -33,7 +35,13 @@ class RunOutputs:
     """Everything the report draws, loaded once from ``OUT/``."""
 
     work: WorkDir
+    #: images.geojson entries that are photo files: every status but ``ignored`` (``ok``,
+    #: ``no_gps``, ``unreadable``, ``duplicate``, ``name_conflict``). What the report counts
+    #: and draws as photos.
     images: list[dict[str, Any]] = field(default_factory=list)
+    #: images.geojson entries with status ``ignored`` (not photos: other extensions, hidden
+    #: files, sub-folders not searched): counted apart, never drawn.
+    ignored: list[dict[str, Any]] = field(default_factory=list)
     footprints: list[dict[str, Any]] = field(default_factory=list)
     #: detections.json ``images`` entries by image name (as in images.geojson).
     detections: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -67,6 +75,12 @@ class RunOutputs:
         return {str(f["properties"].get("image")): f for f in self.footprints}
 
 
+def is_ignored(feat: dict[str, Any]) -> bool:
+    """An images.geojson entry ingest listed as not a photo (status ``ignored``)."""
+    props = feat.get("properties")
+    return isinstance(props, dict) and props.get("status") == STATUS_IGNORED
+
+
 def _features(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         return []
@@ -90,7 +104,9 @@ def _json(path: Path) -> Any:
 def load_outputs(work: WorkDir) -> RunOutputs:
     """Load every output that exists in ``work``; missing ones stay empty."""
     out = RunOutputs(work=work)
-    out.images = _features(work.images_geojson)
+    entries = _features(work.images_geojson)
+    out.images = [f for f in entries if not is_ignored(f)]
+    out.ignored = [f for f in entries if is_ignored(f)]
     out.footprints = _features(work.footprints_geojson)
     out.damage = _features(work.damage_geojson)
     out.damage_footprints = _features(work.damage_footprints_geojson)
@@ -198,7 +214,12 @@ def simplify_for_display(geom: BaseGeometry) -> BaseGeometry:
 
 
 def union_of(features: list[dict[str, Any]]) -> BaseGeometry | None:
-    geoms = [g for g in (feature_geometry(f) for f in features) if g is not None and not g.is_empty]
+    """The union of the features' geometries (null, empty and non-finite ones left out)."""
+    geoms = [
+        g
+        for g in (feature_geometry(f) for f in features)
+        if g is not None and not g.is_empty and bool(np.isfinite(shapely.get_coordinates(g)).all())
+    ]
     return shapely.union_all(geoms) if geoms else None
 
 

@@ -6,6 +6,7 @@ numbers mean the same whichever stage implementation or cached run produced the 
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from damagemap.report.inputs import RunOutputs
@@ -19,7 +20,12 @@ ESTIMATES: tuple[tuple[str, str], ...] = (
 
 
 def run_summary(out: RunOutputs) -> dict[str, Any]:
-    """Photo counts and, when evaluated, precision/recall/IoU of the three estimates."""
+    """Photo counts and, when evaluated, precision/recall/IoU of the three estimates.
+
+    ``photos`` counts the photo files ingest listed (every status but ``ignored``, as
+    ingest's own summary and ``report.json`` ``counts.ingest.photos`` do); ``ignored`` the
+    other entries of the folder (not photos).
+    """
     photos = len(out.images)
     with_gps = sum(1 for f in out.images if f["properties"].get("status") == "ok")
     georeferenced = sum(1 for f in out.footprints if f["properties"].get("homography") is not None)
@@ -27,6 +33,7 @@ def run_summary(out: RunOutputs) -> dict[str, Any]:
     damaged = sum(1 for d in out.detections.values() if d.get("is_damage"))
     summary: dict[str, Any] = {
         "photos": photos,
+        "ignored": len(out.ignored),
         "with_gps": with_gps,
         "georeferenced": georeferenced,
         "used": used,
@@ -39,17 +46,19 @@ def run_summary(out: RunOutputs) -> dict[str, Any]:
             m = out.evaluation.get(key)
             if isinstance(m, dict):
                 metrics[key] = {
-                    k: m.get(k)
-                    for k in ("precision", "recall", "iou", "f1")
-                    if m.get(k) is not None
+                    k: m.get(k) for k in ("precision", "recall", "iou", "f1") if _finite(m.get(k))
                 }
         summary["metrics"] = metrics
     return summary
 
 
+def _finite(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
 def fmt_share(value: Any) -> str:
-    """0.873 -> '87.3%'; missing -> 'n/a'."""
-    if not isinstance(value, int | float):
+    """0.873 -> '87.3%'; missing or not finite -> 'n/a'."""
+    if not _finite(value):
         return "n/a"
     return f"{100.0 * float(value):.1f}%"
 
@@ -58,6 +67,10 @@ def summary_rows(summary: dict[str, Any]) -> list[list[str]]:
     """[label, value] rows for a small table."""
     rows = [
         ["Photos", str(summary["photos"])],
+    ]
+    if summary.get("ignored"):
+        rows.append(["Other files (not photos, ignored)", str(summary["ignored"])])
+    rows += [
         ["With GPS", str(summary["with_gps"])],
         ["Georeferenced (SfM)", str(summary["georeferenced"])],
         ["Used (after filters)", str(summary["used"])],

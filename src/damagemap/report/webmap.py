@@ -11,6 +11,12 @@ inside ``<script type="application/json">`` with ``<``, ``>`` and ``&`` escaped,
 with ``JSON.parse`` and is put into the page with ``textContent`` only, so a photo named
 ``<script>alert(1)</script>.jpg`` is shown as text and never runs.
 
+Numbers: JSON has no NaN or infinity, so every non-finite number in the page data becomes
+``null`` (:func:`finite_json`; ``map.js`` reads a null style value as "use the layer's",
+a null popup value as "n/a", a null view as "fit the layers"), and a geometry with a
+non-finite coordinate is left off the map (Leaflet cannot draw it) with a warning.
+Entries ingest lists as ``ignored`` (not photos) are neither drawn nor counted as photos.
+
 The online OpenStreetMap basemap is an opt-in base layer: by default nothing is fetched,
 so the page renders without errors with the network unplugged.
 """
@@ -24,14 +30,18 @@ import math
 from importlib import resources
 from typing import Any
 
+import shapely
 from matplotlib import colormaps
 from matplotlib.colors import to_hex
+from shapely.geometry import shape
 from shapely.geometry.base import BaseGeometry
 
 from damagemap.geo import geometry_to_geojson
 from damagemap.progress import log
+from damagemap.report.basemap import embed_tiles
 from damagemap.report.inputs import RunOutputs, thumbnail_data_uri
 from damagemap.report.summary import run_summary, summary_rows
+from damagemap.styles import ALIASES, votes_classes
 
 #: Colour map for damage probability (blue = dry, red = flooded) and the no-detection grey.
 PROBABILITY_CMAP = "coolwarm"
@@ -65,6 +75,13 @@ def _gradient_css() -> str:
     return "linear-gradient(to right, " + ", ".join(stops) + ")"
 
 
+def area_text(m2: Any) -> str:
+    """An area in the three units analysts use: '1,234 m² · 0.123 ha · 0.305 acres'."""
+    if not isinstance(m2, int | float) or isinstance(m2, bool) or not math.isfinite(m2):
+        return "n/a"
+    return f"{m2:,.0f} m² · {m2 / 1e4:,.3g} ha · {m2 / 4046.8564224:,.3g} acres"
+
+
 def _num(value: Any, digits: int = 3) -> str:
     if isinstance(value, bool):
         return "yes" if value else "no"
@@ -79,8 +96,22 @@ def _fc(features: list[dict[str, Any]]) -> dict[str, Any]:
     return {"type": "FeatureCollection", "features": features}
 
 
+def _finite_coordinates(obj: Any) -> bool:
+    """Whether every number in a GeoJSON geometry's coordinates is finite."""
+    if isinstance(obj, dict):
+        return all(_finite_coordinates(v) for k, v in obj.items() if k != "type")
+    if isinstance(obj, list | tuple):
+        return all(_finite_coordinates(v) for v in obj)
+    if isinstance(obj, float):
+        return math.isfinite(obj)
+    return True
+
+
 def _display_feature(geom: dict[str, Any] | None, props: dict[str, Any]) -> dict[str, Any] | None:
     if geom is None:
+        return None
+    if not _finite_coordinates(geom):
+        log.warning("report: %s has a non-finite coordinate; left off the map", props.get("title"))
         return None
     return {"type": "Feature", "geometry": geom, "properties": props}
 
@@ -140,15 +171,21 @@ def _photo_rows(image: str, out: RunOutputs, footprint: dict[str, Any] | None) -
         if fp.get("reason"):
             rows.append(["Reason", str(fp.get("reason"))])
         rows.append(["Inlier ratio", _num(fp.get("inlier_ratio"))])
-        rows.append(["Area (km²)", _num(fp.get("area_km2"))])
+        km2 = fp.get("area_km2")
+        rows.append(["Area", area_text(km2 * 1e6 if isinstance(km2, int | float) else None)])
         rows.append(["Aspect ratio", _num(fp.get("aspect_ratio"))])
         if fp.get("gps_residual_m") is not None:
             rows.append(["SfM vs GPS (m)", _num(fp.get("gps_residual_m"))])
     return rows
 
 
-def build_page_data(out: RunOutputs) -> dict[str, Any]:
-    """The JSON the page draws: layers (GeoJSON + style), thumbnails, legend and summary."""
+def build_page_data(
+    out: RunOutputs, basemap: str | None = None, max_tiles: int = 300
+) -> dict[str, Any]:
+    """The JSON the page draws: layers (GeoJSON + style), thumbnails, legend and summary.
+
+    ``basemap`` (an XYZ tile folder or an .mbtiles file) embeds the tiles over the run's
+    extent as an offline base layer (:mod:`damagemap.report.basemap`)."""
     footprints = out.footprint_by_image()
     n_photos = len(out.images)
     thumbs = _Thumbs(out, n_photos)
@@ -173,7 +210,9 @@ def build_page_data(out: RunOutputs) -> dict[str, Any]:
                 "geojson": _fc(features),
             }
         )
-        legend.append({"label": name, "kind": kind, "style": style, "count": len(features)})
+        legend.append(
+            {"id": layer_id, "label": name, "kind": kind, "style": style, "count": len(features)}
+        )
 
     def geometry_layer(geom: BaseGeometry | None, title: str) -> list[dict[str, Any]]:
         feat = _display_feature(
@@ -181,11 +220,16 @@ def build_page_data(out: RunOutputs) -> dict[str, Any]:
         )
         return [feat] if feat else []
 
+    survey = survey_bounds(out)
+
     if out.evaluation is not None and out.reference is not None:
         add_layer(
             "reference",
             "Reference flood extent",
-            geometry_layer(out.reference, "Reference flood extent"),
+            geometry_layer(
+                display_reference(out.reference, out.boundary, survey),
+                "Reference flood extent (clipped to the survey area, simplified for display)",
+            ),
             {"color": "#1f4e9c", "weight": 1, "fillColor": "#4a90d9", "fillOpacity": 0.3},
         )
     if out.evaluation is not None and out.boundary is not None:
@@ -225,36 +269,49 @@ def build_page_data(out: RunOutputs) -> dict[str, Any]:
     )
     add_layer(
         "used_footprints",
-        "Used footprints (outline = probability)",
+        "Used footprints (outline colour = damage probability)",
         used,
-        {"color": "#2e7d32", "weight": 1.5, "fillOpacity": 0.05},
+        {"color": "#555555", "weight": 1.5, "fillOpacity": 0.05},
     )
 
+    max_votes = max(
+        (_votes(f) for f in out.damage + out.damage_footprints),
+        default=1,
+    )
+    # The GeoPackage's QGIS style uses the same classes and colours.
+    vote_classes = votes_classes(max_votes)
+
+    def vote_colour(votes: int) -> str:
+        for c in vote_classes:
+            if (c.lower or 0) <= votes < (c.upper or 0):
+                return "#{:02x}{:02x}{:02x}".format(*c.rgb)
+        return "#{:02x}{:02x}{:02x}".format(*vote_classes[-1].rgb)
+
     if out.damage_footprints:
+        fp_damage = []
+        for feat in _estimate_features(out.damage_footprints, "Damage estimate (SfM + binary)"):
+            feat["properties"]["style"] = {"color": vote_colour(feat["properties"]["votes"])}
+            fp_damage.append(feat)
         add_layer(
             "damage_footprints",
-            "Damage: image footprints (SfM + binary)",
-            _estimate_features(out.damage_footprints, "Damage estimate (SfM + binary)"),
-            {"color": "#e08a00", "weight": 1, "fillColor": "#f5b041", "fillOpacity": 0.35},
+            "Damage: image footprints (SfM + binary), outline = votes",
+            fp_damage,
+            {"color": "#e08a00", "weight": 1.5, "fillColor": "#f5b041", "fillOpacity": 0.15},
             visible=False,
         )
     damage = []
-    max_votes = max((int(f["properties"].get("votes") or 1) for f in out.damage), default=1)
-    reds = colormaps["Reds"]
     for feat in _estimate_features(out.damage, "Damage (SfM + CAM)"):
-        votes = int(feat["properties"].pop("_votes", 1) or 1)
-        shade = 0.45 + 0.55 * (votes / max(1, max_votes))
         feat["properties"]["style"] = {
-            "fillColor": str(to_hex(reds(shade))),
-            "fillOpacity": 0.35 + 0.35 * votes / max(1, max_votes),
+            "fillColor": vote_colour(feat["properties"]["votes"]),
+            "fillOpacity": 0.7,
         }
         damage.append(feat)
     add_layer(
         "damage",
-        "Damage: SfM + CAM (darker = more votes)",
+        "Damage: SfM + CAM (colour = votes)",
         damage,
         # Thin outlines: the regions partition the union, so thick edges would hide the fill.
-        {"color": "#a50f15", "weight": 0.4, "fillColor": "#de2d26", "fillOpacity": 0.5},
+        {"color": "#67000d", "weight": 0.4, "fillColor": "#de2d26", "fillOpacity": 0.7},
     )
 
     points: list[dict[str, Any]] = []
@@ -306,19 +363,108 @@ def build_page_data(out: RunOutputs) -> dict[str, Any]:
         log.warning("report: thumbnail budget reached; %d popups show numbers only", thumbs.skipped)
 
     summary = run_summary(out)
+    view = initial_view(out)
+    if view is not None and not all(math.isfinite(v) for v in view):
+        view = None  # The page then fits the layers it draws.
+    tiles = embed_tiles(basemap, view or survey, max_tiles) if basemap else None
     return {
         "title": f"damagemap: {out.work.root.resolve().name}",
         "layers": layers,
         "legend": legend,
         "gradient": _gradient_css(),
+        "votes": [
+            {
+                "label": c.label,
+                "color": "#{:02x}{:02x}{:02x}".format(*c.rgb),
+                "min": round((c.lower or 0) + 0.5),
+            }
+            for c in vote_classes
+        ],
+        "max_votes": max_votes,
+        "view": None if view is None else [[view[1], view[0]], [view[3], view[2]]],
         "thumbs": thumbs.data,
         "summary": summary_rows(summary),
         "basemap": {"url": OSM_TILES, "attribution": OSM_ATTRIBUTION},
+        "offline_tiles": tiles,
     }
 
 
+def _votes(feat: dict[str, Any]) -> int:
+    v = (feat.get("properties") or {}).get("votes")
+    if isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v):
+        return int(v)
+    return 1
+
+
+def _bounds_of(features: list[dict[str, Any]]) -> list[BaseGeometry]:
+    return [shape(f["geometry"]) for f in features if f.get("geometry")]
+
+
+def initial_view(out: RunOutputs) -> tuple[float, float, float, float] | None:
+    """(west, south, east, north) of the first view: the photos, used footprints, damage,
+    and the boundary only when it is not much larger (a parish outline around a survey of
+    a few km2 would make the damage a dot in the middle)."""
+    used = [f for f in out.footprints if (f.get("properties") or {}).get("status") == "used"]
+    geoms = _bounds_of(out.images) + _bounds_of(used) + _bounds_of(out.damage)
+    geoms = [g for g in geoms if not g.is_empty]
+    if not geoms:
+        return None
+    x0, y0, x1, y1 = (float(v) for v in shapely.total_bounds(geoms))
+    if out.boundary is not None and not out.boundary.is_empty:
+        bx0, by0, bx1, by1 = out.boundary.bounds
+        both = (min(x0, bx0), min(y0, by0), max(x1, bx1), max(y1, by1))
+        if (both[2] - both[0]) <= 2 * max(x1 - x0, 1e-6) and (both[3] - both[1]) <= 2 * max(
+            y1 - y0, 1e-6
+        ):
+            x0, y0, x1, y1 = both
+    return (x0, y0, x1, y1)
+
+
+def survey_bounds(out: RunOutputs) -> tuple[float, float, float, float] | None:
+    """The survey area (photos and every footprint), padded by half its size each side."""
+    geoms = [g for g in _bounds_of(out.images) + _bounds_of(out.footprints) if not g.is_empty]
+    if not geoms:
+        return None
+    x0, y0, x1, y1 = (float(v) for v in shapely.total_bounds(geoms))
+    dx, dy = max(x1 - x0, 1e-3) * 0.5, max(y1 - y0, 1e-3) * 0.5
+    return (x0 - dx, y0 - dy, x1 + dx, y1 + dy)
+
+
+def display_reference(
+    reference: BaseGeometry | None,
+    boundary: BaseGeometry | None,
+    survey: tuple[float, float, float, float] | None,
+) -> BaseGeometry | None:
+    """The reference for display only: clipped to the boundary and the survey area, then
+    simplified to about 1/4000 of the survey's size (metrics use the full reference)."""
+    if reference is None or reference.is_empty:
+        return reference
+    geom = reference
+    if survey is not None:
+        geom = shapely.clip_by_rect(geom, *survey)
+        tol = max(survey[2] - survey[0], survey[3] - survey[1]) / 4000.0
+    else:
+        tol = 1e-5
+    if boundary is not None and not boundary.is_empty and not geom.is_empty:
+        geom = shapely.intersection(geom, shapely.make_valid(boundary))
+    geom = shapely.simplify(geom, tol, preserve_topology=True)
+    return geom if not geom.is_empty else None
+
+
+#: Popup rows of a damage region: (property, label); areas are shown in three units.
+_REGION_ROWS = (
+    "votes",
+    "seen",
+    "agreement",
+    "images",
+    "max_probability",
+    "mean_probability",
+    "region",
+)
+
+
 def _estimate_features(features: list[dict[str, Any]], title: str) -> list[dict[str, Any]]:
-    """Damage polygons with their votes and provenance as popup rows."""
+    """Damage polygons with their votes, area and provenance as readable popup rows."""
     out = []
     for f in features:
         geom = f.get("geometry")
@@ -326,14 +472,24 @@ def _estimate_features(features: list[dict[str, Any]], title: str) -> list[dict[
             continue
         props = f.get("properties") or {}
         rows = []
-        for key, value in props.items():
-            if isinstance(value, list):
-                value = ", ".join(str(v) for v in value[:20]) + (" ..." if len(value) > 20 else "")
-            elif isinstance(value, dict):
-                value = json.dumps(value)[:200]
-            rows.append([str(key), _num(value)])
+        area_m2 = props.get("area_m2")
+        if area_m2 is None and isinstance(props.get("area_km2"), int | float):
+            area_m2 = float(props["area_km2"]) * 1e6
+        if area_m2 is not None:
+            rows.append(["Area", area_text(area_m2)])
+        for key in _REGION_ROWS:
+            if key not in props:
+                continue
+            value = props[key]
+            if key == "agreement" and isinstance(value, int | float):
+                text = f"{100 * float(value):.0f} % of the photos that see it"
+            elif isinstance(value, list):
+                text = ", ".join(str(v) for v in value[:20]) + (" ..." if len(value) > 20 else "")
+            else:
+                text = _num(value)
+            rows.append([ALIASES.get(key, key), text])
         display = _display_feature(
-            geom, {"title": title, "thumb": None, "rows": rows, "_votes": props.get("votes", 1)}
+            geom, {"title": title, "thumb": None, "rows": rows, "votes": _votes(f)}
         )
         if display is not None:
             out.append(display)
@@ -356,9 +512,29 @@ def _inline_css() -> str:
     return css
 
 
+def finite_json(value: Any) -> Any:
+    """``value`` with every non-finite float (NaN, +-inf) replaced by None (JSON null).
+
+    JSON has no NaN or infinity (``json.dumps(allow_nan=False)`` refuses them, and
+    ``JSON.parse`` would refuse Python's ``NaN``): a number the data cannot give (a
+    probability a foreign detector left NaN, a bound of nothing) is "unknown" on the page.
+    """
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: finite_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [finite_json(v) for v in value]
+    return value
+
+
 def safe_json(value: Any) -> str:
-    """JSON that cannot close the ``<script>`` element it sits in, nor open another."""
-    text = json.dumps(value, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+    """JSON that cannot close the ``<script>`` element it sits in, nor open another.
+
+    Non-finite numbers become null (:func:`finite_json`)."""
+    text = json.dumps(
+        finite_json(value), ensure_ascii=False, allow_nan=False, separators=(",", ":")
+    )
     return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 
@@ -380,13 +556,20 @@ def render_page(page: dict[str, Any]) -> str:
     )
 
 
-def write_map(out: RunOutputs) -> dict[str, Any]:
+def write_map(out: RunOutputs, basemap: str | None = None, max_tiles: int = 300) -> dict[str, Any]:
     """Write ``OUT/map.html``; returns the feature count of each layer."""
-    page = build_page_data(out)
+    page = build_page_data(out, basemap, max_tiles)
     text = render_page(page)
     out.work.write_text(out.work.map_html, text)
     counts = {layer["id"]: len(layer["geojson"]["features"]) for layer in page["layers"]}
-    return {"map": str(out.work.map_html), "map_bytes": len(text.encode("utf-8")), "layers": counts}
+    result: dict[str, Any] = {
+        "map": str(out.work.map_html),
+        "map_bytes": len(text.encode("utf-8")),
+        "layers": counts,
+    }
+    if page["offline_tiles"]:
+        result["basemap_tiles"] = len(page["offline_tiles"]["tiles"])
+    return result
 
 
 # Placeholders use str.format, so literal braces in the template are doubled.

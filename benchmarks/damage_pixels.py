@@ -1,0 +1,403 @@
+"""Damage photos and damage pixels, every detector side by side, on nadir and oblique photos.
+
+For each method — the paper's CAM at output stride 32 / 16 / 8 with and without refinement
+(the ``detect.cam_*`` settings, feature-detected: variants this build lacks are reported as
+unavailable) and the segmentation model (``--method segment``) — on FloodNet photos of a
+split the models never trained on (``val`` to choose, ``test`` reported once), and on oblique
+renders of those photos only (:mod:`damagemap.classify.oblique`, the same cached render set
+as training, views of the split's photos only):
+
+- photos: accuracy, precision, recall of "flooded" at the model's threshold;
+- pixels: pooled precision, recall and IoU of the masks ``detect`` writes (polygons traced
+  and rasterised, empty for photos classified not flooded) against the flood truth (FloodNet
+  classes 1, 3, 5 in photos labelled flooded; nothing in photos labelled not flooded), at the
+  photo's full resolution (renders: their own size);
+- the whole-photo baseline: marking every flooded photo entirely (precision = flood share,
+  recall 100 %), and marking a photo entirely when the method classifies it flooded;
+- photos per second: decode + resize + network + polygons, as ``detect`` does (no disk
+  writes), on this machine under its current load (shown), one thread unless --threads.
+
+Usage::
+
+    .venv/bin/python benchmarks/damage_pixels.py [--splits val,test] [--views 2]
+        [--cam-model default] [--segment-model PATH] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src"))
+
+from damagemap import cam as camlib  # noqa: E402
+from damagemap.classify.datasets import Sample, flood_truth, load_floodnet  # noqa: E402
+from damagemap.classify.modelfile import load_model  # noqa: E402
+from damagemap.classify.oblique import RenderSettings, render_set, split_renders  # noqa: E402
+from damagemap.classify.train import binary_metrics, load_rgb, split_path  # noqa: E402
+from damagemap.config import DetectSettings  # noqa: E402
+from damagemap.detect import DEFAULT_MODELS, models_dir, resolve_model_path  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data" / "floodnet"
+
+#: (name, DetectSettings overrides) of the CAM variants, in the order printed.
+CAM_VARIANTS: list[tuple[str, dict[str, Any]]] = [
+    ("CAM s32", {"cam_output_stride": 32}),
+    ("CAM s16", {"cam_output_stride": 16}),
+    ("CAM s8", {"cam_output_stride": 8}),
+    ("CAM s32 +superpixel", {"cam_output_stride": 32, "cam_refine": "superpixel"}),
+    ("CAM s8 +superpixel", {"cam_output_stride": 8, "cam_refine": "superpixel"}),
+    ("CAM s8 +crf", {"cam_output_stride": 8, "cam_refine": "crf"}),
+    (
+        "CAM s8 flip+3 scales",
+        {"cam_output_stride": 8, "cam_flip": True, "cam_scales": [0.75, 1.0, 1.25]},
+    ),
+]
+
+
+@dataclasses.dataclass
+class Photo:
+    key: str
+    label: int
+    truth: np.ndarray  # bool (H, W) at full resolution
+    image: Any  # uint8 tensor (3, h, w) at inference size
+    decode_s: float
+    path: Path | None = None
+    resized: dict[int, tuple[Any, float]] = dataclasses.field(default_factory=dict)
+
+    def at(self, long_side: int) -> tuple[Any, float]:
+        """(image, decode seconds) at another inference size (cached)."""
+        if long_side == max(self.image.shape[1:]):
+            return self.image, self.decode_s
+        if long_side not in self.resized:
+            assert self.path is not None
+            t = time.perf_counter()
+            img = load_rgb(self.path, long_side)
+            self.resized[long_side] = (img, time.perf_counter() - t)
+        return self.resized[long_side]
+
+
+def load_photos(samples: list[Sample], long_side: int) -> list[Photo]:
+    out = []
+    for s in samples:
+        t = time.perf_counter()
+        img = load_rgb(s.path, long_side)
+        dt = time.perf_counter() - t
+        from PIL import Image
+
+        with Image.open(s.path) as im:
+            w, h = im.size
+        truth = flood_truth(s, (w, h)).astype(bool)
+        if truth.shape != (h, w):
+            import cv2
+
+            truth = cv2.resize(truth.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+        out.append(Photo(s.key, s.label, truth, img, dt, s.path))
+    return out
+
+
+def load_renders(renders: list[Any], labels: dict[str, int], long_side: int) -> list[Photo]:
+    import cv2
+
+    out = []
+    for r in renders:
+        t = time.perf_counter()
+        img = load_rgb(r.image, long_side)
+        dt = time.perf_counter() - t
+        m = cv2.imread(str(r.mask), cv2.IMREAD_GRAYSCALE) > 0
+        truth = m if labels[r.source] == 1 else np.zeros_like(m)
+        out.append(Photo(f"{r.source}#v{r.index}", labels[r.source], truth, img, dt, r.image))
+    return out
+
+
+def cam_runner(model: Any, meta: Any, overrides: dict[str, Any]) -> Any:
+    settings = DetectSettings(**overrides)
+
+    def run(photo: Photo) -> tuple[float, np.ndarray]:
+        h, w = photo.truth.shape
+        score = camlib.cam_score_maps(model, photo.image[None], settings, meta.positive_index)[0]
+        prob = float(score.probability)
+        if prob < meta.threshold:
+            return prob, np.zeros((h, w), bool)
+        _, mask = camlib.cam_polygons(
+            score.score_map,
+            w,
+            h,
+            settings.cam_threshold,
+            settings.min_polygon_area_fraction,
+            settings.simplify_tolerance_px,
+        )
+        return prob, mask > 0
+
+    return run
+
+
+def segment_runner(model: Any, meta: Any, long_side: int | None) -> Any:
+    """As detect runs a segment model: at its own input size unless ``long_side``."""
+    from damagemap.classify.segment import photo_probability
+
+    settings = DetectSettings()
+    size = long_side or meta.input_size
+
+    def run(photo: Photo) -> tuple[float, np.ndarray]:
+        h, w = photo.truth.shape
+        cached = size in photo.resized or size == max(photo.image.shape[1:])
+        image, decode_s = photo.at(size)
+        # Time = this method's own decode, not the shared one score() adds: a decode done
+        # here is inside the timed call already.
+        own = decode_s if cached else 0.0
+        run.extra_s += own - photo.decode_s  # type: ignore[attr-defined]
+        probs, heads = model.predict(image[None])
+        pm = probs[0].numpy()
+        prob = photo_probability(pm, float(heads[0]), meta.photo_score, meta.photo_quantile)
+        if prob < meta.threshold:
+            return prob, np.zeros((h, w), bool)
+        _, mask = camlib.cam_polygons(
+            pm - np.float32(meta.pixel_threshold),
+            w,
+            h,
+            0.0,
+            settings.min_polygon_area_fraction,
+            settings.simplify_tolerance_px,
+        )
+        return prob, mask > 0
+
+    run.extra_s = 0.0  # type: ignore[attr-defined]
+    return run
+
+
+def score(run: Any, photos: list[Photo], threshold: float) -> dict[str, Any]:
+    import torch
+
+    tp = fp = fn = 0
+    whole_tp = whole_pred = 0
+    probs = []
+    seconds = 0.0
+    with torch.no_grad():
+        for p in photos:
+            t = time.perf_counter()
+            prob, mask = run(p)
+            seconds += time.perf_counter() - t + p.decode_s
+            probs.append(prob)
+            tp += int((mask & p.truth).sum())
+            fp += int((mask & ~p.truth).sum())
+            fn += int((~mask & p.truth).sum())
+            if prob >= threshold:
+                whole_tp += int(p.truth.sum())
+                whole_pred += p.truth.size
+    # A method that decodes at its own size: count that decode, not the shared one.
+    seconds += getattr(run, "extra_s", 0.0)
+    if hasattr(run, "extra_s"):
+        run.extra_s = 0.0
+    truth_total = sum(int(p.truth.sum()) for p in photos)
+    cls = binary_metrics([p.label for p in photos], probs, threshold)
+    return {
+        "photos": cls,
+        "pixel_precision": tp / (tp + fp) if tp + fp else None,
+        "pixel_recall": tp / (tp + fn) if tp + fn else None,
+        "pixel_iou": tp / (tp + fp + fn) if tp + fp + fn else None,
+        "whole_photo_gated_precision": whole_tp / whole_pred if whole_pred else None,
+        "whole_photo_gated_recall": whole_tp / truth_total if truth_total else None,
+        "photos_per_s": len(photos) / seconds if seconds else None,
+    }
+
+
+def baseline(photos: list[Photo]) -> dict[str, Any]:
+    flooded = [p for p in photos if p.label == 1]
+    px = sum(p.truth.size for p in flooded)
+    return {
+        "whole_photo_precision": sum(int(p.truth.sum()) for p in flooded) / px if px else None,
+        "flooded": len(flooded),
+        "photos": len(photos),
+    }
+
+
+def detect_speed(model: Path, samples: list[Sample], threads: int) -> dict[str, Any]:
+    """photos/s of the real detect stage (default settings, overlays and masks written)."""
+    import tempfile
+
+    from damagemap import detect
+    from damagemap.geo import feature, write_geojson
+    from damagemap.ingest import PhotoRecord
+    from damagemap.workdir import WorkDir
+
+    with tempfile.TemporaryDirectory() as tmp:
+        work = WorkDir(Path(tmp) / "out")
+        folder = samples[0].path.parent
+        feats = [
+            feature(None, PhotoRecord(s.path.name, "ok").properties())
+            for s in samples
+            if s.path.parent == folder
+        ]
+        write_geojson(work.images_geojson, feats)
+        t = time.perf_counter()
+        summary = detect.detect(work, folder, DetectSettings(model=str(model), num_threads=threads))
+        seconds = time.perf_counter() - t
+    return {
+        "photos": summary["photos"],
+        "seconds": round(seconds, 2),
+        "photos_per_s": summary["photos"] / seconds,
+    }
+
+
+def pct(v: float | None) -> str:
+    return "    -" if v is None else f"{100 * v:5.1f}"
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--data", type=Path, default=DATA)
+    ap.add_argument("--cam-model", default=str(models_dir() / DEFAULT_MODELS["cam"]))
+    ap.add_argument(
+        "--segment-model",
+        action="append",
+        help="segment model file(s); default: the shipped segment model when present",
+    )
+    ap.add_argument("--splits", default="val,test")
+    ap.add_argument("--views", type=int, default=2, help="oblique views per photo scored")
+    ap.add_argument("--render-cache", type=Path, default=Path("/tmp/damagemap-renders"))
+    ap.add_argument("--render-views", type=int, default=6, help="views in the cached render set")
+    ap.add_argument("--long-side", type=int, default=448, help="CAM inference size")
+    ap.add_argument(
+        "--segment-long-side",
+        type=int,
+        help="segment inference size (default: the model's own, as detect does)",
+    )
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--variants", default="all", help="comma-separated CAM variant names or all")
+    ap.add_argument("--json", type=Path)
+    args = ap.parse_args()
+    if not (args.data / "labels.csv").is_file():
+        print(f"FloodNet not found at {args.data}: nothing to measure")
+        return 0
+    import torch
+
+    torch.set_num_threads(args.threads)
+    ds = load_floodnet(args.data)
+    by_key = {s.key: s for s in ds.samples}
+    labels = {s.key: s.label for s in ds.samples}
+    cam_path = resolve_model_path(args.cam_model)
+    split = json.loads(split_path(cam_path).read_text())
+    seg_paths = [Path(p) for p in (args.segment_model or [])]
+    shipped_seg = models_dir() / DEFAULT_MODELS["segment"]
+    if not seg_paths and shipped_seg.is_file():
+        seg_paths = [shipped_seg]
+    for sp in seg_paths:
+        other = json.loads(split_path(resolve_model_path(str(sp))).read_text())
+        for part in ("val", "test"):
+            if sorted(other[part]) != sorted(split[part]):
+                print(f"warning: {sp.name} has another {part} split than {cam_path.name}")
+
+    default = DetectSettings()
+    available, missing = [], []
+    wanted = None if args.variants == "all" else set(args.variants.split(","))
+    for name, over in CAM_VARIANTS:
+        if wanted is not None and name not in wanted:
+            continue
+        if all(hasattr(default, k) for k in over):
+            try:
+                DetectSettings(**over)
+                available.append((name, over))
+                continue
+            except Exception as exc:  # noqa: BLE001 - a variant this build refuses
+                missing.append(f"{name} ({exc})")
+        else:
+            missing.append(
+                f"{name} (no detect.{', detect.'.join(k for k in over if not hasattr(default, k))})"
+            )
+    cam_model, cam_meta = load_model(cam_path)
+    methods: list[tuple[str, Any, float]] = [
+        (name, cam_runner(cam_model, cam_meta, over), cam_meta.threshold)
+        for name, over in available
+    ]
+    for sp in seg_paths:
+        m, meta = load_model(resolve_model_path(str(sp)))
+        label = "segment" if len(seg_paths) == 1 else f"segment {sp.stem}"
+        methods.append((label, segment_runner(m, meta, args.segment_long_side), meta.threshold))
+
+    rs = RenderSettings(views_per_photo=args.render_views, seed=0)
+    renders = render_set(ds.samples, args.render_cache, rs)
+    by_part = split_renders(renders, {k: split[k] for k in ("train", "val", "test")})
+    load = os.getloadavg()[0]
+    print(
+        f"damage_pixels: CAM model {cam_path.name}, segment {[p.name for p in seg_paths]}, "
+        f"long side {args.long_side}, {args.threads} thread(s), load average {load:.1f} "
+        f"on {os.cpu_count()} cores"
+    )
+    print(f"CAM variants available: {', '.join(n for n, _ in available) or 'none'}")
+    if missing:
+        print(f"CAM variants not available in this build: {'; '.join(missing)}")
+    results: dict[str, Any] = {
+        "settings": vars(args) | {"data": str(args.data), "render_cache": str(args.render_cache)},
+        "available_variants": [n for n, _ in available],
+        "missing_variants": missing,
+        "load_average": load,
+        "sets": {},
+    }
+    failed: dict[str, str] = {}
+    results["failed_variants"] = failed
+    for part in args.splits.split(","):
+        nadir = load_photos([by_key[k] for k in split[part]], args.long_side)
+        views = [r for r in by_part[part] if r.index < args.views]
+        obl = load_renders(views, labels, args.long_side)
+        for domain, photos in (("nadir", nadir), ("oblique", obl)):
+            base = baseline(photos)
+            name = f"{part} {domain}"
+            print(
+                f"\n== {name}: {base['photos']} photos ({base['flooded']} flooded); marking every "
+                f"flooded photo whole: pixel precision {pct(base['whole_photo_precision'])} %, recall 100 %"
+            )
+            print(
+                f"{'method':<24} {'acc':>6} {'prec':>6} {'rec':>6} | {'px prec':>7} {'px rec':>6} "
+                f"{'IoU':>6} | {'whole if flooded':>16} | {'photos/s':>8}"
+            )
+            rows = {}
+            for label, run, thr in methods:
+                if label in failed:
+                    continue
+                try:
+                    r = score(run, photos, thr)
+                except Exception as exc:  # noqa: BLE001 - e.g. the CRF package is not installed
+                    failed[label] = f"{type(exc).__name__}: {exc}"
+                    print(f"{label:<24} not available: {failed[label]}")
+                    continue
+                rows[label] = r
+                c = r["photos"]
+                print(
+                    f"{label:<24} {pct(c['accuracy']):>6} {pct(c['precision']):>6} {pct(c['recall']):>6} | "
+                    f"{pct(r['pixel_precision']):>7} {pct(r['pixel_recall']):>6} {pct(r['pixel_iou']):>6} | "
+                    f"{pct(r['whole_photo_gated_precision']):>16} | {r['photos_per_s'] or 0:8.2f}"
+                )
+                sys.stdout.flush()
+            results["sets"][name] = {"baseline": base, "methods": rows}
+    speed_samples = [by_key[k] for k in split["test"]]
+    print(
+        f"\ndetect stage end to end (default settings, {len(speed_samples)} FloodNet test photos, writes masks + overlays):"
+    )
+    results["detect_speed"] = {}
+    for label, path in [("cam (default settings)", cam_path)] + [
+        (f"segment {p.name}", p) for p in seg_paths
+    ]:
+        sp = detect_speed(resolve_model_path(str(path)), speed_samples, args.threads)
+        results["detect_speed"][label] = sp
+        print(f"  {label:<40} {sp['photos_per_s']:.2f} photos/s ({sp['seconds']} s)")
+    print(f"load average now {os.getloadavg()[0]:.1f}")
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1, default=str))
+        print(f"\nwritten: {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

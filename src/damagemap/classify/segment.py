@@ -1,0 +1,800 @@
+"""The segmentation detector: a light LR-ASPP decoder and a photo head on the ImageNet backbone.
+
+Network (:class:`FloodSegmenter`), on the same offline ImageNet EfficientNet-Lite0 (or
+ResNet-50) backbone as the CAM classifier, built from :func:`damagemap.classify.backbones.build_model`
+and tapped at output strides 8, 16 and 32 without changing the backbone:
+
+- *pixel head* (``lraspp``: the Lite R-ASPP of MobileNetV3, Howard et al. 2019, with one more
+  stride-16 fusion): the stride-32 features through a 1x1 conv, gated by a sigmoid of their
+  global pooling (a cheap squeeze-excitation "ASPP"), upsampled and added to the stride-16
+  features, a 3x3 conv, then one logit at stride 8 plus a 1x1 logit of the stride-8 features.
+  Its sigmoid is the probability that a pixel is flood or water (FloodNet classes 1
+  building-flooded, 3 road-flooded, 5 water; see :func:`damagemap.classify.datasets.water_pixels`).
+- *photo head*: global average pooling of the stride-32 features and one linear logit, the
+  probability that the photo is flooded (FloodNet's ``flooded`` flag).
+
+A photo's probability (``detections.json`` ``probability``) is, per the model file's
+``photo_score``: ``head`` = the photo head's sigmoid, or ``quantile`` = the
+``photo_quantile`` quantile of the pixel probabilities (``q = 0.99``: 1 % of the photo is at
+least that likely flood). Which one, the decision ``threshold`` and the ``pixel_threshold``
+are chosen on the VALIDATION photos (nadir + oblique renders) by :func:`calibrate` and stored
+in the model file; the test split is scored once, after. A photo's mask is
+``pixel probability >= pixel_threshold`` when ``probability >= threshold``, else empty:
+standing water in a photo judged not flooded is not damage.
+
+Training (:func:`train_segmenter`): nadir photos (random resized crops, flips, 180-degree
+turns, colour jitter) plus cached oblique renders of the *training* photos only
+(:mod:`damagemap.classify.oblique`), soft-target BCE + Dice on the stride-8 logits,
+class-balanced BCE on the photo logit, AdamW with cosine decay, early blocks frozen, best
+epoch on the validation loss kept.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import random
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from damagemap.classify.backbones import BACKBONE_INFO, _build_features, build_model
+from damagemap.errors import InputError
+from damagemap.progress import log, track
+
+DECODERS = ("lraspp",)
+PHOTO_SCORES = ("head", "quantile")
+#: Candidate quantiles for ``photo_score = quantile`` (chosen on validation).
+QUANTILES = (0.9, 0.95, 0.98, 0.99, 0.995)
+PIXEL_THRESHOLDS = tuple(round(0.05 + 0.05 * i, 2) for i in range(19))  # 0.05 .. 0.95
+#: The pixel threshold is the most precise one whose pooled validation recall is at least
+#: this (the targets ask for precision at a recall >= 60 %; 70 % leaves a margin).
+MIN_PIXEL_RECALL = 0.7
+
+
+def _conv_bn_relu(cin: int, cout: int, k: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, padding=k // 2, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class FloodSegmenter(nn.Module):
+    """Backbone taps at strides 8/16/32 -> LR-ASPP pixel logit (stride 8) + photo logit."""
+
+    mean: torch.Tensor
+    std: torch.Tensor
+
+    def __init__(self, backbone: str, decoder: str = "lraspp", channels: int = 128) -> None:
+        super().__init__()
+        if backbone not in BACKBONE_INFO:
+            raise InputError(f"unknown backbone {backbone!r}")
+        if decoder not in DECODERS:
+            raise InputError(f"unknown decoder {decoder!r} (known: {', '.join(DECODERS)})")
+        self.backbone_name = backbone
+        self.info = BACKBONE_INFO[backbone]
+        self.features: nn.Module = _build_features(backbone)
+        self._tap_index = self._find_taps()
+        c8, c16, c32 = self._tap_channels
+        self.high = _conv_bn_relu(c32, channels)
+        self.gate = nn.Conv2d(c32, channels, 1)
+        self.mid = _conv_bn_relu(c16, channels)
+        self.fuse = _conv_bn_relu(channels, channels, 3)
+        self.cls_high = nn.Conv2d(channels, 1, 1)
+        self.cls_low = nn.Conv2d(c8, 1, 1)
+        self.dropout = nn.Dropout(0.2)
+        self.photo = nn.Linear(c32, 1)
+        nn.init.zeros_(self.photo.bias)
+        nn.init.normal_(self.photo.weight, std=0.01)
+        self.register_buffer(
+            "mean", torch.tensor(self.info.mean).view(1, 3, 1, 1), persistent=False
+        )
+        self.register_buffer("std", torch.tensor(self.info.std).view(1, 3, 1, 1), persistent=False)
+
+    # -- backbone taps -------------------------------------------------------------------
+
+    def _stages(self) -> list[tuple[nn.Module, float]]:
+        """(module, drop-connect rate) in order; each maps the previous output to the next."""
+        f: Any = self.features
+        if self.backbone_name == "efficientnet_lite0":
+            net = f.net
+            rate = float(net._global_params.drop_connect_rate or 0.0)
+            n = len(net._blocks)
+            stem = nn.Sequential(net._conv_stem, net._bn0, net._swish)
+            stages: list[tuple[nn.Module, float]] = [(stem, 0.0)]
+            stages += [(b, rate * i / n) for i, b in enumerate(net._blocks)]
+            head = nn.Sequential(net._conv_head, net._bn1, net._swish)
+            stages.append((head, 0.0))
+            return stages
+        return [(f.stem, 0.0), (f.layer1, 0.0), (f.layer2, 0.0), (f.layer3, 0.0), (f.layer4, 0.0)]
+
+    def _find_taps(self) -> tuple[int, int, int]:
+        """Indices of the last stage at strides 8, 16 and 32 (found on a dummy input)."""
+        x = torch.zeros(1, 3, 64, 64)
+        last: dict[int, int] = {}
+        chans: dict[int, int] = {}
+        was = self.features.training
+        self.features.eval()
+        with torch.no_grad():
+            for i, (stage, _) in enumerate(self._stages()):
+                x = self._run(stage, x, 0.0)
+                stride = 64 // x.shape[-1]
+                last[stride], chans[stride] = i, int(x.shape[1])
+        self.features.train(was)
+        if not {8, 16, 32} <= set(last):
+            raise InputError(f"backbone {self.backbone_name} has no stride 8/16/32 outputs")
+        self._tap_channels = (chans[8], chans[16], chans[32])
+        return last[8], last[16], last[32]
+
+    @staticmethod
+    def _run(stage: nn.Module, x: torch.Tensor, rate: float) -> torch.Tensor:
+        if rate and stage.training:
+            out: torch.Tensor = stage(x, drop_connect_rate=rate)
+        else:
+            out = stage(x)
+        return out
+
+    def taps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        i8, i16, i32 = self._tap_index
+        outs: dict[int, torch.Tensor] = {}
+        for i, (stage, rate) in enumerate(self._stages()):
+            x = self._run(stage, x, rate)
+            if i in (i8, i16, i32):
+                outs[i] = x
+            if i == i32:
+                break
+        return outs[i8], outs[i16], outs[i32]
+
+    # -- forward -------------------------------------------------------------------------
+
+    def normalize(self, images: torch.Tensor) -> torch.Tensor:
+        if images.dtype == torch.uint8:
+            images = images.float().div_(255.0)
+        return (images - self.mean) / self.std
+
+    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(pixel logits (N, 1, H/8, W/8), photo logits (N,)) of raw RGB images."""
+        f8, f16, f32 = self.taps(self.normalize(images))
+        gate = torch.sigmoid(self.gate(f32.mean(dim=(2, 3), keepdim=True)))
+        y = self.high(f32) * gate
+        y = F.interpolate(y, size=f16.shape[-2:], mode="bilinear", align_corners=False)
+        y = self.fuse(y + self.mid(f16))
+        y = F.interpolate(
+            self.cls_high(y), size=f8.shape[-2:], mode="bilinear", align_corners=False
+        )
+        pixel = y + self.cls_low(f8)
+        photo = self.photo(self.dropout(f32.mean(dim=(2, 3)))).squeeze(1)
+        return pixel, photo
+
+    @torch.no_grad()
+    def predict(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(pixel probabilities (N, H, W) at the input size, photo-head probabilities (N,))."""
+        pixel, photo = self(images)
+        up = F.interpolate(pixel, size=images.shape[-2:], mode="bilinear", align_corners=False)
+        return torch.sigmoid(up[:, 0].float()), torch.sigmoid(photo.float())
+
+
+def photo_probability(prob_map: np.ndarray, head_prob: float, score: str, quantile: float) -> float:
+    """A photo's probability of flood damage (see the module docstring)."""
+    if score == "head":
+        return float(head_prob)
+    return float(np.quantile(prob_map, quantile))
+
+
+def build_segmenter(backbone: str, pretrained: str = "imagenet") -> FloodSegmenter:
+    """A segmenter whose backbone carries ImageNet (or no, or a file's) weights."""
+    model = FloodSegmenter(backbone)
+    if pretrained != "none":
+        donor = build_model(backbone, pretrained)
+        model.features.load_state_dict(donor.features.state_dict())
+    return model
+
+
+# -- data ------------------------------------------------------------------------------------
+
+
+@dataclass
+class SegItem:
+    """One training/evaluation image in memory: uint8 (3, H, W), 0/1 water (H, W), label."""
+
+    key: str
+    image: torch.Tensor
+    water: torch.Tensor
+    #: Photo label (1 = flooded).
+    label: int
+    #: Whether the pixel target is known (FloodNet photos without a mask: photo loss only).
+    has_mask: bool
+    #: Flood truth for scoring: ``water`` in a flooded photo, nothing otherwise.
+    truth: torch.Tensor
+    oblique: bool = False
+    source: str = ""
+
+
+def _resize_pair(
+    img: np.ndarray, mask: np.ndarray, long_side: int
+) -> tuple[np.ndarray, np.ndarray]:
+    import cv2
+
+    h, w = mask.shape
+    scale = long_side / max(w, h)
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    if size != (w, h):
+        img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        mask = cv2.resize(mask, size, interpolation=cv2.INTER_NEAREST)
+    return img, mask
+
+
+def nadir_item(sample: Any, long_side: int) -> SegItem:
+    from damagemap.classify.datasets import flood_truth
+    from damagemap.classify.oblique import load_source
+
+    img, water = load_source(sample, 10_000)
+    h, w = water.shape
+    truth = flood_truth(sample, (w, h))
+    if truth.shape != (h, w):
+        import cv2
+
+        truth = cv2.resize(truth, (w, h), interpolation=cv2.INTER_NEAREST)
+    img, water = _resize_pair(img, water, long_side)
+    _, truth = _resize_pair(np.zeros((h, w, 3), np.uint8), truth, long_side)
+    return SegItem(
+        sample.key,
+        torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).contiguous(),
+        torch.from_numpy(water),
+        int(sample.label),
+        sample.mask is not None,
+        torch.from_numpy(truth),
+        oblique=False,
+        source=sample.key,
+    )
+
+
+def render_item(render: Any, sample: Any, long_side: int) -> SegItem:
+    import cv2
+
+    bgr = cv2.imread(str(render.image), cv2.IMREAD_COLOR)
+    water = cv2.imread(str(render.mask), cv2.IMREAD_GRAYSCALE)
+    if bgr is None or water is None:
+        raise InputError(f"cannot read render {render.image}")
+    img, water = _resize_pair(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), water, long_side)
+    water = (water > 0).astype(np.uint8)
+    is_floodnet = sample.mask_classes is not None
+    truth = water if (render.label == 1 or not is_floodnet) else np.zeros_like(water)
+    return SegItem(
+        f"{render.source}#v{render.index}",
+        torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).contiguous(),
+        torch.from_numpy(np.ascontiguousarray(water)),
+        int(render.label),
+        sample.mask is not None,
+        torch.from_numpy(np.ascontiguousarray(truth)),
+        oblique=True,
+        source=render.source,
+    )
+
+
+def _augment(
+    item: SegItem, out_hw: tuple[int, int], rng: random.Random, nadir_flips: bool, jitter: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random resized crop to ``out_hw`` + flips (+ 180-degree turns for nadir) + colour."""
+    img, water = item.image, item.water
+    _, h, w = img.shape
+    oh, ow = out_hw
+    smin = 0.35 if not item.oblique else 0.6
+    for _ in range(10):
+        area = rng.uniform(smin, 1.0) * h * w
+        ratio = (ow / oh) * math.exp(rng.uniform(-0.15, 0.15))
+        cw = round(math.sqrt(area * ratio))
+        ch = round(math.sqrt(area / ratio))
+        if cw <= w and ch <= h:
+            break
+    else:
+        cw, ch = w, h
+    x0, y0 = rng.randint(0, w - cw), rng.randint(0, h - ch)
+    crop = img[:, y0 : y0 + ch, x0 : x0 + cw].float()[None]
+    wcrop = water[y0 : y0 + ch, x0 : x0 + cw].float()[None, None]
+    crop = F.interpolate(crop, size=out_hw, mode="bilinear", align_corners=False, antialias=True)
+    wcrop = F.interpolate(wcrop, size=out_hw, mode="nearest")
+    if rng.random() < 0.5:
+        crop, wcrop = crop.flip(-1), wcrop.flip(-1)
+    if nadir_flips and not item.oblique and rng.random() < 0.5:
+        crop, wcrop = crop.flip(-2), wcrop.flip(-2)
+    if jitter > 0:
+        b = 1 + rng.uniform(-jitter, jitter)
+        c = 1 + rng.uniform(-jitter, jitter)
+        s = 1 + rng.uniform(-jitter, jitter)
+        mean = crop.mean()
+        crop = (crop - mean) * c + mean * b
+        grey = crop.mean(dim=1, keepdim=True)
+        crop = grey + (crop - grey) * s
+    return crop[0].clamp(0, 255) / 255.0, wcrop[0, 0]
+
+
+def _loss(
+    pixel: torch.Tensor,
+    photo: torch.Tensor,
+    water: torch.Tensor,
+    has_mask: torch.Tensor,
+    labels: torch.Tensor,
+    photo_pos_weight: float,
+) -> torch.Tensor:
+    """Soft-target BCE + Dice on the stride-8 logits (photos with masks) + photo BCE."""
+    target = F.adaptive_avg_pool2d(water[:, None], (int(pixel.shape[-2]), int(pixel.shape[-1])))
+    sel = has_mask.bool()
+    loss = F.binary_cross_entropy_with_logits(
+        photo, labels.float(), pos_weight=torch.tensor(photo_pos_weight)
+    )
+    if sel.any():
+        p, t = pixel[sel], target[sel]
+        bce = F.binary_cross_entropy_with_logits(p, t)
+        prob = torch.sigmoid(p)
+        inter = (prob * t).sum()
+        dice = 1 - (2 * inter + 1) / (prob.sum() + t.sum() + 1)
+        loss = loss + bce + 0.5 * dice
+    return loss
+
+
+# -- evaluation and calibration -------------------------------------------------------------
+
+
+@torch.no_grad()
+def predict_items(
+    model: FloodSegmenter, items: list[SegItem], batch_size: int = 8
+) -> list[tuple[np.ndarray, float]]:
+    """(pixel probability map at the item's size, photo-head probability) per item."""
+    was = model.training
+    model.eval()
+    groups: dict[tuple[int, int], list[int]] = {}
+    for i, it in enumerate(items):
+        groups.setdefault(tuple(it.image.shape[1:]), []).append(i)  # type: ignore[arg-type]
+    out: list[tuple[np.ndarray, float]] = [(np.zeros(0), 0.0)] * len(items)
+    for idx in groups.values():
+        for start in range(0, len(idx), batch_size):
+            part = idx[start : start + batch_size]
+            probs, heads = model.predict(torch.stack([items[i].image for i in part]))
+            for j, i in enumerate(part):
+                out[i] = (probs[j].numpy().astype(np.float32), float(heads[j]))
+    model.train(was)
+    return out
+
+
+@dataclass
+class Calibration:
+    """Decision settings chosen on validation photos."""
+
+    photo_score: str = "head"
+    photo_quantile: float = 0.99
+    threshold: float = 0.5
+    pixel_threshold: float = 0.5
+    #: What the choice scored on validation.
+    scores: dict[str, Any] = field(default_factory=dict)
+
+
+def _f1(tp: int, fp: int, fn: int) -> float:
+    return 2 * tp / (2 * tp + fp + fn) if tp else 0.0
+
+
+def _best_threshold(labels: np.ndarray, scores: np.ndarray) -> tuple[float, float]:
+    """(threshold, F1) maximising photo F1; ties -> the higher threshold (more precise)."""
+    cands = np.unique(scores)
+    mids = np.concatenate([[0.5], (cands[:-1] + cands[1:]) / 2 if len(cands) > 1 else []])
+    best = (0.5, -1.0)
+    for t in sorted(set(float(m) for m in mids)):
+        pred = scores >= t
+        tp = int((pred & (labels == 1)).sum())
+        fp = int((pred & (labels == 0)).sum())
+        fn = int((~pred & (labels == 1)).sum())
+        f1 = _f1(tp, fp, fn)
+        if f1 >= best[1]:
+            best = (t, f1)
+    return float(min(max(best[0], 1e-4), 0.9999)), best[1]
+
+
+def calibrate(items: list[SegItem], preds: list[tuple[np.ndarray, float]]) -> Calibration:
+    """Choose the photo score, decision threshold and pixel threshold on validation items:
+    the photo score and threshold by photo F1, then the pixel threshold as the most precise
+    one (pooled pixels of the gated masks against the flood truth) whose recall is at least
+    :data:`MIN_PIXEL_RECALL`; the IoU-best one when none reaches that recall."""
+    labels = np.array([it.label for it in items])
+    options: list[tuple[str, float]] = [("head", 0.0)] + [("quantile", q) for q in QUANTILES]
+    best: tuple[float, str, float, float] = (-1.0, "head", 0.99, 0.5)
+    table: dict[str, float] = {}
+    for score, q in options:
+        s = np.array([photo_probability(m, h, score, q) for m, h in preds])
+        t, f1 = _best_threshold(labels, s)
+        table[f"{score}{'' if score == 'head' else f'@{q}'}"] = round(f1, 4)
+        if f1 > best[0]:
+            best = (f1, score, q if score == "quantile" else 0.99, t)
+    _, score, q, thr = best
+    gate = [photo_probability(m, h, score, q) >= thr for m, h in preds]
+    iou_by_t: dict[float, float] = {}
+    prec_by_t: dict[float, float] = {}
+    rec_by_t: dict[float, float] = {}
+    for pt in PIXEL_THRESHOLDS:
+        tp = fp = fn = 0
+        for it, (m, _), g in zip(items, preds, gate, strict=True):
+            truth = it.truth.numpy().astype(bool)
+            pred = (m >= pt) if g else np.zeros_like(truth)
+            tp += int((pred & truth).sum())
+            fp += int((pred & ~truth).sum())
+            fn += int((~pred & truth).sum())
+        iou_by_t[pt] = tp / (tp + fp + fn) if tp + fp + fn else 0.0
+        prec_by_t[pt] = tp / (tp + fp) if tp + fp else 0.0
+        rec_by_t[pt] = tp / (tp + fn) if tp + fn else 0.0
+    ok = [t for t in PIXEL_THRESHOLDS if rec_by_t[t] >= MIN_PIXEL_RECALL]
+    if ok:
+        pixel_t = max(ok, key=lambda k: (prec_by_t[k], iou_by_t[k], -k))
+    else:
+        pixel_t = max(iou_by_t, key=lambda k: (iou_by_t[k], k))
+    return Calibration(
+        score,
+        q,
+        thr,
+        pixel_t,
+        {
+            "photo_f1_by_score": table,
+            "rule": f"max pixel precision at recall >= {MIN_PIXEL_RECALL}",
+            "gated_by_pixel_threshold": {
+                str(t): {
+                    "precision": round(prec_by_t[t], 4),
+                    "recall": round(rec_by_t[t], 4),
+                    "iou": round(iou_by_t[t], 4),
+                }
+                for t in PIXEL_THRESHOLDS
+            },
+        },
+    )
+
+
+def recalibrate(
+    model_path: str | Path,
+    dataset: Any,
+    render_root: str | Path | None = None,
+    render_settings: Any = None,
+) -> dict[str, Any]:
+    """Re-choose a segment model's thresholds on its validation photos (nadir + oblique
+    renders of the validation photos) with :func:`calibrate`, rescore val and test, and
+    rewrite the model description; the weights are unchanged."""
+    import json
+
+    from damagemap.classify.modelfile import load_model, meta_path
+    from damagemap.classify.oblique import RenderSettings, render_set, split_renders
+    from damagemap.classify.train import split_path
+    from damagemap.workdir import write_json_atomic
+
+    model_path = Path(model_path)
+    model, meta = load_model(model_path)
+    split = json.loads(split_path(model_path).read_text(encoding="utf-8"))
+    by_key = {s.key: s for s in dataset.samples}
+    items: dict[str, list[SegItem]] = {
+        part: [nadir_item(by_key[k], meta.input_size) for k in split[part]]
+        for part in ("val", "test")
+    }
+    if render_root is not None:
+        recorded = (meta.training.get("oblique_renders") or {}).get("settings")
+        rs = render_settings or (
+            RenderSettings(**recorded)
+            if recorded
+            else RenderSettings(seed=int(split.get("seed", 0)))
+        )
+        parts = split_renders(
+            render_set(dataset.samples, render_root, rs),
+            {k: split[k] for k in ("train", "val", "test")},
+        )
+        for part in ("val", "test"):
+            items[part] += [render_item(r, by_key[r.source], meta.input_size) for r in parts[part]]
+    preds = {part: predict_items(model, items[part]) for part in items}
+    cal = calibrate(items["val"], preds["val"])
+    metrics: dict[str, Any] = {"calibration": cal.scores}
+    for part in ("val", "test"):
+        for kind, sel in (("nadir", False), ("oblique", True)):
+            chosen = [i for i, it in enumerate(items[part]) if it.oblique == sel]
+            if chosen:
+                metrics[f"{part}_{kind}"] = score_items(
+                    [items[part][i] for i in chosen], [preds[part][i] for i in chosen], cal
+                )
+    mp = meta_path(model_path)
+    data = json.loads(mp.read_text(encoding="utf-8"))
+    data.update(
+        {
+            "threshold": cal.threshold,
+            "pixel_threshold": cal.pixel_threshold,
+            "photo_score": cal.photo_score,
+            "photo_quantile": cal.photo_quantile,
+            "metrics": metrics,
+        }
+    )
+    write_json_atomic(mp, data)
+    return metrics
+
+
+def score_items(
+    items: list[SegItem], preds: list[tuple[np.ndarray, float]], cal: Calibration
+) -> dict[str, Any]:
+    """Photo accuracy/precision/recall and pooled pixel precision/recall/IoU of the gated
+    masks against the flood truth, beside marking the whole photo of every flooded photo."""
+    from damagemap.classify.train import binary_metrics
+
+    probs = [photo_probability(m, h, cal.photo_score, cal.photo_quantile) for m, h in preds]
+    photo = binary_metrics([it.label for it in items], probs, cal.threshold)
+    tp = fp = fn = 0
+    truth_total = 0
+    pixels_flooded = 0
+    for it, (m, _), p in zip(items, preds, probs, strict=True):
+        truth = it.truth.numpy().astype(bool)
+        pred = (m >= cal.pixel_threshold) if p >= cal.threshold else np.zeros_like(truth)
+        tp += int((pred & truth).sum())
+        fp += int((pred & ~truth).sum())
+        fn += int((~pred & truth).sum())
+        truth_total += int(truth.sum())
+        if it.label == 1:
+            pixels_flooded += truth.size
+    return {
+        "photo": photo,
+        "pixel_precision": tp / (tp + fp) if tp + fp else None,
+        "pixel_recall": tp / (tp + fn) if tp + fn else None,
+        "pixel_iou": tp / (tp + fp + fn) if tp + fp + fn else None,
+        "whole_photo_precision": truth_total / pixels_flooded if pixels_flooded else None,
+    }
+
+
+# -- training --------------------------------------------------------------------------------
+
+
+def train_segmenter(
+    dataset: Any,
+    settings: Any,
+    out_model_path: str | Path,
+    render_root: str | Path | None = None,
+    render_settings: Any = None,
+) -> Any:
+    """Train a :class:`FloodSegmenter` on ``dataset`` (+ oblique renders of its training
+    photos when ``render_root`` is given) and write the model file; returns a TrainResult."""
+    from damagemap.classify.datasets import split_dataset
+    from damagemap.classify.modelfile import ModelMeta, save_model
+    from damagemap.classify.train import TrainResult, choose_threads, resolve_device, split_path
+    from damagemap.workdir import write_json_atomic
+
+    started = time.perf_counter()
+    out_model_path = Path(out_model_path)
+    if out_model_path.suffix != ".safetensors":
+        raise InputError(f"model file must end in .safetensors: {out_model_path}")
+    if not any(s.mask is not None for s in dataset.samples):
+        raise InputError(
+            "the segment method needs pixel masks (FloodNet masks/ or a simulated flight's truth)"
+        )
+    threads = choose_threads(settings.num_threads)
+    torch.set_num_threads(threads)
+    torch.manual_seed(settings.seed)
+    rng = random.Random(settings.seed)
+    device = resolve_device(settings.device)
+    was_det = torch.are_deterministic_algorithms_enabled()
+    if settings.deterministic:
+        torch.use_deterministic_algorithms(True)
+    try:
+        split = split_dataset(
+            dataset.samples, settings.seed, settings.val_fraction, settings.test_fraction
+        )
+        write_json_atomic(split_path(out_model_path), {"seed": settings.seed, **split})
+        by_key = {s.key: s for s in dataset.samples}
+        long_side = settings.input_size
+        out_hw = (round(long_side * 3 / 4) // 8 * 8, long_side // 8 * 8)
+        cache_side = round(long_side * 1.25)
+        items: dict[str, list[SegItem]] = {}
+        for part in ("train", "val", "test"):
+            cache = cache_side if part == "train" else long_side
+            items[part] = [
+                nadir_item(by_key[k], cache)
+                for k in track(split[part], f"load {part}", total=len(split[part]), unit="photo")
+            ]
+        renders: list[Any] = []
+        rs = None
+        if render_root is not None:
+            from damagemap.classify.oblique import RenderSettings, render_set, split_renders
+
+            rs = render_settings or RenderSettings(
+                views_per_photo=max(1, settings.oblique_views), seed=settings.seed
+            )
+            renders = render_set(dataset.samples, render_root, rs)
+            by_part = split_renders(renders, split)
+            for part in ("train", "val", "test"):
+                cache = cache_side if part == "train" else long_side
+                for r in by_part[part]:
+                    items[part].append(render_item(r, by_key[r.source], cache))
+        train_items = items["train"]
+        if len({it.label for it in train_items}) < 2:
+            raise InputError("training split needs photos of both classes")
+        n_pos = sum(it.label for it in train_items)
+        photo_pos_weight = (len(train_items) - n_pos) / max(1, n_pos)
+        model = build_segmenter(settings.backbone, settings.pretrained).to(device)
+        stages = model._stages()
+        frozen = min(settings.frozen_blocks, len(stages))
+        for i, (stage, _) in enumerate(stages):
+            for p in stage.parameters():
+                p.requires_grad = i >= frozen
+        backbone_params = [p for s, _ in stages[frozen:] for p in s.parameters()]
+        backbone_ids = {id(p) for s, _ in stages for p in s.parameters()}
+        head_params = [p for p in model.parameters() if id(p) not in backbone_ids]
+        opt = torch.optim.AdamW(
+            [
+                {"params": head_params, "lr": settings.lr},
+                {"params": backbone_params, "lr": settings.lr * settings.backbone_lr_factor},
+            ],
+            weight_decay=settings.weight_decay,
+        )
+        base = [g["lr"] for g in opt.param_groups]
+        # Flooded photos are rare (FloodNet: 1 in 8): show each flooded item 3x per epoch.
+        weights = [3 if it.label == 1 else 1 for it in train_items]
+        best_loss, best_epoch = math.inf, -1
+        best_state = copy.deepcopy(model.state_dict())
+        history: list[dict[str, float]] = []
+        stopped_by = "epochs"
+        epoch = -1
+        for epoch in range(settings.epochs):
+            prog = epoch / max(1, settings.epochs)
+            for g, lr0 in zip(opt.param_groups, base, strict=True):
+                g["lr"] = lr0 * 0.5 * (1 + math.cos(math.pi * prog))
+            model.train()
+            for m in model.modules():
+                if isinstance(m, nn.BatchNorm2d) and not any(
+                    p.requires_grad for p in m.parameters()
+                ):
+                    m.eval()
+            order = [
+                i for i, w in enumerate(weights) if not train_items[i].oblique for _ in range(w)
+            ]
+            # Oblique renders: a few views of each training photo per epoch (3x for flooded).
+            by_source: dict[str, list[int]] = {}
+            for i, it in enumerate(train_items):
+                if it.oblique:
+                    by_source.setdefault(it.source, []).append(i)
+            for views in by_source.values():
+                k = settings.oblique_views_per_epoch * (3 if train_items[views[0]].label else 1)
+                order += rng.sample(views, min(k, len(views)))
+            rng.shuffle(order)
+            total, seen, out_of_time = 0.0, 0, False
+            n_batches = math.ceil(len(order) / settings.batch_size)
+            for b in track(
+                range(n_batches), f"epoch {epoch + 1}/{settings.epochs}", total=n_batches
+            ):
+                idx = order[b * settings.batch_size : (b + 1) * settings.batch_size]
+                pairs = [
+                    _augment(train_items[i], out_hw, rng, settings.vflip, settings.color_jitter)
+                    for i in idx
+                ]
+                x = torch.stack([p[0] for p in pairs]).to(device)
+                water = torch.stack([p[1] for p in pairs]).to(device)
+                has = torch.tensor([train_items[i].has_mask for i in idx], device=device)
+                lab = torch.tensor([train_items[i].label for i in idx], device=device)
+                pixel, photo = model(x)
+                loss = _loss(pixel, photo, water, has, lab, photo_pos_weight)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * len(idx)
+                seen += len(idx)
+                if (
+                    settings.time_budget_s is not None
+                    and time.perf_counter() - started > settings.time_budget_s
+                ):
+                    out_of_time = True
+                    break
+            val_loss = _eval_loss(model, items["val"] or train_items, photo_pos_weight)
+            history.append(
+                {"epoch": epoch + 1, "train_loss": total / max(1, seen), "val_loss": val_loss}
+            )
+            log.info(
+                "epoch %d: train loss %.4f, val loss %.4f",
+                epoch + 1,
+                total / max(1, seen),
+                val_loss,
+            )
+            if val_loss < best_loss:
+                best_loss, best_epoch = val_loss, epoch
+                best_state = copy.deepcopy(model.state_dict())
+            if out_of_time:
+                stopped_by = "time_budget"
+                break
+            if epoch - best_epoch >= settings.patience:
+                stopped_by = "early_stopping"
+                break
+        model.load_state_dict(best_state)
+        model.eval()
+        val_items = items["val"] or train_items
+        val_preds = predict_items(model, val_items)
+        cal = calibrate(val_items, val_preds)
+        metrics: dict[str, Any] = {"calibration": cal.scores}
+        for part in ("val", "test"):
+            if not items[part]:
+                continue
+            preds = val_preds if part == "val" else predict_items(model, items[part])
+            for kind, sel in (("nadir", False), ("oblique", True)):
+                chosen = [i for i, it in enumerate(items[part]) if it.oblique == sel]
+                if chosen:
+                    metrics[f"{part}_{kind}"] = score_items(
+                        [items[part][i] for i in chosen], [preds[i] for i in chosen], cal
+                    )
+        seconds = time.perf_counter() - started
+        meta = ModelMeta(
+            backbone=settings.backbone,
+            classes=list(dataset.classes),
+            positive_index=1,
+            input_size=settings.input_size,
+            mean=list(model.info.mean),
+            std=list(model.info.std),
+            threshold=cal.threshold,
+            method="segment",
+            pixel_threshold=cal.pixel_threshold,
+            photo_score=cal.photo_score,
+            photo_quantile=cal.photo_quantile,
+            decoder="lraspp",
+            training={
+                "data": dataset.source,
+                "oblique_renders": (
+                    {
+                        "settings": dataclasses.asdict(rs) if rs is not None else None,
+                        "count": len(renders),
+                    }
+                    if render_root is not None
+                    else None
+                ),
+                "settings": dataclasses.asdict(settings),
+                "split": {k: len(v) for k, v in split.items()},
+                "split_file": split_path(out_model_path).name,
+                "items": {k: len(v) for k, v in items.items()},
+                "best_epoch": best_epoch + 1,
+                "epochs_run": epoch + 1,
+                "stopped_by": stopped_by,
+                "seconds": round(seconds, 1),
+                "device": str(device),
+                "num_threads": threads,
+                "history": history,
+            },
+            metrics=metrics,
+        )
+        save_model(model, meta, out_model_path, half=settings.half)
+    finally:
+        torch.use_deterministic_algorithms(was_det)
+    return TrainResult(
+        model_path=out_model_path,
+        metrics=metrics,
+        epochs_run=epoch + 1,
+        best_epoch=best_epoch + 1,
+        seconds=seconds,
+        split_counts={k: len(v) for k, v in split.items()},
+        history=history,
+        stopped_by=stopped_by,
+    )
+
+
+@torch.no_grad()
+def _eval_loss(model: FloodSegmenter, items: list[SegItem], photo_pos_weight: float) -> float:
+    was = model.training
+    model.eval()
+    total, n = 0.0, 0
+    groups: dict[tuple[int, ...], list[SegItem]] = {}
+    for it in items:
+        groups.setdefault(tuple(it.image.shape), []).append(it)
+    for group in groups.values():
+        for start in range(0, len(group), 8):
+            part = group[start : start + 8]
+            pixel, photo = model(torch.stack([it.image for it in part]))
+            loss = _loss(
+                pixel,
+                photo,
+                torch.stack([it.water.float() for it in part]),
+                torch.tensor([it.has_mask for it in part]),
+                torch.tensor([it.label for it in part]),
+                photo_pos_weight,
+            )
+            total += float(loss) * len(part)
+            n += len(part)
+    model.train(was)
+    return total / max(1, n)

@@ -1,0 +1,137 @@
+"""Tiles for large flights: the partition (fast, synthetic GPS) and one small tiled SfM on a
+simulated flight (each tile its own cache keys, each photo from its most central tile)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from shapely.geometry import shape
+
+from damagemap.config import GeoreferenceSettings, Settings
+from damagemap.geo import LocalFrame, read_geojson
+from damagemap.georeference import georeference
+from damagemap.georeference.tiles import centrality, partition
+from damagemap.pipeline import stage_ingest
+from damagemap.simulate import FlightSpec, load_truth, simulate_flight
+from damagemap.workdir import WorkDir
+from helpers import SMALL_FLIGHT
+
+
+def sorties(n_sorties: int, per_line: int, lines: int, seed: int = 0) -> np.ndarray:
+    """Several sorties over one area, each flying parallel lines (capture order)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for s in range(n_sorties):
+        angle = rng.uniform(0, np.pi)
+        d = np.array([np.cos(angle), np.sin(angle)])
+        normal = np.array([-d[1], d[0]])
+        for k in range(lines):
+            along = np.linspace(-1500, 1500, per_line) * (1 if k % 2 == 0 else -1)
+            offset = (k - lines / 2) * 300.0
+            pts = along[:, None] * d + offset * normal + rng.normal(0, 5, (per_line, 2))
+            out.append(pts + 40.0 * s)
+    return np.vstack(out)
+
+
+@pytest.mark.parametrize("n_sorties,per_line,lines", [(1, 100, 2), (3, 90, 3), (4, 100, 4)])
+def test_partition_cores_cover_every_photo_once(n_sorties, per_line, lines):
+    xy = sorties(n_sorties, per_line, lines)
+    n = len(xy)
+    tiles = partition(xy, tile_size=200, overlap=0.25)
+    cores = [i for t in tiles for i in t.core]
+    assert sorted(cores) == list(range(n))  # each photo owned by exactly one tile
+    assert all(len(t.core) <= 200 for t in tiles)
+    # Balanced: no core much smaller than the others.
+    sizes = [len(t.core) for t in tiles]
+    assert min(sizes) >= 0.5 * max(sizes)
+    assert len(tiles) == int(np.ceil(n / 200))
+    for t in tiles:
+        extra = sorted(set(t.members) - set(t.core))
+        assert len(extra) == min(round(0.25 * len(t.core)), n - len(t.core))
+        if not extra:
+            continue
+        assert t.members == sorted(t.members)  # capture order kept
+        # The overlap is the nearest photos outside the core.
+        core_xy = xy[t.core]
+        outside = np.array(sorted(set(range(n)) - set(t.core)))
+        dist = np.min(np.linalg.norm(xy[outside, None, :] - core_xy[None], axis=2), axis=1)
+        cutoff = np.sort(dist)[len(extra) - 1]
+        assert all(np.min(np.linalg.norm(core_xy - xy[i], axis=1)) <= cutoff + 1e-9 for i in extra)
+        # Cores are spatially compact: their photos are within the core radius of the centre.
+        assert all(centrality(t, *xy[i]) <= 1.0 + 1e-9 for i in t.core)
+
+
+def test_partition_small_flight_is_one_tile_and_overlap_photo_goes_to_most_central():
+    xy = np.column_stack([np.linspace(0, 1000, 50), np.zeros(50)])
+    (only,) = partition(xy, tile_size=200, overlap=0.25)
+    assert only.members == only.core == list(range(50))
+    a, b = partition(np.column_stack([np.linspace(0, 1000, 100), np.zeros(100)]), 50, 0.2)
+    shared = sorted(set(a.members) & set(b.members))
+    assert shared  # the overlap
+    for i in shared:
+        x = 1000 * i / 99
+        owner = a if i in a.core else b
+        other = b if owner is a else a
+        assert centrality(owner, x, 0.0) < centrality(other, x, 0.0)
+
+
+def test_partition_empty_and_settings_checked():
+    assert partition(np.zeros((0, 2)), 100, 0.2) == []
+    from damagemap.errors import ConfigError
+
+    with pytest.raises(ConfigError):
+        GeoreferenceSettings(tile_overlap=1.5)
+    with pytest.raises(ConfigError):
+        GeoreferenceSettings(tile_size=3)
+
+
+@pytest.mark.slow
+def test_tiled_sfm_on_a_simulated_flight(tmp_path):
+    sim = tmp_path / "sim"
+    spec = FlightSpec(**{**SMALL_FLIGHT, "images": 16})  # type: ignore[arg-type]
+    simulate_flight(sim, spec)
+    work = WorkDir(tmp_path / "out")
+    base = Settings.load(
+        overrides={
+            "georeference.sift_max_image_size": 600,
+            "georeference.num_threads": 2,
+            "georeference.tile_min_photos": 10,
+            "georeference.tile_size": 8,
+            "georeference.tile_overlap": 0.5,
+        }
+    )
+    stage_ingest(work, sim / "images", base)
+    summary = georeference(work, sim / "images", base.georeference)
+    assert summary["tiles"] == 2
+    doc = json.loads(work.georeference_json.read_text())
+    assert [t["core"] for t in doc["tiles"]] == [8, 8]
+    assert all(t["photos"] == 12 for t in doc["tiles"])
+    # Each tile is its own unit: its own features, matches and mapping caches.
+    sfm = work.sfm_dir
+    assert len(list(sfm.glob("features-*"))) == 2
+    assert len(list(sfm.glob("matches-*"))) == 2
+    assert len(list(sfm.glob("cache-*"))) == 2
+    assert {m["extra"]["tile"] for m in doc["models"]} == {0, 1}
+    # Every photo is reported once, most of them georeferenced.
+    feats = read_geojson(work.footprints_geojson)
+    names = [f["properties"]["image"] for f in feats]
+    assert len(names) == len(set(names))
+    assert summary["registered"] >= 12
+    # Footprints against the truth: border photos (in both tiles) about as good as the rest.
+    truth = load_truth(sim)
+    frame = LocalFrame(truth.epsg)
+    true_fp = truth.footprints()
+    ious = []
+    for f in feats:
+        ref = true_fp.get(f["properties"]["image"])
+        if ref is None or f["geometry"] is None:
+            continue
+        ours = frame.geometry_to_local(shape(f["geometry"]))
+        ious.append(ours.intersection(ref).area / ours.union(ref).area)
+    assert ious and float(np.median(ious)) > 0.8
+    # A rerun reuses every tile's SfM.
+    again = georeference(work, sim / "images", base.georeference)
+    assert again["sfm_cached"] and again["timings"]["map"]["cached"]
+    assert again["registered"] == summary["registered"]

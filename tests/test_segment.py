@@ -1,0 +1,256 @@
+"""The segmentation detector: network, model files, calibration, training, detect --method."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from damagemap import cam as camlib
+from damagemap import detect
+from damagemap.classify import segment
+from damagemap.classify.datasets import PhotoDataset, Sample
+from damagemap.classify.modelfile import ModelMeta, load_model, save_model
+from damagemap.classify.train import TrainSettings, choose_threads, split_path
+from damagemap.config import DetectSettings
+from damagemap.errors import InputError
+from damagemap.geo import feature, write_geojson
+from damagemap.ingest import PhotoRecord
+from damagemap.workdir import WorkDir
+
+torch.set_num_threads(choose_threads())
+
+
+def seg_meta(**kw: object) -> ModelMeta:
+    base: dict[str, object] = dict(
+        backbone="efficientnet_lite0",
+        classes=["not_flooded", "flooded"],
+        positive_index=1,
+        input_size=64,
+        mean=[0.5] * 3,
+        std=[0.5] * 3,
+        threshold=0.0,
+        method="segment",
+        pixel_threshold=0.5,
+        decoder="lraspp",
+    )
+    base.update(kw)
+    return ModelMeta(**base)  # type: ignore[arg-type]
+
+
+@pytest.fixture(scope="module")
+def seg_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    model = segment.FloodSegmenter("efficientnet_lite0").eval()
+    with torch.no_grad():  # a pixel logit that is positive on part of any photo
+        model.cls_low.bias.fill_(0.0)
+        model.cls_low.weight.normal_(0, 2.0)
+    return save_model(model, seg_meta(), tmp_path_factory.mktemp("seg") / "seg.safetensors")
+
+
+def test_network_outputs_stride_8_logits_and_full_size_probabilities() -> None:
+    model = segment.FloodSegmenter("efficientnet_lite0").eval()
+    x = torch.randint(0, 255, (2, 3, 96, 128), dtype=torch.uint8)
+    pixel, photo = model(x)
+    assert pixel.shape == (2, 1, 12, 16) and photo.shape == (2,)
+    probs, heads = model.predict(x)
+    assert probs.shape == (2, 96, 128) and ((probs >= 0) & (probs <= 1)).all()
+    assert ((heads >= 0) & (heads <= 1)).all()
+
+
+def test_segment_model_file_round_trip(seg_model: Path) -> None:
+    model, meta = load_model(seg_model)
+    assert isinstance(model, segment.FloodSegmenter)
+    assert meta.method == "segment" and meta.decoder == "lraspp" and meta.pixel_threshold == 0.5
+    data = json.loads(seg_model.with_suffix(".json").read_text())
+    assert data["method"] == "segment" and "cam" not in data and data["photo_score"] == "head"
+    x = torch.randint(0, 255, (1, 3, 64, 64), dtype=torch.uint8)
+    again, _ = load_model(seg_model)
+    torch.testing.assert_close(model.predict(x)[0], again.predict(x)[0])
+
+
+def test_photo_probability_definitions() -> None:
+    m = np.zeros((10, 10), np.float32)
+    m[0, :5] = 0.9  # 5 % of the photo is very likely flood
+    assert segment.photo_probability(m, 0.3, "head", 0.99) == pytest.approx(0.3)
+    assert segment.photo_probability(m, 0.3, "quantile", 0.99) == pytest.approx(0.9)
+    assert segment.photo_probability(m, 0.3, "quantile", 0.9) == pytest.approx(0.0)
+
+
+def _item(label: int, truth: np.ndarray) -> segment.SegItem:
+    t = torch.from_numpy(truth.astype(np.uint8))
+    return segment.SegItem("k", torch.zeros(3, *truth.shape, dtype=torch.uint8), t, label, True, t)
+
+
+def test_calibration_chooses_thresholds_on_the_given_photos() -> None:
+    rng = np.random.default_rng(0)
+    items, preds = [], []
+    for i in range(12):
+        truth = np.zeros((20, 20), bool)
+        if i % 3 == 0:
+            truth[:, :8] = True
+        # Flood pixels score 0.7, the rest 0.2 (+ noise): the best pixel threshold is between.
+        m = np.where(truth, 0.7, 0.2) + rng.normal(0, 0.02, truth.shape)
+        items.append(_item(int(truth.any()), truth))
+        preds.append((m.astype(np.float32), 0.9 if truth.any() else 0.1))
+    cal = segment.calibrate(items, preds)
+    assert 0.2 < cal.threshold < 0.9
+    assert 0.25 <= cal.pixel_threshold <= 0.65
+    scores = segment.score_items(items, preds, cal)
+    assert scores["pixel_iou"] == pytest.approx(1.0)
+    assert scores["photo"]["recall"] == 1.0 and scores["photo"]["precision"] == 1.0
+    assert scores["whole_photo_precision"] == pytest.approx(8 / 20)
+
+
+def _floodnet_like(root: Path, n: int = 12) -> PhotoDataset:
+    rng = np.random.default_rng(0)
+    (root / "images").mkdir(parents=True)
+    (root / "masks").mkdir()
+    samples = []
+    for i in range(n):
+        img = rng.integers(60, 140, (72, 96, 3), dtype=np.uint8)
+        m = np.full((72, 96), 9, np.uint8)  # grass
+        flooded = i % 2 == 0
+        if flooded:
+            m[30:, :50] = 5  # water
+            img[m == 5] = (30, 60, 170)
+        Image.fromarray(img).save(root / "images" / f"{i}.jpg", quality=92)
+        Image.fromarray(m).save(root / "masks" / f"{i}.png")
+        samples.append(
+            Sample(
+                str(i),
+                root / "images" / f"{i}.jpg",
+                int(flooded),
+                mask=root / "masks" / f"{i}.png",
+                mask_classes=(1, 3, 5),
+            )
+        )
+    return PhotoDataset(samples, ["not_flooded", "flooded"], {"kind": "floodnet"})
+
+
+def test_train_segmenter_writes_a_calibrated_model_and_keeps_renders_split(
+    tmp_path: Path,
+) -> None:
+    from damagemap.classify.oblique import RenderSettings
+
+    ds = _floodnet_like(tmp_path / "fn")
+    settings = TrainSettings(
+        method="segment",
+        pretrained="none",
+        input_size=64,
+        epochs=2,
+        batch_size=4,
+        seed=1,
+        val_fraction=0.25,
+        test_fraction=0.25,
+        oblique_views=2,
+    )
+    rs = RenderSettings(views_per_photo=2, width=64, height=48, source_long_side=96)
+    result = segment.train_segmenter(
+        ds, settings, tmp_path / "m.safetensors", tmp_path / "renders", rs
+    )
+    model, meta = load_model(result.model_path)
+    assert meta.method == "segment" and 0 < meta.threshold < 1 and 0 < meta.pixel_threshold < 1
+    assert meta.photo_score in segment.PHOTO_SCORES
+    assert {"val_nadir", "val_oblique", "test_nadir", "test_oblique"} <= set(meta.metrics)
+    split = json.loads(split_path(result.model_path).read_text())
+    # Items in each part: its photos plus 2 views each, never a view of another part's photo.
+    items = meta.training["items"]
+    for part in ("train", "val", "test"):
+        assert items[part] == 3 * len(split[part])
+    assert meta.training["oblique_renders"]["count"] == 2 * len(ds.samples)
+    assert len(result.history) == result.epochs_run
+
+
+def test_segment_needs_masks(tmp_path: Path) -> None:
+    ds = _floodnet_like(tmp_path / "fn", n=6)
+    for s in ds.samples:
+        s.mask = None
+    with pytest.raises(InputError, match="masks"):
+        segment.train_segmenter(
+            ds, TrainSettings(method="segment", pretrained="none"), tmp_path / "m.safetensors"
+        )
+
+
+def _run(tmp_path: Path) -> tuple[WorkDir, Path]:
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    rng = np.random.default_rng(2)
+    feats = []
+    for name, (w, h) in {"a.jpg": (96, 64), "b.jpg": (60, 80)}.items():
+        Image.fromarray(rng.integers(0, 255, (h, w, 3), dtype=np.uint8)).save(photos / name)
+        # b.jpg has no GPS: detect classifies it all the same.
+        status = "ok" if name == "a.jpg" else "no_gps"
+        feats.append(feature(None, PhotoRecord(name, status, width=w, height=h).properties()))
+    work = WorkDir(tmp_path / "out")
+    write_geojson(work.images_geojson, feats)
+    return work, photos
+
+
+def test_detect_segment_writes_the_same_contract(tmp_path: Path, seg_model: Path) -> None:
+    work, photos = _run(tmp_path)
+    summary = detect.detect(
+        work,
+        photos,
+        DetectSettings(model=str(seg_model), long_side=64, min_polygon_area_fraction=0.0),
+    )
+    assert summary["photos"] == 2
+    data = json.loads(work.detections_json.read_text())
+    assert detect.validate_detections(data) == []
+    assert data["model"]["method"] == "segment" and data["model"]["pixel_threshold"] == 0.5
+    assert any(e["polygons"] for e in data["images"])
+    for e in data["images"]:
+        mask = np.asarray(Image.open(work.mask_png(e["image"])))
+        assert mask.shape == (e["height"], e["width"])
+        np.testing.assert_array_equal(
+            mask, camlib.polygons_to_mask(e["polygons"], e["width"], e["height"])
+        )
+        assert work.cam_overlay(e["image"]).is_file()
+    # A higher pixel threshold gives less flood; the setting overrides the model's.
+    detect.detect(
+        work,
+        photos,
+        DetectSettings(
+            model=str(seg_model), long_side=64, pixel_threshold=1.0, write_overlays=False
+        ),
+    )
+    data = json.loads(work.detections_json.read_text())
+    assert all(e["polygons"] == [] for e in data["images"])
+
+
+def test_detect_method_must_match_the_model(tmp_path: Path, seg_model: Path) -> None:
+    work, photos = _run(tmp_path)
+    with pytest.raises(InputError, match="segment model"):
+        detect.detect(work, photos, DetectSettings(model=str(seg_model), method="cam"))
+
+
+def test_train_command_method_segment(tmp_path: Path) -> None:
+    """`damagemap train --simulated SIM --method segment` writes a segment model."""
+    from click.testing import CliRunner
+
+    from damagemap.cli import cli
+
+    sim = tmp_path / "sim"
+    rng = np.random.default_rng(0)
+    (sim / "images").mkdir(parents=True)
+    (sim / "truth" / "masks").mkdir(parents=True)
+    for i in range(10):
+        img = rng.integers(60, 140, (48, 64, 3), dtype=np.uint8)
+        mask = np.zeros((48, 64), np.uint8)
+        if i % 2 == 0:
+            mask[20:, :30] = 255
+            img[mask > 0] = (30, 60, 170)
+        Image.fromarray(img).save(sim / "images" / f"IMG_{i:04d}.jpg")
+        Image.fromarray(mask).save(sim / "truth" / "masks" / f"IMG_{i:04d}.png")
+    out = tmp_path / "m.safetensors"
+    args = ["train", "--simulated", str(sim), "--method", "segment", "--pretrained", "none"]
+    args += ["--input-size", "64", "--epochs", "1", "--batch-size", "4", "--out", str(out)]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    assert "val_nadir" in result.output
+    _, meta = load_model(out)
+    assert meta.method == "segment"
