@@ -821,6 +821,8 @@ def _update_images_geojson(
     for feat in data.get("features", []):
         props = feat.setdefault("properties", {})
         r = results.get(props.get("image"))
+        if r is None and props.get("status") == "ignored":
+            continue  # Not a photo (ingest lists every folder entry): nothing to georeference.
         if r is None:
             props["georeference_status"] = NOT_USABLE
             props["georeference_reason"] = f"ingest status {props.get('status')}"
