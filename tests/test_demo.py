@@ -72,7 +72,7 @@ def test_georeference_error_is_zero_for_the_true_georeference(
 @pytest.mark.slow
 @pytest.mark.skipif(
     not os.environ.get("DAMAGEMAP_RUN_DEMO"),
-    reason="the full demo takes minutes: set DAMAGEMAP_RUN_DEMO=1",
+    reason="the full demo takes minutes: .ci/run runs it through `make demo` (runtime-only install) and tests/test_demo_output.py checks its outputs; set DAMAGEMAP_RUN_DEMO=1 to run it here too",
 )
 def test_demo_end_to_end(tmp_path: Path) -> None:
     result = CliRunner().invoke(

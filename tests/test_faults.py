@@ -717,11 +717,6 @@ def test_fifo_given_as_an_input_file_is_refused_not_read(
     assert_one_error(proc)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="workdir: mkdir of --out failing with ENOENT (not in errors.ACTIONABLE_ERRNOS) "
-    "escapes as a FileNotFoundError traceback; route to the run-side owner",
-)
 def test_out_that_cannot_be_created_one_line(inputs: dict[str, Path]) -> None:
     """mkdir fails with ENOENT on special file systems (/proc, /sys, a dead automount)."""
     if not Path("/proc/self").is_dir():

@@ -347,6 +347,12 @@ def ladi_root(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     responses=GOOD_RESPONSES,
     metadata=b"url,s3_path,local_path\nhttps://ladi.s3.amazonaws.com/Images/IMG_0000.jpg,,../secret.jpg\n",
 )
+@example(  # found by the long run: a name too long for the file system (ENAMETOOLONG)
+    responses=GOOD_RESPONSES,
+    metadata=b"url,s3_path,local_path\nhttps://ladi.s3.amazonaws.com/Images/IMG_0000.jpg,,"
+    + b"x" * 5000
+    + b"\n",
+)
 @example(
     responses=GOOD_RESPONSES,
     metadata=f"url,s3_path,local_path\nhttps://ladi.s3.amazonaws.com/Images/IMG_0001.jpg,,{OUTSIDE}\n".encode(),

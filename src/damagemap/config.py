@@ -297,14 +297,11 @@ class DetectSettings:
             "detect.threshold must be in [0, 1]",
         )
         _check(self.device in ("auto", "cpu", "cuda"), "detect.device must be auto, cpu or cuda")
-        _check(
-            self.method in (None, "cam", "segment"), "detect.method must be cam or segment"
-        )
+        _check(self.method in (None, "cam", "segment"), "detect.method must be cam or segment")
         _check(
             self.pixel_threshold is None
             or (
-                isinstance(self.pixel_threshold, int | float)
-                and 0.0 <= self.pixel_threshold <= 1.0
+                isinstance(self.pixel_threshold, int | float) and 0.0 <= self.pixel_threshold <= 1.0
             ),
             "detect.pixel_threshold must be in [0, 1]",
         )

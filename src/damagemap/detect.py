@@ -217,32 +217,21 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
                 if not math.isfinite(prob):
                     raise InputError(f"{rec.image}: the model returned a non-finite probability")
                 is_damage = prob >= threshold
-                if is_damage:
-                    polys, mask = camlib.cam_polygons(
-                        cam,
-                        w,
-                        h,
-                        settings.cam_threshold,
-                        settings.min_polygon_area_fraction,
-                        settings.simplify_tolerance_px,
-                    )
-                else:
-                    polys, mask = [], np.zeros((h, w), dtype=np.uint8)
-                n_polygons += len(polys)
-                _write_mask(work, rec.image, mask)
-                if settings.write_overlays:
-                    rgb = imgs[i].permute(1, 2, 0).numpy()
-                    panel = camlib.overlay(rgb, (w, h), cam, polys, prob, is_damage)
-                    with work.atomic_path(work.cam_overlay(rec.image)) as tmp:
-                        cv2.imwrite(str(tmp), panel, [cv2.IMWRITE_JPEG_QUALITY, 88])
+                entry = _trace_and_write(
+                    work,
+                    rec.image,
+                    imgs[i],
+                    (w, h),
+                    cam,
+                    settings.cam_threshold,
+                    prob,
+                    is_damage,
+                    settings,
+                )
+                n_polygons += len(entry["polygons"])
                 entries.append(
                     {
-                        "image": rec.image,
-                        "probability": round(prob, 6),
-                        "is_damage": bool(is_damage),
-                        "width": w,
-                        "height": h,
-                        "polygons": [p.to_json() for p in polys],
+                        **entry,
                         # Extra, informative fields (not part of the contract): the CAM grid
                         # size and the logit difference the CAM decomposes.
                         "cam_grid": list(scores[i].grid),
@@ -298,6 +287,48 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
     }
 
 
+def _trace_and_write(
+    work: WorkDir,
+    image: str,
+    img: Any,
+    size: tuple[int, int],
+    score: np.ndarray,
+    score_threshold: float,
+    prob: float,
+    is_damage: bool,
+    settings: DetectSettings,
+) -> dict[str, Any]:
+    """One photo's outputs, whichever method made ``score`` (CAM or pixel probability minus
+    its threshold): polygons traced where ``score >= score_threshold`` when the photo is
+    damage, ``masks/`` and the ``cam/`` overlay; returns its ``detections.json`` entry."""
+    w, h = size
+    if is_damage:
+        polys, mask = camlib.cam_polygons(
+            score,
+            w,
+            h,
+            score_threshold,
+            settings.min_polygon_area_fraction,
+            settings.simplify_tolerance_px,
+        )
+    else:
+        polys, mask = [], np.zeros((h, w), dtype=np.uint8)
+    _write_mask(work, image, mask)
+    if settings.write_overlays:
+        rgb = img.permute(1, 2, 0).numpy()
+        panel = camlib.overlay(rgb, (w, h), score, polys, prob, is_damage)
+        with work.atomic_path(work.cam_overlay(image)) as tmp:
+            cv2.imwrite(str(tmp), panel, [cv2.IMWRITE_JPEG_QUALITY, 88])
+    return {
+        "image": image,
+        "probability": round(prob, 6),
+        "is_damage": bool(is_damage),
+        "width": w,
+        "height": h,
+        "polygons": [p.to_json() for p in polys],
+    }
+
+
 def _segment_batch(
     work: WorkDir,
     model: Any,
@@ -326,32 +357,13 @@ def _segment_batch(
             raise InputError(f"{rec.image}: the model returned a non-finite probability")
         is_damage = prob >= threshold
         score = prob_map - np.float32(pixel_threshold)
-        if is_damage:
-            polys, mask = camlib.cam_polygons(
-                score,
-                w,
-                h,
-                0.0,
-                settings.min_polygon_area_fraction,
-                settings.simplify_tolerance_px,
-            )
-        else:
-            polys, mask = [], np.zeros((h, w), dtype=np.uint8)
-        n += len(polys)
-        _write_mask(work, rec.image, mask)
-        if settings.write_overlays:
-            rgb = imgs[i].permute(1, 2, 0).numpy()
-            panel = camlib.overlay(rgb, (w, h), score, polys, prob, is_damage)
-            with work.atomic_path(work.cam_overlay(rec.image)) as tmp:
-                cv2.imwrite(str(tmp), panel, [cv2.IMWRITE_JPEG_QUALITY, 88])
+        entry = _trace_and_write(
+            work, rec.image, imgs[i], (w, h), score, 0.0, prob, is_damage, settings
+        )
+        n += len(entry["polygons"])
         entries.append(
             {
-                "image": rec.image,
-                "probability": round(prob, 6),
-                "is_damage": bool(is_damage),
-                "width": w,
-                "height": h,
-                "polygons": [p.to_json() for p in polys],
+                **entry,
                 # Informative: the share of the photo's pixels at or above the pixel threshold.
                 "flood_fraction": round(float((score >= 0).mean()), 6),
             }

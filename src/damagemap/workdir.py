@@ -57,13 +57,28 @@ def downstream_of(stage: str) -> list[str]:
     return [s for s in STAGES if s in out]
 
 
+def _make_output_folder(root: Path) -> None:
+    """Create OUT (and its parents); a folder that cannot be made is a user error in one line.
+
+    Special file systems (``/proc``, ``/sys``, a dead automount) refuse ``mkdir`` with ENOENT,
+    which no other writer meets: it is named here rather than in the general errno table.
+    """
+    try:
+        root.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise InputError(f"cannot create the output folder {root}: a file is in the way") from None
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise InputError(f"cannot create the output folder {root}: {reason}") from None
+
+
 class WorkDir:
     """A run's output folder ``OUT/``."""
 
     def __init__(self, root: str | Path, create: bool = True) -> None:
         self.root = Path(root)
         if create:
-            self.root.mkdir(parents=True, exist_ok=True)
+            _make_output_folder(self.root)
         elif not self.root.is_dir():
             raise InputError(f"output folder not found: {self.root}")
 
@@ -588,7 +603,7 @@ def folder_lock(root: str | Path, create: bool = True) -> Iterator[None]:
                 held[1] -= 1
         return
     if create:
-        root.mkdir(parents=True, exist_ok=True)
+        _make_output_folder(root)
     path = root / LOCK_NAME
     fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
     try:

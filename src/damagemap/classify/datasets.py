@@ -14,6 +14,7 @@ Sources (each returns a :class:`PhotoDataset`):
 from __future__ import annotations
 
 import csv
+import os
 import random
 from collections import defaultdict
 from dataclasses import dataclass, field
@@ -307,7 +308,8 @@ def load_ladi(
             escaped += 1
             log.warning("LADI: the path of %s leaves %s (or is empty); skipped", url, root)
             continue
-        path = next((c for c in candidates if c is not None and c.is_file()), None)
+        # os.path.isfile: False (not OSError) for a name too long for the file system.
+        path = next((c for c in candidates if c is not None and os.path.isfile(c)), None)
         if path is None:
             found = by_name.get(Path(key).name, [])
             path = found[0] if len(found) == 1 else None
