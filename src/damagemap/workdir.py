@@ -25,7 +25,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from damagemap.errors import InputError, OutputInUseError
+from damagemap.errors import ACTIONABLE_ERRNOS, InputError, OutputInUseError
 
 log = logging.getLogger("damagemap")
 
@@ -68,7 +68,10 @@ def _make_output_folder(root: Path) -> None:
     except FileExistsError:
         raise InputError(f"cannot create the output folder {root}: a file is in the way") from None
     except OSError as exc:
-        reason = exc.strerror or type(exc).__name__
+        # The errno table's wording (e.g. "read-only file system: give an --out on a writable
+        # disk") where it knows the error; the system's text otherwise (ENOENT under /proc).
+        known = ACTIONABLE_ERRNOS.get(exc.errno) if exc.errno is not None else None
+        reason = known or exc.strerror or type(exc).__name__
         raise InputError(f"cannot create the output folder {root}: {reason}") from None
 
 
