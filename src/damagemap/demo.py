@@ -153,7 +153,6 @@ def _base_model(name: str) -> tuple[str, str]:
 
 def _train(layout: DemoLayout, budget_s: float, epochs: int, base_model: str) -> dict[str, Any]:
     """Fine-tune the classifier on the training flight (skipped when already done)."""
-    import json
 
     from damagemap.classify.datasets import load_simulated
     from damagemap.classify.train import TrainSettings, train_classifier
@@ -181,17 +180,14 @@ def _train(layout: DemoLayout, budget_s: float, epochs: int, base_model: str) ->
         val_fraction=0.15,
         test_fraction=0.15,
     )
-    stamp = layout.model.with_suffix(".demo.json")
     key = {
         "settings": settings.key(),
         "pretrained": pretrained,
         "training": _stamp_key(layout.training),
     }
-    if layout.model.is_file() and stamp.is_file():
-        previous = json.loads(stamp.read_text(encoding="utf-8"))
-        if previous.get("key") == key:
-            log.info("demo: classifier already trained (%s)", layout.model)
-            return {**previous["result"], "cached": True}
+    previous = _trained_before(layout.model, key, "classifier")
+    if previous is not None:
+        return previous
     dataset = load_simulated(layout.training)
     counts = dataset.counts()
     log.info(
@@ -220,13 +216,33 @@ def _train(layout: DemoLayout, budget_s: float, epochs: int, base_model: str) ->
         "stopped_by": result.stopped_by,
         "metrics": result.metrics,
     }
-    write_json_atomic(stamp, {"key": key, "result": summary})
+    write_json_atomic(_stamp_path(layout.model), {"key": key, "result": summary})
     return {**summary, "cached": False}
+
+
+def _stamp_path(model: Path) -> Path:
+    """Where the demo records what a model it trained was trained from."""
+    return model.with_suffix(".demo.json")
+
+
+def _trained_before(model: Path, key: dict[str, Any], what: str) -> dict[str, Any] | None:
+    """The recorded training summary of ``model`` when it was trained with ``key``, else None."""
+    import json
+
+    from damagemap.progress import log
+
+    stamp = _stamp_path(model)
+    if not (model.is_file() and stamp.is_file()):
+        return None
+    previous = json.loads(stamp.read_text(encoding="utf-8"))
+    if previous.get("key") != key:
+        return None
+    log.info("demo: %s already trained (%s)", what, model)
+    return {**previous["result"], "cached": True}
 
 
 def _train_segment(layout: DemoLayout, budget_s: float) -> dict[str, Any]:
     """Train the segmentation detector on the training flight's truth masks (cached)."""
-    import json
 
     from damagemap.classify.datasets import load_simulated
     from damagemap.classify.segment import train_segmenter
@@ -251,7 +267,6 @@ def _train_segment(layout: DemoLayout, budget_s: float) -> dict[str, Any]:
         val_fraction=0.15,
         test_fraction=0.15,
     )
-    stamp = layout.segment_model.with_suffix(".demo.json")
     from damagemap.classify.segment import MIN_PIXEL_RECALL
 
     key = {
@@ -259,11 +274,9 @@ def _train_segment(layout: DemoLayout, budget_s: float) -> dict[str, Any]:
         "training": _stamp_key(layout.training),
         "calibration": f"precision at recall >= {MIN_PIXEL_RECALL}",
     }
-    if layout.segment_model.is_file() and stamp.is_file():
-        previous = json.loads(stamp.read_text(encoding="utf-8"))
-        if previous.get("key") == key:
-            log.info("demo: segmenter already trained (%s)", layout.segment_model)
-            return {**previous["result"], "cached": True}
+    previous = _trained_before(layout.segment_model, key, "segmenter")
+    if previous is not None:
+        return previous
     dataset = load_simulated(layout.training)
     log.info("demo: training the segmentation detector on %d photos ...", len(dataset.samples))
     layout.segment_model.parent.mkdir(parents=True, exist_ok=True)
@@ -276,7 +289,7 @@ def _train_segment(layout: DemoLayout, budget_s: float) -> dict[str, Any]:
         "stopped_by": result.stopped_by,
         "metrics": result.metrics,
     }
-    write_json_atomic(stamp, {"key": key, "result": summary})
+    write_json_atomic(_stamp_path(layout.segment_model), {"key": key, "result": summary})
     return {**summary, "cached": False}
 
 

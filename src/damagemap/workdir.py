@@ -194,6 +194,14 @@ class WorkDir:
         """Cached SfM (database + raw COLMAP models) for one hash of the SfM-relevant settings."""
         return self.sfm_dir / f"cache-{key}"
 
+    def sfm_features_dir(self, key: str) -> Path:
+        """Cached SIFT features (database + manifest) for one hash of photos + SIFT settings."""
+        return self.sfm_dir / f"features-{key}"
+
+    def sfm_matches_dir(self, key: str) -> Path:
+        """Cached verified matches (database + pairs + manifest) for one hash of their inputs."""
+        return self.sfm_dir / f"matches-{key}"
+
     @property
     def sfm_model_dir(self) -> Path:
         """The georegistered COLMAP models of the last georeference run (one folder per model)."""

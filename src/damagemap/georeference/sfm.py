@@ -506,22 +506,41 @@ def _features(
     timings: dict[str, dict[str, Any]],
 ) -> _Level:
     key = features_key(photos, settings)
-    folder = work.sfm_dir / f"features-{key}"
+    return _cached_level(
+        work.sfm_features_dir(key),
+        key,
+        "extract",
+        "SIFT features",
+        lambda tmp: _extract(tmp / "database.db", images_dir, photos, settings),
+        timings,
+    )
+
+
+def _cached_level(
+    folder: Path,
+    key: str,
+    step_name: str,
+    what: str,
+    build: Callable[[Path], dict[str, Any]],
+    timings: dict[str, dict[str, Any]],
+) -> _Level:
+    """One cache level (features, matches): reuse ``folder`` when its manifest has ``key``,
+    else ``build`` it in a temporary folder (timed as ``step_name``) renamed into place."""
     manifest = _read_manifest(folder, key)
     if manifest is not None and (folder / "database.db").is_file():
-        log.info("georeference: reusing cached SIFT features %s", folder.name)
-        timings["extract"] = {**manifest["timings"]["extract"], "cached": True}
+        log.info("georeference: reusing cached %s %s", what, folder.name)
+        timings[step_name] = {**manifest["timings"][step_name], "cached": True}
         return _Level(folder, manifest)
     _quiet_colmap()
     with atomic_path(folder) as tmp:
         tmp.mkdir(parents=True)
         step: dict[str, dict[str, float]] = {}
-        with timed(step, "extract"):
-            manifest = _extract(tmp / "database.db", images_dir, photos, settings)
+        with timed(step, step_name):
+            manifest = build(tmp)
         manifest["key"] = key
         manifest["timings"] = step
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1), encoding="utf-8")
-    timings["extract"] = {**step["extract"], "cached": False}
+    timings[step_name] = {**step[step_name], "cached": False}
     return _Level(folder, manifest)
 
 
@@ -612,25 +631,14 @@ def _matches(
     timings: dict[str, dict[str, Any]],
 ) -> _Level:
     key = matching_key(photos, settings)
-    folder = work.sfm_dir / f"matches-{key}"
-    manifest = _read_manifest(folder, key)
-    if manifest is not None and (folder / "database.db").is_file():
-        log.info("georeference: reusing cached matches %s", folder.name)
-        timings["match"] = {**manifest["timings"]["match"], "cached": True}
-        return _Level(folder, manifest)
-    _quiet_colmap()
-    with atomic_path(folder) as tmp:
-        tmp.mkdir(parents=True)
-        step: dict[str, dict[str, float]] = {}
-        with timed(step, "match"):
-            shutil.copy2(feats.folder / "database.db", tmp / "database.db")
-            manifest = _match(tmp, photos, positions, feats.manifest, settings)
-        manifest["key"] = key
+
+    def build(tmp: Path) -> dict[str, Any]:
+        shutil.copy2(feats.folder / "database.db", tmp / "database.db")
+        manifest = _match(tmp, photos, positions, feats.manifest, settings)
         manifest["features"] = feats.folder.name
-        manifest["timings"] = step
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1), encoding="utf-8")
-    timings["match"] = {**step["match"], "cached": False}
-    return _Level(folder, manifest)
+        return manifest
+
+    return _cached_level(work.sfm_matches_dir(key), key, "match", "matches", build, timings)
 
 
 def _match_pairs(
