@@ -141,12 +141,31 @@ def cam_runner(model: Any, meta: Any, overrides: dict[str, Any]) -> Any:
     return run
 
 
-def segment_runner(model: Any, meta: Any, long_side: int | None) -> Any:
-    """As detect runs a segment model: at its own input size unless ``long_side``."""
+def segment_runner(
+    model: Any, meta: Any, long_side: int | None, cam_gate: tuple[Any, Any, str] | None = None
+) -> Any:
+    """As detect runs a segment model: at its own input size unless ``long_side``.
+
+    ``cam_gate = (cam model, cam meta, rule)``: the combined method, segment pixels with the
+    photo decided by the CAM classifier (``rule`` ``cam``: its probability >= its threshold)
+    or by either model (``either``: CAM or the segment model's own decision); the returned
+    probability is then 1 / 0 for flooded / not (score() thresholds it at 0.5)."""
     from damagemap.classify.segment import photo_probability
 
     settings = DetectSettings()
     size = long_side or meta.input_size
+
+    def decide(photo: Photo, seg_prob: float) -> float:
+        if cam_gate is None:
+            return seg_prob
+        cam_model, cam_meta, rule = cam_gate
+        score = camlib.cam_score_maps(
+            cam_model, photo.image[None], settings, cam_meta.positive_index
+        )[0]
+        flooded = float(score.probability) >= cam_meta.threshold
+        if rule == "either":
+            flooded = flooded or seg_prob >= meta.threshold
+        return 1.0 if flooded else 0.0
 
     def run(photo: Photo) -> tuple[float, np.ndarray]:
         h, w = photo.truth.shape
@@ -159,7 +178,8 @@ def segment_runner(model: Any, meta: Any, long_side: int | None) -> Any:
         probs, heads = model.predict(image[None])
         pm = probs[0].numpy()
         prob = photo_probability(pm, float(heads[0]), meta.photo_score, meta.photo_quantile)
-        if prob < meta.threshold:
+        prob = decide(photo, prob)
+        if prob < (meta.threshold if cam_gate is None else 0.5):
             return prob, np.zeros((h, w), bool)
         _, mask = camlib.cam_polygons(
             pm - np.float32(meta.pixel_threshold),
@@ -239,13 +259,21 @@ def detect_speed(model: Path, samples: list[Sample], threads: int) -> dict[str, 
             if s.path.parent == folder
         ]
         write_geojson(work.images_geojson, feats)
+        import resource
+
         t = time.perf_counter()
+        cpu = resource.getrusage(resource.RUSAGE_SELF)
         summary = detect.detect(work, folder, DetectSettings(model=str(model), num_threads=threads))
         seconds = time.perf_counter() - t
+        after = resource.getrusage(resource.RUSAGE_SELF)
+        cpu_s = after.ru_utime - cpu.ru_utime + after.ru_stime - cpu.ru_stime
     return {
         "photos": summary["photos"],
         "seconds": round(seconds, 2),
+        "cpu_seconds": round(cpu_s, 2),
         "photos_per_s": summary["photos"] / seconds,
+        # What one free core would do: photos per CPU second (the machine is shared).
+        "photos_per_cpu_s": summary["photos"] / cpu_s if cpu_s else None,
     }
 
 
@@ -275,7 +303,14 @@ def main() -> int:
         help="segment inference size (default: the model's own, as detect does)",
     )
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--no-speed", action="store_true", help="skip the detect-stage timing")
     ap.add_argument("--variants", default="all", help="comma-separated CAM variant names or all")
+    ap.add_argument(
+        "--combined",
+        action="store_true",
+        help="also score the combined methods: segment pixels gated by the CAM classifier "
+        "(CAM gate) or by either model (CAM or segment gate)",
+    )
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     if not (args.data / "labels.csv").is_file():
@@ -325,6 +360,10 @@ def main() -> int:
         m, meta = load_model(resolve_model_path(str(sp)))
         label = "segment" if len(seg_paths) == 1 else f"segment {sp.stem}"
         methods.append((label, segment_runner(m, meta, args.segment_long_side), meta.threshold))
+        if args.combined:
+            for rule, what in (("cam", "CAM gate"), ("either", "CAM or seg gate")):
+                run = segment_runner(m, meta, args.segment_long_side, (cam_model, cam_meta, rule))
+                methods.append((f"{label} {what}", run, 0.5))
 
     rs = RenderSettings(views_per_photo=args.render_views, seed=0)
     renders = render_set(ds.samples, args.render_cache, rs)
@@ -389,9 +428,14 @@ def main() -> int:
     for label, path in [("cam (default settings)", cam_path)] + [
         (f"segment {p.name}", p) for p in seg_paths
     ]:
+        if args.no_speed:
+            break
         sp = detect_speed(resolve_model_path(str(path)), speed_samples, args.threads)
         results["detect_speed"][label] = sp
-        print(f"  {label:<40} {sp['photos_per_s']:.2f} photos/s ({sp['seconds']} s)")
+        print(
+            f"  {label:<40} {sp['photos_per_s']:.2f} photos/s ({sp['seconds']} s wall, "
+            f"{sp['cpu_seconds']} CPU s: {sp['photos_per_cpu_s'] or 0:.2f} photos per CPU s)"
+        )
     print(f"load average now {os.getloadavg()[0]:.1f}")
     if args.json:
         args.json.write_text(json.dumps(results, indent=1, default=str))

@@ -1,12 +1,15 @@
 """Is the demo's fine-tuning reproducible? Train it again and compare with a demo's model.
 
-    .venv/bin/python benchmarks/demo_train_reproducible.py DEMO_OUT [--out DIR]
+    .venv/bin/python benchmarks/demo_train_reproducible.py DEMO_OUT [--out DIR] [--segment]
 
 ``DEMO_OUT`` is a finished ``damagemap demo --out DEMO_OUT``. Trains the demo's classifier
 again (same settings, ``damagemap.demo._train``) on DEMO_OUT's training flight into
 ``--out`` (default ``DEMO_OUT-repro``), then prints whether the weights are bitwise equal
 (and the largest difference), and the survey photos' flood probabilities (448 px, the
 detect stage's size) of both models with 1 and 2 torch threads against model A / 1 thread.
+``--segment`` trains the demo's segmenter again instead (``damagemap.demo._train_segment``,
+both training flights) and compares its weights and the pixel threshold the demo's rule
+picks for it on DEMO_OUT's calibration flight.
 """
 
 from __future__ import annotations
@@ -27,13 +30,18 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("demo_out", type=Path)
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--segment", action="store_true", help="check the segmenter instead")
     args = ap.parse_args()
     src = args.demo_out
     dst = args.out or src.with_name(src.name + "-repro")
     dst.mkdir(parents=True, exist_ok=True)
-    link = dst / "training-flight"
-    if not link.exists():
-        link.symlink_to((src / "training-flight").resolve())
+    for flight in ("training-flight", "training-flight-2", "calibration-flight"):
+        link = dst / flight
+        if not link.exists() and (src / flight).exists():
+            link.symlink_to((src / flight).resolve())
+    if args.segment:
+        segment(src, dst)
+        return
     a_path = demo.DemoLayout(src).model
     layout = demo.DemoLayout(dst)
     t = time.perf_counter()
@@ -69,6 +77,31 @@ def main() -> None:
             f"model {name}, {threads} thread(s) vs A/1: bitwise equal {torch.equal(p, ref)}, "
             f"max |diff| {float((p - ref).abs().max()):g}"
         )
+
+
+def segment(src: Path, dst: Path) -> None:
+    """Train the demo's segmenter again into ``dst`` and compare it with ``src``'s."""
+    import torch
+    from safetensors.torch import load_file
+
+    from damagemap import demo
+
+    a, b = demo.DemoLayout(src), demo.DemoLayout(dst)
+    t = time.perf_counter()
+    cpu = time.process_time()
+    result = demo._train_segment(b, demo.DEMO_TRAIN_CAP_S)
+    print(
+        f"segmenter B: {time.perf_counter() - t:.1f} s wall, {time.process_time() - cpu:.1f} s "
+        f"CPU, {result['epochs_run']} epochs, stopped by {result['stopped_by']}, "
+        f"cached {result['cached']}"
+    )
+    wa, wb = load_file(str(a.segment_model)), load_file(str(b.segment_model))
+    same = wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
+    diff = max(float((wa[k].float() - wb[k].float()).abs().max()) for k in wa)
+    print(f"segmenter weights bitwise equal: {same}, max |diff| {diff:g}")
+    for name, layout in (("A", a), ("B", b)):
+        choice = demo._calibrate_segmenter(layout)
+        print(f"segmenter {name}: pixel threshold {choice['pixel_threshold']} {choice['scores']}")
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@
 
 ``RUN_DIR`` is a finished run (e.g. ``benchmarks/localize_evaluate.py --georeference truth``
 writes ``OUT/truth``). Localize is rerun in copies of it with ``localize.min_region_area_m2 = 0``
-(every face of the overlay kept) and with the default; ``--baseline`` adds a run folder written
+(every face of the partition kept) and with the default; ``--baseline`` adds a run folder written
 by an earlier version of the code, read as it is. For the ``damage`` and ``damage_footprints``
 GeoPackage layers it prints features, parts, vertices, features and parts under the minimum
 area, null / empty geometries in the GeoJSON, the GeoJSON size and the time matplotlib takes
@@ -38,19 +38,11 @@ def draw_seconds(geoms: list[Any], repeat: int) -> float:
     from matplotlib.collections import PathCollection
     from matplotlib.path import Path as MplPath
 
+    from damagemap.evaluate.figure import polygon_path
+
     def paths() -> list[MplPath]:
-        out = []
-        for g in geoms:
-            for poly in shapely.get_parts(g):
-                rings = [poly.exterior, *poly.interiors]
-                verts = [list(r.coords) for r in rings]
-                codes = []
-                for v in verts:
-                    codes += (
-                        [MplPath.MOVETO] + [MplPath.LINETO] * (len(v) - 2) + [MplPath.CLOSEPOLY]
-                    )
-                out.append(MplPath([p for v in verts for p in v], codes))
-        return out
+        parts = [poly for g in geoms for poly in shapely.get_parts(g)]
+        return [p for p in map(polygon_path, parts) if p is not None]
 
     times = []
     for _ in range(repeat):

@@ -64,10 +64,10 @@ def truth_detections(sim_dir: Path, target: Path) -> dict[str, int]:
 
     truth = load_truth(sim_dir)
     entries = []
-    for cam in truth.cameras:
-        mask = cv2.imread(str(truth.mask_path(cam.image)), cv2.IMREAD_GRAYSCALE)
+    for camera in truth.cameras:
+        mask = cv2.imread(str(truth.mask_path(camera.image)), cv2.IMREAD_GRAYSCALE)
         if mask is None:
-            raise SystemExit(f"missing truth mask for {cam.image}")
+            raise SystemExit(f"missing truth mask for {camera.image}")
         share = float((mask > 0).mean())
         damage = share >= 0.05
         polys = (
@@ -77,11 +77,11 @@ def truth_detections(sim_dir: Path, target: Path) -> dict[str, int]:
         )
         entries.append(
             {
-                "image": cam.image,
+                "image": camera.image,
                 "probability": round(share, 4),
                 "is_damage": damage,
-                "width": cam.width,
-                "height": cam.height,
+                "width": camera.width,
+                "height": camera.height,
                 "polygons": [{"exterior": p.exterior, "holes": p.holes} for p in polys],
             }
         )
@@ -111,19 +111,19 @@ def true_footprints(work: Any, sim_dir: Path, settings: Any) -> dict[str, int]:
         g.clip_max_range_m,
     )
     feats = []
-    for cam in truth.cameras:
-        h = cam.pixel_to_ground_homography(truth.ground_elevation_m)
+    for camera in truth.cameras:
+        h = camera.pixel_to_ground_homography(truth.ground_elevation_m)
         fp = assess(
             h,
-            cam.width,
-            cam.height,
+            camera.width,
+            camera.height,
             1.0,
             filters,
-            cam.center_local[:2],
-            float(cam.center_local[2] - truth.ground_elevation_m),
+            camera.center_local[:2],
+            float(camera.center_local[2] - truth.ground_elevation_m),
         )
         props = {
-            "image": cam.image,
+            "image": camera.image,
             "status": fp.status,
             "inlier_ratio": 1.0,
             "n_correspondences": 0,
@@ -168,12 +168,10 @@ def run_variant(
         pipeline.stage_ingest(work, sim_dir / "images", settings)
         pipeline.stage_detect(work, sim_dir / "images", settings, detections)
         statuses = true_footprints(work, sim_dir, settings)
-        work.invalidate("localize")  # footprints were rewritten outside the stage runner
-        from damagemap.evaluate import evaluate
-        from damagemap.localize import localize
-
-        localize(work, settings.localize)
-        evaluate(work, reference, boundary, settings.evaluate)
+        # Footprints were rewritten outside the stage runner: redo localize and evaluate
+        # (through the runner, which records them in report.json).
+        pipeline.stage_localize(work, settings, force=True)
+        pipeline.stage_evaluate(work, settings, reference, boundary, force=True)
         stages["footprint_status"] = statuses  # type: ignore[assignment]
     result = json.loads(work.evaluation_json.read_text())
     report = json.loads(work.report_json.read_text())
@@ -190,7 +188,8 @@ def pct(v: float | None) -> str:
     return "  n/a" if v is None else f"{100 * v:5.1f}"
 
 
-def print_table(results: dict[str, Any], detector: str) -> None:
+def print_table(results: dict[str, Any], detector: str, label_c: str) -> None:
+    """The three estimates per variant; ``label_c`` names (c) after the detector."""
     print(f"\nDetections: {detector}")
     print(
         f"{'georeference':<14}{'estimate':<22}{'precision':>10}{'recall':>8}{'IoU':>7}{'F1':>7}   size"
@@ -200,7 +199,7 @@ def print_table(results: dict[str, Any], detector: str) -> None:
         for key, label in (
             ("gps", "(a) GPS"),
             ("footprints", "(b) footprints"),
-            ("cam", "(c) SfM + CAM"),
+            ("cam", f"(c) {label_c}"),
         ):
             m = ev[key]
             size = f"{m['points']} pts" if key == "gps" else f"{m['area_km2']:.3f} km2"
@@ -209,7 +208,7 @@ def print_table(results: dict[str, Any], detector: str) -> None:
             )
         order = ev.get("paper_order_holds")
         print(
-            f"{'':<14}paper's order CAM > footprints > GPS: {'holds' if order else 'does NOT hold' if order is False else 'undefined'}"
+            f"{'':<14}paper's order (c) > footprints > GPS: {'holds' if order else 'does NOT hold' if order is False else 'undefined'}"
         )
     print(
         f"{'paper (EBR)':<14}{'(a) / (b) / (c)':<22}  {PAPER['gps']:.0%} / {PAPER['footprints']:.0%} / {PAPER['cam']:.0%} precision"
@@ -265,7 +264,10 @@ def main() -> None:
     # on the detections), the results are not.
     results_path = args.out / ("results_model.json" if args.model else "results.json")
     results_path.write_text(json.dumps(summary, indent=1))
-    print_table(results, detector)
+    from damagemap.localize import estimate_c_label
+
+    model = json.loads((Path(results[variants[0]]["out"]) / "detections.json").read_text())
+    print_table(results, detector, estimate_c_label(model.get("model")))
     for v, r in results.items():
         print(
             f"{v}: {r['seconds']} s, counts {json.dumps(r['counts'].get('georeference', r['stages'].get('footprint_status')))}"

@@ -7,13 +7,12 @@
 * :func:`outputs_snapshot` is what a user reads of a run, normalised (features sorted,
   coordinates rounded to 1e-6 m in the GeoPackage, ~1e-6 m in the WGS84 GeoJSON), so a
   resumed run can be compared with a clean one.
-* :func:`tree_digest` fingerprints an input folder (names + sha256) to prove nothing in it
-  changed.
+* :func:`tree_digest` (from ``helpers``) fingerprints an input folder (names + sha256) to
+  prove nothing in it changed.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -25,6 +24,8 @@ import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from helpers import tree_digest as tree_digest  # re-exported for the fuzz and fault tests
 
 TESTS = Path(__file__).resolve().parent
 SRC = TESTS.parent / "src"
@@ -264,28 +265,6 @@ def outputs_snapshot(out: Path) -> dict[str, Any]:
     snap["masks"] = sorted(p.name for p in work.masks_dir.glob("*.png"))
     snap["map.html"] = work.map_html.is_file()
     return snap
-
-
-def tree_digest(folder: Path) -> dict[str, str]:
-    """{relative path (bytes-safe): sha256 or link target} of everything under ``folder``."""
-    out: dict[str, str] = {}
-    for root, dirs, files in os.walk(os.fsencode(folder)):
-        for name in sorted(dirs + files):
-            full = os.path.join(root, name)
-            rel = os.fsdecode(os.path.relpath(full, os.fsencode(folder)))
-            if os.path.islink(full):
-                out[rel] = "link:" + os.fsdecode(os.readlink(full))
-            elif os.path.isfile(full):
-                try:
-                    with open(full, "rb") as fh:
-                        out[rel] = hashlib.sha256(fh.read()).hexdigest()
-                except PermissionError:
-                    out[rel] = "unreadable"
-            elif os.path.isdir(full):
-                out[rel] = "dir"
-            else:
-                out[rel] = "special"
-    return out
 
 
 def long_run() -> bool:

@@ -75,8 +75,13 @@ class SynthPhoto:
 
 
 def write_synthetic_run(
-    work: WorkDir, photos: list[SynthPhoto], extra_detections: list[dict[str, Any]] | None = None
+    work: WorkDir,
+    photos: list[SynthPhoto],
+    extra_detections: list[dict[str, Any]] | None = None,
+    model: dict[str, Any] | None = None,
 ) -> None:
+    """A run folder after ingest, georeference and detect; ``model`` is detections.json's
+    ``model`` (an imported detector's by default: no ``method``)."""
     fr = frame()
     feats = []
     for p in photos:
@@ -138,6 +143,5 @@ def write_synthetic_run(
             }
         )
     entries.extend(extra_detections or [])
-    work.write_json(
-        work.detections_json, {"model": {"name": "synthetic", "threshold": 0.5}, "images": entries}
-    )
+    model = model if model is not None else {"name": "synthetic", "threshold": 0.5}
+    work.write_json(work.detections_json, {"model": model, "images": entries})

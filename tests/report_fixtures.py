@@ -48,7 +48,7 @@ def _photo(path: Path, seed: int) -> None:
     Image.fromarray(arr).save(path, "JPEG", quality=85)
 
 
-def make_run(root: Path, evaluated: bool = True) -> WorkDir:
+def make_run(root: Path, evaluated: bool = True, method: str | None = None) -> WorkDir:
     """Write a finished run under ``root/out`` (photos in ``root/images``)."""
     images_dir = root / "images"
     work = WorkDir(root / "out")
@@ -123,7 +123,10 @@ def make_run(root: Path, evaluated: bool = True) -> WorkDir:
 
     write_geojson(work.images_geojson, image_feats)
     write_geojson(work.footprints_geojson, fp_feats)
-    work.write_json(work.detections_json, {"model": {"name": "fixture"}, "images": dets})
+    model: dict[str, Any] = (
+        {"name": "fixture"} if method is None else {"name": "fixture", "method": method}
+    )
+    work.write_json(work.detections_json, {"model": model, "images": dets})
 
     dmg = [
         feature(

@@ -7,47 +7,27 @@ test_evaluate.py (reference handling in the library) and test_run_resume.py (res
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import pyogrio
 import pytest
-from click.testing import CliRunner, Result
+from click.testing import Result
 
-from damagemap.cli import cli
 from damagemap.workdir import _tmp_beside
-from helpers import make_photo, truncate
+from helpers import (
+    assert_one_line_error,
+    invoke,
+    make_photo,
+    noise_photo,
+    tree_digest,
+    truncate,
+    write_polygon_geojson,
+)
 
 LAT, LON = 30.45, -91.19
 FAST = ["--set", "georeference.sift_max_image_size=400", "--set", "georeference.num_threads=2"]
-
-
-def invoke(*args: str | Path) -> Result:
-    return CliRunner().invoke(cli, [str(a) for a in args])
-
-
-def assert_one_line_error(result: Result, fragment: str) -> str:
-    assert result.exit_code == 2, result.output
-    assert "Traceback" not in result.output
-    assert not isinstance(result.exception, Exception) or isinstance(
-        result.exception, SystemExit
-    ), repr(result.exception)
-    errors = [line for line in result.stderr.splitlines() if line.startswith("damagemap: error:")]
-    assert len(errors) == 1, result.stderr
-    assert fragment in errors[0], errors[0]
-    return errors[0]
-
-
-def digest(root: Path) -> dict[str, str]:
-    """SHA-256 of every file under ``root`` (hidden ones too), by relative path."""
-    return {
-        p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(root.rglob("*"))
-        if p.is_file()
-    }
 
 
 def leftover_temporaries(root: Path) -> list[Path]:
@@ -59,13 +39,6 @@ def images_by_name(out: Path) -> dict[str, dict[str, object]]:
     return {f["properties"]["image"]: f["properties"] for f in features}
 
 
-def noise_photo(path: Path, lat: float | None, lon: float | None, seed: int) -> Path:
-    """A GPS-tagged photo of random texture: plenty of features, overlapping nothing."""
-    pixels = np.random.default_rng(seed).integers(0, 256, (240, 320, 3), dtype=np.uint8)
-    alt = 300.0 if lat is not None else None
-    return make_photo(path, lat, lon, alt, size=(320, 240), pixels=pixels, seed=seed)
-
-
 # -- folders with no usable photo -----------------------------------------------------------
 
 
@@ -74,7 +47,9 @@ def test_run_on_an_empty_folder(tmp_path: Path) -> None:
     (tmp_path / "empty" / "notes.txt").write_text("not a photo")
     result = invoke("run", tmp_path / "empty", "--out", tmp_path / "out")
     assert_one_line_error(result, "no photos")
-    assert digest(tmp_path / "empty") == {"notes.txt": digest(tmp_path / "empty")["notes.txt"]}
+    assert tree_digest(tmp_path / "empty") == {
+        "notes.txt": tree_digest(tmp_path / "empty")["notes.txt"]
+    }
 
 
 def test_run_on_only_corrupt_photos(tmp_path: Path) -> None:
@@ -82,7 +57,7 @@ def test_run_on_only_corrupt_photos(tmp_path: Path) -> None:
     folder.mkdir()
     (folder / "garbage.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a JPEG")
     truncate(make_photo(folder / "cut.jpg", LAT, LON, 300.0, size=(320, 240)), 0.5)
-    before = digest(folder)
+    before = tree_digest(folder)
     out = tmp_path / "out"
     result = invoke("run", folder, "--out", out)
     line = assert_one_line_error(result, "no usable photos")
@@ -93,7 +68,7 @@ def test_run_on_only_corrupt_photos(tmp_path: Path) -> None:
         "cut.jpg": "unreadable",
     }
     assert all(r["reason"] for r in recs.values())
-    assert digest(folder) == before
+    assert tree_digest(folder) == before
     assert not (out / ".stages" / "ingest.json").exists()  # a failed stage is not "done"
 
 
@@ -143,7 +118,7 @@ def mixed(tmp_path_factory: pytest.TempPathFactory) -> MixedRun:
         noise_photo(folder / f"n{i}.jpg", LAT + 0.01 * i, LON, seed=i)
     truncate(noise_photo(folder / "corrupt.jpg", LAT, LON + 0.01, seed=10), 0.4)
     noise_photo(folder / "nogps.jpg", None, None, seed=11)
-    before = digest(folder)
+    before = tree_digest(folder)
     out = root / "out"
     return MixedRun(folder, out, before, invoke(*FAST, "run", folder, "--out", out))
 
@@ -190,31 +165,13 @@ def test_photos_that_overlap_nothing_are_recorded(mixed: MixedRun) -> None:
 
 def test_mixed_run_never_touches_the_photo_folder(mixed: MixedRun) -> None:
     assert mixed.result.exit_code == 0, mixed.result.output
-    assert digest(mixed.folder) == mixed.before
+    assert tree_digest(mixed.folder) == mixed.before
     assert leftover_temporaries(mixed.out) == []
 
 
 def test_references_for_a_run_without_footprints(mixed: MixedRun, tmp_path: Path) -> None:
-    ref = tmp_path / "ref.geojson"
-    ref.write_text(
-        json.dumps(
-            {
-                "type": "FeatureCollection",
-                "features": [
-                    {
-                        "type": "Feature",
-                        "properties": {},
-                        "geometry": {
-                            "type": "Polygon",
-                            "coordinates": [
-                                [[LON, LAT], [LON + 0.01, LAT], [LON, LAT + 0.01], [LON, LAT]]
-                            ],
-                        },
-                    }
-                ],
-            }
-        )
-    )
+    ring = [[LON, LAT], [LON + 0.01, LAT], [LON, LAT + 0.01], [LON, LAT]]
+    ref = write_polygon_geojson(tmp_path / "ref.geojson", ring)
     result = invoke("evaluate", mixed.out, "--reference", ref)
     assert result.exit_code == 0, result.output
     doc = json.loads((mixed.out / "evaluation.json").read_text())
@@ -237,9 +194,9 @@ def test_non_vector_reference(
 ) -> None:
     ref = tmp_path / ("ref.jpg" if content.startswith(b"\xff") else "ref.csv")
     ref.write_bytes(content)
-    before = digest(mixed.out)
+    before = tree_digest(mixed.out)
     assert_one_line_error(invoke("evaluate", mixed.out, "--reference", ref), fragment)
-    after = digest(mixed.out)
+    after = tree_digest(mixed.out)
     # No output is replaced or half written, and the refused reference is not recorded as
     # this run's (only the finished-evaluation marker may go: that stage is not done).
     changed = {k for k in set(before) | set(after) if before.get(k) != after.get(k)}
@@ -370,9 +327,9 @@ def test_evaluate_on_a_folder_that_never_ran(tmp_path: Path) -> None:
     # The photo folder given by mistake as OUT: refused, untouched.
     photos = tmp_path / "photos"
     noise_photo(photos / "n0.jpg", LAT, LON, seed=0)
-    before = digest(photos)
+    before = tree_digest(photos)
     assert_one_line_error(invoke("evaluate", photos, "--reference", ref), "damagemap run")
-    assert digest(photos) == before
+    assert tree_digest(photos) == before
 
 
 def test_interrupted_run_leaves_no_half_written_file(

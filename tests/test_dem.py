@@ -21,8 +21,7 @@ from damagemap.errors import InputError
 from damagemap.geo import LocalFrame
 from damagemap.localize import project_dem
 from damagemap.simulate import FlightSpec, load_truth, simulate_flight
-from helpers import FAST_SFM, SMALL_FLIGHT, make_photo
-from test_end_to_end import truth_detections
+from helpers import FAST_SFM, SMALL_FLIGHT, make_photo, truth_detections
 
 UTM = 32615  # Zone 15N, as the simulator's default flight.
 
@@ -121,13 +120,18 @@ def test_tie_to_dem_recovers_tilt_and_offset_despite_outliers(tmp_path: Path) ->
     px, py = rng.uniform(50, 950, 3000), rng.uniform(1050, 1950, 3000)
     # A model tilted by gradient (0.05, -0.02) about (500, 1500) and 12 m too high; 10 % roofs.
     z = dem.sample(px, py) + 0.05 * (px - 500) - 0.02 * (py - 1500) + 12.0
-    z[:300] += rng.uniform(3, 15, 300)
+    roofs = 300
+    z[:roofs] += rng.uniform(3, 15, roofs)
     tie = tie_to_dem(dem, np.column_stack([px, py, z]))
     assert tie.gradient == (pytest.approx(0.05, abs=1e-3), pytest.approx(-0.02, abs=1e-3))
     assert tie.offset == pytest.approx(
         12.0 + 0.05 * (tie.centre[0] - 500) - 0.02 * (tie.centre[1] - 1500), abs=0.05
     )
-    assert tie.rms < 0.1 and tie.inliers >= 2650
+    # Derived, not tuned: the other points lie exactly on the tilted plane (residual 0, so the
+    # robust sigma is 0 and the cut-off is its 1 m floor) and every roof is >= 3 m above it.
+    assert tie.points == len(px)
+    assert tie.inliers == len(px) - roofs
+    assert tie.rms < 1e-6
 
 
 # -- ray casting ----------------------------------------------------------------------------

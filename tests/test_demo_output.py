@@ -52,3 +52,21 @@ def test_demo_gis_outputs_open(run_dir: Path) -> None:
     damage = json.loads((run_dir / "damage.geojson").read_text(encoding="utf-8"))
     assert damage["type"] == "FeatureCollection" and damage["features"]
     assert all(f["geometry"] for f in damage["features"]), "a damage feature without geometry"
+
+
+def test_demo_pixel_estimate_shows_the_papers_point(run_dir: Path) -> None:
+    """Issue 11 item 6: the pixel estimate (c) reaches >= 85 % precision at >= 60 % recall
+    and is more precise than both other estimates; with the segmenter (the default) the
+    paper's SfM + CAM estimate is reported beside it."""
+    evaluation = json.loads((run_dir / "evaluation.json").read_text(encoding="utf-8"))
+    summary = json.loads((run_dir.parent / "demo.json").read_text(encoding="utf-8"))
+    c = evaluation["cam"]
+    assert c["precision"] >= 0.85 and c["recall"] >= 0.60, c
+    for other in ("gps", "footprints"):
+        assert c["precision"] > evaluation[other]["precision"], (other, evaluation[other], c)
+    if summary["method"] == "segment":
+        paper = summary["cam_estimate"]
+        assert 0.0 <= paper["precision"] <= 1.0 and 0.0 <= paper["recall"] <= 1.0, paper
+        detections = json.loads((run_dir / "detections.json").read_text(encoding="utf-8"))
+        used = detections["model"]["pixel_threshold"]
+        assert used == summary["pixel_threshold"]["pixel_threshold"], "not the demo's threshold"

@@ -334,3 +334,173 @@ def test_detect_cli_refuses_a_broken_model_with_one_line(tmp_path: Path, model_p
         cli, ["detect", str(photos), "--out", str(tmp_path / "o2"), "--model", str(dst)]
     )
     assert result.exit_code == 2 and "m.json" in result.output and "Traceback" not in result.output
+
+
+# -- inference runtimes: torch fp32 / channels-last / bf16 and ONNX Runtime --------------------
+
+
+@pytest.fixture(scope="module")
+def seg_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from damagemap.classify.segment import FloodSegmenter
+
+    torch.manual_seed(0)
+    model = FloodSegmenter("efficientnet_lite0").eval()
+    with torch.no_grad():  # a pixel logit that is positive on part of any photo
+        model.cls_low.weight.normal_(0, 2.0)
+    meta = ModelMeta(
+        "efficientnet_lite0",
+        ["not_flooded", "flooded"],
+        1,
+        64,
+        [0.5] * 3,
+        [0.5] * 3,
+        threshold=0.0,
+        method="segment",
+        pixel_threshold=0.5,
+        decoder="lraspp",
+    )
+    return save_model(model, meta, tmp_path_factory.mktemp("seg") / "seg.safetensors")
+
+
+def _detections(tmp_path: Path, name: str, settings: DetectSettings) -> dict[str, object]:
+    work, photos = make_run(tmp_path / name)
+    detect.detect(work, photos, settings)
+    data: dict[str, object] = json.loads(work.detections_json.read_text())
+    return data
+
+
+def _masks_iou(a: dict[str, object], b: dict[str, object]) -> list[float]:
+    out = []
+    for ea, eb in zip(a["images"], b["images"], strict=True):  # type: ignore[call-overload]
+        w, h = ea["width"], ea["height"]
+        ma = camlib.polygons_to_mask(ea["polygons"], w, h) > 0
+        mb = camlib.polygons_to_mask(eb["polygons"], w, h) > 0
+        union = np.logical_or(ma, mb).sum()
+        out.append(1.0 if union == 0 else float(np.logical_and(ma, mb).sum() / union))
+    return out
+
+
+RUNTIMES = [
+    {"runtime": "torch", "channels_last": True},
+    {"runtime": "onnxruntime"},  # a runtime dependency: never skipped
+]
+
+
+@pytest.mark.parametrize("variant", RUNTIMES)
+@pytest.mark.parametrize("method", ["cam", "segment"])
+def test_runtimes_match_torch_fp32_and_are_recorded(
+    tmp_path: Path,
+    model_path: Path,
+    seg_model_path: Path,
+    method: str,
+    variant: dict[str, object],
+) -> None:
+    common = {
+        "model": str(model_path if method == "cam" else seg_model_path),
+        "long_side": 64,
+        "threshold": 0.0,
+        "min_polygon_area_fraction": 0.0,
+        "write_overlays": False,
+        "num_threads": 1,
+    }
+    ref = _detections(
+        tmp_path, "ref", DetectSettings(**common, runtime="torch", channels_last=False)
+    )
+    got = _detections(tmp_path, "got", DetectSettings(**common, **variant))  # type: ignore[arg-type]
+    model = got["model"]
+    assert isinstance(model, dict) and ref["model"]["runtime"].startswith("torch ")  # type: ignore[index]
+    assert model["runtime"].startswith(f"{variant['runtime']} ") and model["precision"] == "fp32"
+    assert model["channels_last"] is (variant["runtime"] == "torch")
+    probs = [
+        (ea["probability"], eb["probability"])
+        for ea, eb in zip(ref["images"], got["images"], strict=True)  # type: ignore[call-overload]
+    ]
+    assert all(abs(pa - pb) <= 1e-5 for pa, pb in probs)
+    for ea, eb in zip(ref["images"], got["images"], strict=True):  # type: ignore[call-overload]
+        # What the mask is cut from: the CAM's logit (its mean + bias), the flooded share.
+        key = "logit" if method == "cam" else "flood_fraction"
+        assert abs(ea[key] - eb[key]) <= 1e-4
+    if method == "segment":
+        assert any(e["polygons"] for e in ref["images"])  # type: ignore[attr-defined]
+    assert min(_masks_iou(ref, got)) >= 0.99
+
+
+@pytest.mark.skipif(not detect.onnxruntime_available(), reason="onnxruntime/onnx not importable")
+def test_onnxruntime_cam_variants_match_torch(tmp_path: Path, model_path: Path) -> None:
+    """Multi-scale (float input graphs), flip and output stride 16 through ONNX Runtime."""
+    common = {
+        "model": str(model_path),
+        "long_side": 64,
+        "threshold": 0.0,
+        "min_polygon_area_fraction": 0.0,
+        "write_overlays": False,
+        "num_threads": 1,
+        "cam_scales": [0.75, 1.0],
+        "cam_flip": True,
+        "cam_output_stride": 16,
+    }
+    ref = _detections(tmp_path, "ref", DetectSettings(**common, runtime="torch"))  # type: ignore[arg-type]
+    got = _detections(tmp_path, "got", DetectSettings(**common, runtime="onnxruntime"))  # type: ignore[arg-type]
+    for ea, eb in zip(ref["images"], got["images"], strict=True):  # type: ignore[call-overload]
+        assert abs(ea["probability"] - eb["probability"]) <= 1e-5
+        assert ea["cam_grid"] == eb["cam_grid"]
+    assert min(_masks_iou(ref, got)) >= 0.99
+
+
+def test_bf16_autocast_runs_on_torch_and_is_recorded(tmp_path: Path, model_path: Path) -> None:
+    settings = DetectSettings(
+        model=str(model_path), long_side=64, write_overlays=False, precision="bf16", num_threads=1
+    )
+    data = _detections(tmp_path, "bf16", settings)
+    model = data["model"]
+    assert isinstance(model, dict)
+    # runtime auto: bf16 autocast is torch's, whatever is installed.
+    assert model["runtime"].startswith("torch ") and model["precision"] == "bf16"
+    ref = _detections(
+        tmp_path, "fp32", DetectSettings(model=str(model_path), long_side=64, runtime="torch")
+    )
+    for ea, eb in zip(ref["images"], data["images"], strict=True):  # type: ignore[call-overload]
+        assert abs(ea["probability"] - eb["probability"]) < 0.05
+
+
+def test_runtime_settings_are_checked(monkeypatch: pytest.MonkeyPatch) -> None:
+    from damagemap.errors import ConfigError
+
+    for bad in ({"runtime": "tensorrt"}, {"precision": "fp16"}, {"channels_last": "yes"}):
+        with pytest.raises(ConfigError):
+            DetectSettings(**bad)  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="bf16 needs detect.runtime = torch"):
+        DetectSettings(runtime="onnxruntime", precision="bf16")
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(detect, "onnxruntime_available", lambda: False)
+    assert detect.resolve_runtime(DetectSettings(), cpu) == "torch"
+    with pytest.raises(ConfigError, match="needs the onnxruntime and onnx packages"):
+        detect.resolve_runtime(DetectSettings(runtime="onnxruntime"), cpu)
+    monkeypatch.setattr(detect, "onnxruntime_available", lambda: True)
+    assert detect.resolve_runtime(DetectSettings(), cpu) == "onnxruntime"
+    assert detect.resolve_runtime(DetectSettings(precision="bf16"), cpu) == "torch"
+    assert detect.resolve_runtime(DetectSettings(), torch.device("cuda")) == "torch"
+
+
+@pytest.mark.skipif(not detect.onnxruntime_available(), reason="onnxruntime/onnx not importable")
+def test_failed_onnx_export_falls_back_to_torch_in_auto_only(
+    tmp_path: Path, model_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from damagemap.errors import ConfigError
+
+    def broken(self: object, x: object) -> None:
+        raise RuntimeError("unsupported operator aten::frobnicate\nmore lines")
+
+    monkeypatch.setattr(detect.OnnxNetwork, "_export", broken)
+    common = {"model": str(model_path), "long_side": 64, "write_overlays": False}
+    data = _detections(tmp_path, "auto", DetectSettings(**common))  # type: ignore[arg-type]
+    model = data["model"]
+    assert isinstance(model, dict) and model["runtime"].startswith("torch ")
+    assert model["onnx_export_error"] == "RuntimeError: unsupported operator aten::frobnicate"
+    ref = _detections(tmp_path, "torch", DetectSettings(**common, runtime="torch"))  # type: ignore[arg-type]
+    assert [e["probability"] for e in data["images"]] == [  # type: ignore[attr-defined]
+        e["probability"]
+        for e in ref["images"]  # type: ignore[attr-defined]
+    ]
+    with pytest.raises(ConfigError, match="exporting the network failed"):
+        _detections(tmp_path, "explicit", DetectSettings(**common, runtime="onnxruntime"))  # type: ignore[arg-type]

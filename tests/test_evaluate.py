@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sqlite3
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +12,8 @@ import pytest
 import shapely
 from shapely.geometry import Polygon, box
 
-from damagemap.config import EvaluateSettings, LocalizeSettings
+from damagemap import pipeline
+from damagemap.config import EvaluateSettings, LocalizeSettings, Settings
 from damagemap.errors import InputError
 from damagemap.evaluate import area_metrics, evaluate, point_metrics
 from damagemap.geo import feature, transform_geometry, write_geojson
@@ -55,12 +57,12 @@ def evaluated(tmp_path_factory: pytest.TempPathFactory) -> tuple[WorkDir, dict, 
     root = tmp_path_factory.mktemp("evaluate")
     work = WorkDir(root / "out")
     write_synthetic_run(work, _photos())
-    localize(work, LocalizeSettings())
     ref = root / "ref.geojson"
     write_geojson(ref, [feature(frame().geometry_to_wgs84(_reference_local()), {})])
-    summary = evaluate(
-        work, ref, None, EvaluateSettings(grid_area_km2=[1.0, 5.0], grid_aspect=[2.0, 4.0])
-    )
+    # Through the stage runner, which records both stages in report.json.
+    settings = Settings(evaluate=EvaluateSettings(grid_area_km2=[1.0, 5.0], grid_aspect=[2.0, 4.0]))
+    pipeline.stage_localize(work, settings)
+    summary = pipeline.stage_evaluate(work, settings, ref).summary
     return work, summary, json.loads(work.evaluation_json.read_text())
 
 
@@ -96,10 +98,43 @@ def test_schema_and_markdown(evaluated: tuple[WorkDir, dict, dict]) -> None:
     assert {"grid", "settings", "reference"} <= set(result)
     assert set(result["cam"]["votes"]) == {"2", "3"}
     md = work.evaluation_md.read_text()
-    assert "| (c) SfM + CAM |" in md and "Precision grid" in md
+    # The synthetic detections carry no detector method: an imported detections file.
+    assert "| (c) SfM + detections |" in md and "Precision grid: SfM + detections" in md
     assert (work.figures_dir / "closeup.png").stat().st_size > 1000
     report = json.loads(work.report_json.read_text())
     assert report["evaluation"]["cam_precision"] == result["cam"]["precision"]
+
+
+@pytest.mark.parametrize(
+    ("method", "label", "short"),
+    [("segment", "SfM + segment", "segment"), ("cam", "SfM + CAM", "CAM")],
+)
+def test_estimate_c_is_named_after_the_detector(
+    tmp_path: Path, method: str, label: str, short: str
+) -> None:
+    """evaluation.md and the GPKG name estimate (c) after detections.json's model.method;
+    evaluation.json keeps the key ``cam`` (file contract)."""
+    work = WorkDir(tmp_path / "out")
+    write_synthetic_run(work, _photos(), model={"name": "m", "method": method, "threshold": 0.5})
+    ref = tmp_path / "ref.geojson"
+    write_geojson(ref, [feature(frame().geometry_to_wgs84(_reference_local()), {})])
+    settings = Settings(evaluate=EvaluateSettings(grid_area_km2=[1.0], grid_aspect=[2.0]))
+    pipeline.stage_localize(work, settings)
+    pipeline.stage_evaluate(work, settings, ref)
+    md = work.evaluation_md.read_text()
+    assert f"| (c) {label} |" in md and f"## Precision grid: {label}" in md
+    assert f"| 2 | {short} |" in md and f"Paper's order ({short} > footprints > GPS" in md
+    other = {"SfM + CAM", "SfM + segment", "SfM + detections"} - {label}
+    assert not any(o in md for o in other)
+    result = json.loads(work.evaluation_json.read_text())
+    assert {"gps", "footprints", "cam"} <= set(result)
+    con = sqlite3.connect(work.gpkg)
+    try:
+        descriptions = dict(con.execute("SELECT table_name, description FROM gpkg_contents"))
+    finally:
+        con.close()
+    assert descriptions["damage"].startswith(f"Estimate (c) {label}: ")
+    assert descriptions["damage_votes_ge_2"].startswith(f"Estimate (c) {label}: the ground")
 
 
 def test_grid_readmits_filtered_photos(evaluated: tuple[WorkDir, dict, dict]) -> None:
@@ -252,6 +287,6 @@ def test_relocalize_removes_the_stale_evaluation(evaluated: tuple[WorkDir, dict,
     # Runs last in this module: it changes the shared run.
     work, _, _ = evaluated
     assert work.evaluation_json.exists()
-    localize(work, LocalizeSettings(clip_to_footprint=False))
+    pipeline.stage_localize(work, Settings(localize=LocalizeSettings(clip_to_footprint=False)))
     assert not work.evaluation_json.exists() and not work.evaluation_md.exists()
     assert "evaluation" not in json.loads(work.report_json.read_text())

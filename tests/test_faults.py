@@ -32,7 +32,7 @@ import pytest
 from click.testing import CliRunner
 from shapely.geometry import box
 
-from conftest import BATON_ROUGE
+from conftest import BATON_ROUGE, SmallFlight
 from damagemap import workdir as workdir_module
 from damagemap.cli import cli
 from damagemap.geo import feature, write_geojson
@@ -208,15 +208,31 @@ def test_sigkill_at_many_points_then_rerun_equals_clean_run(
     inputs: dict[str, Path], clean: dict[str, Any], tmp_path: Path
 ) -> None:
     """Two seeded kill points per stage (six under HYPOTHESIS_PROFILE=long), each on a fresh
-    OUT, and two kills in a row before resuming."""
-    for n, (stage, index) in enumerate(kill_points(clean["counts"], 6 if long_run() else 2)):
-        _kill_and_resume(stage, index, inputs, clean, tmp_path / f"out{n}")
-    out = tmp_path / "twice"
-    for stage, index in (("detect", 1), ("localize", 2)):
-        proc = run_cli(run_args(inputs, out), nadir=True, env={KILL_ENV: f"{stage}:{index}"})
-        assert proc.returncode == -signal.SIGKILL
-    assert assert_clean_exit(run_cli(run_args(inputs, out), nadir=True)) == 0
-    assert outputs_snapshot(out) == clean["snapshot"]
+    OUT, and two kills in a row before resuming.
+
+    The cases are independent (own OUT, the photos only read), so they run two at a time: each
+    is a chain of subprocesses, and a second core halves the wall time of the longest test of
+    the suite. Every case still runs; the first failure is raised as it was.
+    """
+    from concurrent.futures import ThreadPoolExecutor
+
+    def twice() -> None:
+        out = tmp_path / "twice"
+        for stage, index in (("detect", 1), ("localize", 2)):
+            proc = run_cli(run_args(inputs, out), nadir=True, env={KILL_ENV: f"{stage}:{index}"})
+            assert proc.returncode == -signal.SIGKILL
+        assert assert_clean_exit(run_cli(run_args(inputs, out), nadir=True)) == 0
+        assert outputs_snapshot(out) == clean["snapshot"]
+
+    points = kill_points(clean["counts"], 6 if long_run() else 2)
+    with ThreadPoolExecutor(max_workers=min(2, os.cpu_count() or 1)) as pool:
+        cases = [
+            pool.submit(_kill_and_resume, stage, index, inputs, clean, tmp_path / f"out{n}")
+            for n, (stage, index) in enumerate(points)
+        ]
+        cases.append(pool.submit(twice))
+        for case in cases:
+            case.result()
 
 
 @pytest.mark.slow
@@ -241,19 +257,15 @@ def test_sigkill_at_a_random_time_then_rerun_equals_clean_run(
 
 
 @pytest.mark.slow
-def test_sigkill_during_real_sfm_then_rerun_completes(tmp_path: Path) -> None:
-    """Real pycolmap SfM on a small simulated flight: killed mid-georeference, resumed."""
-    from damagemap.simulate import FlightSpec, simulate_flight
-    from helpers import FAST_SFM, SMALL_FLIGHT
-    from test_end_to_end import truth_detections
-
-    sim = tmp_path / "sim"
-    simulate_flight(sim, FlightSpec(**SMALL_FLIGHT))  # type: ignore[arg-type]
-    det = tmp_path / "det.json"
-    truth_detections(sim, det)
-    photos = tree_digest(sim / "images")
+def test_sigkill_during_real_sfm_then_rerun_completes(
+    small_flight: SmallFlight, tmp_path: Path
+) -> None:
+    """Real pycolmap SfM on the suite's small simulated flight (its photos only read; a new
+    OUT): killed mid-georeference, resumed."""
+    sim = small_flight.sim
+    photos = small_flight.photos
     out = tmp_path / "out"
-    args = [*FAST_SFM, "-q", "run", sim / "images", "--out", out, "--detections", det]
+    args = ["-q", *small_flight.run_args(out)]
     # Killed at georeference's first and (resuming) its third write: after SfM's features,
     # matches and models, while its cache and outputs are being written.
     for index in (0, 2):

@@ -50,7 +50,7 @@ from fuzz_helpers import (  # noqa: E402
     invoke_in_process,
     run_cli,
 )
-from helpers import make_photo  # noqa: E402
+from helpers import make_photo, write_polygon_geojson  # noqa: E402
 
 SIZE = (64, 48)
 NAMES = [f"IMG_{i:04d}.jpg" for i in range(3)]
@@ -873,26 +873,8 @@ def _reference_case(name: str, folder: Path) -> Path:
         path = folder / "refs"
         path.mkdir()
     elif name == "huge-coords":
-        path = folder / "huge.geojson"
-        path.write_text(
-            json.dumps(
-                {
-                    "type": "FeatureCollection",
-                    "features": [
-                        {
-                            "type": "Feature",
-                            "properties": {},
-                            "geometry": {
-                                "type": "Polygon",
-                                "coordinates": [
-                                    [[1e308, 1e308], [-1e308, 1e308], [0, -1e308], [1e308, 1e308]]
-                                ],
-                            },
-                        }
-                    ],
-                }
-            )
-        )
+        ring = [[1e308, 1e308], [-1e308, 1e308], [0, -1e308], [1e308, 1e308]]
+        path = write_polygon_geojson(folder / "huge.geojson", ring)
     else:
         raise AssertionError(name)
     return path

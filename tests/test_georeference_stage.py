@@ -12,14 +12,15 @@ import numpy as np
 import pytest
 from shapely.geometry import Point, shape
 
+from conftest import SmallRun
 from damagemap.config import GeoreferenceSettings
 from damagemap.geo import feature, read_geojson, write_geojson
 from damagemap.georeference import georeference
 from damagemap.ingest import PhotoRecord
 from damagemap.workdir import WorkDir
+from helpers import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-SENECA = DATA / "seneca" / "images"
+SENECA = SHARED_DATA / "seneca" / "images"
 
 FAST = {"num_threads": 2}
 
@@ -280,22 +281,15 @@ def test_failing_mapper_is_recorded_not_cached_and_retried(tmp_path, monkeypatch
     assert len(levels(work)["cache"]) == 1
 
 
-def test_report_json_gets_georeference_substep_timings(tmp_path):
-    from damagemap.localize import write_report_json
-    from damagemap.pipeline import stage_georeference
-
-    images = tmp_path / "images"
-    names = overlapping_photos(images, 4)
-    work = WorkDir(tmp_path / "out")
-    write_records(work, [record(n, 41.0 + i * 0.0003, -83.3) for i, n in enumerate(names)])
-    from damagemap.config import Settings
-
-    settings = Settings.load(overrides={f"georeference.{k}": v for k, v in FAST.items()})
-    result = stage_georeference(work, images, settings)
-    report = write_report_json(work)
+def test_report_json_gets_georeference_substep_timings(small_run: SmallRun) -> None:
+    # The suite's shared real run: its report.json, marker and georeference.json agree.
+    work = WorkDir(small_run.out, create=False)
+    report = json.loads(work.report_json.read_text())
+    marker = work.marker("georeference")
+    assert marker is not None
     sub = report["substeps_s"]["georeference"]
     assert set(sub) == {"extract", "match", "map", "register"}
-    assert sub == result.summary["timings"]
+    assert sub == marker["summary"]["timings"]
     doc = json.loads(work.georeference_json.read_text())
     assert {k: {"wall_s": v["wall_s"], "cpu_s": v["cpu_s"]} for k, v in sub.items()} == {
         k: {"wall_s": v["wall_s"], "cpu_s": v["cpu_s"]} for k, v in doc["timings"].items()

@@ -10,6 +10,7 @@ import pytest
 from shapely.geometry import shape
 
 from damagemap.config import GeoreferenceSettings, Settings
+from damagemap.errors import ConfigError
 from damagemap.geo import LocalFrame, read_geojson
 from damagemap.georeference import georeference
 from damagemap.georeference.tiles import centrality, partition
@@ -135,3 +136,34 @@ def test_tiled_sfm_on_a_simulated_flight(tmp_path):
     again = georeference(work, sim / "images", base.georeference)
     assert again["sfm_cached"] and again["timings"]["map"]["cached"]
     assert again["registered"] == summary["registered"]
+
+
+def test_simulated_sorties_fly_one_area_hours_apart_and_share_tiles():
+    """``FlightSpec.sorties``: each sortie flies its own lines over the same area, later;
+    the spatial cut puts photos of several sorties in one tile (what links them)."""
+    from damagemap.geo import utm_epsg
+    from damagemap.simulate.flight import plan_flight
+
+    spec = FlightSpec(images=400, lines=2, sorties=4, sortie_offset_m=150.0, seed=2)
+    frame = LocalFrame(utm_epsg(spec.lon, spec.lat))
+    photos = plan_flight(spec, frame)
+    assert [sum(p.sortie == k for p in photos) for k in range(4)] == [100] * 4
+    assert sorted({p.line for p in photos}) == list(range(8))
+    for k in range(3):
+        end = max(p.time for p in photos if p.sortie == k)
+        start = min(p.time for p in photos if p.sortie == k + 1)
+        assert (start - end).total_seconds() >= spec.sortie_gap_s
+    # Same area: the sorties' tracks (each ~3.4 km long) are centred within a few hundred
+    # metres of each other (offsets of 150 m plus the heading wander of each line).
+    xy = np.array([p.camera.C[:2] for p in photos])
+    sortie = np.array([p.sortie for p in photos])
+    centres = np.array([xy[sortie == k].mean(axis=0) for k in range(4)])
+    assert np.ptp(xy, axis=0).max() > 3000
+    assert np.linalg.norm(centres - centres.mean(axis=0), axis=1).max() < 600
+    tiles = partition(xy, 100, 0.25)
+    assert len(tiles) == 4 and all(len({sortie[i] for i in t.core}) >= 2 for t in tiles)
+    # One sortie: the flight planned before sorties existed (same draws, same photos).
+    one = plan_flight(FlightSpec(images=40, lines=2, seed=2), frame)
+    assert {p.sortie for p in one} == {0}
+    with pytest.raises(ConfigError):
+        FlightSpec(images=10, lines=3, sorties=4)

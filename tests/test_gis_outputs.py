@@ -14,7 +14,7 @@ from shapely.geometry import Polygon, box
 from damagemap.config import LocalizeSettings, Settings
 from damagemap.errors import ConfigError
 from damagemap.gis import read_vector
-from damagemap.localize import M2_PER_ACRE, clean_pieces, localize, overlay
+from damagemap.localize import M2_PER_ACRE, clean_pieces, localize, partition
 from damagemap.styles import STATUS_CLASSES
 from damagemap.workdir import WorkDir
 from localize_fixtures import SynthPhoto, write_synthetic_run
@@ -76,16 +76,16 @@ def test_tiny_pieces_touching_only_each_other_are_merged_then_dropped() -> None:
     assert list(out) == [((0,), 1)] and out[((0,), 1)].area == pytest.approx(10000.0)
 
 
-def test_overlay_regions_and_parts_respect_the_minimum_area() -> None:
+def test_partition_regions_and_parts_respect_the_minimum_area() -> None:
     sources = [box(0, 0, 100, 100), box(99.9, 0, 200, 100.05)]  # thin overlap slivers
-    regions = overlay(sources, min_area=25.0)
+    regions = partition(sources, min_area=25.0)
     assert regions and all(r.geometry.is_valid for r in regions)
     for r in regions:
         assert all(p.area >= 25.0 for p in shapely.get_parts(r.geometry))
     total = sum(r.geometry.area for r in regions)
     assert total == pytest.approx(shapely.union_all(sources).area, rel=1e-6)
     # With 0 every face of the arrangement stays (the slivers included).
-    assert len(overlay(sources, min_area=0.0)) > len(regions)
+    assert len(partition(sources, min_area=0.0)) > len(regions)
 
 
 def test_damage_layers_are_clean_with_three_area_units(run: tuple[WorkDir, dict]) -> None:

@@ -611,10 +611,7 @@ GOOD = [(1, 2, 2, b"N\0"), dms_entry(2, 30.5), (3, 2, 2, b"W\0"), dms_entry(4, 9
 
 
 def write_with_exif(path: Path, blob: bytes, fmt: str = "JPEG") -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    pixels = np.random.default_rng(len(blob)).integers(0, 255, (24, 32, 3), dtype=np.uint8)
-    Image.fromarray(pixels).save(path, fmt, exif=blob)
-    return path
+    return make_photo(path, size=(32, 24), seed=len(blob), fmt=fmt, exif=blob)
 
 
 @pytest.mark.parametrize(

@@ -10,15 +10,16 @@ import pytest
 import shapely
 from shapely.geometry import Polygon, box
 
-from damagemap.config import LocalizeSettings
+from damagemap import pipeline
+from damagemap.config import LocalizeSettings, Settings
 from damagemap.errors import InputError
 from damagemap.gis import read_vector
 from damagemap.localize import (
     PhotoInput,
-    apply_homography,
     localize,
-    overlay,
+    partition,
     project_cam_damage,
+    project_homography,
 )
 from damagemap.workdir import WorkDir
 from localize_fixtures import WIDTH, SynthPhoto, frame, origin, write_synthetic_run
@@ -55,12 +56,17 @@ def _photos() -> list[SynthPhoto]:
     ]
 
 
+def _localize_stage(work: WorkDir, settings: LocalizeSettings) -> dict:
+    """localize through the stage runner, which also records it in report.json."""
+    return pipeline.stage_localize(work, Settings(localize=settings), force=True).summary
+
+
 @pytest.fixture(scope="module")
 def run(tmp_path_factory: pytest.TempPathFactory) -> tuple[WorkDir, dict]:
     """One localize run shared by the read-only tests of this module."""
     work = WorkDir(tmp_path_factory.mktemp("localize") / "out")
     write_synthetic_run(work, _photos())
-    summary = localize(work, LocalizeSettings(formats=["gpkg", "gdb"]))
+    summary = _localize_stage(work, LocalizeSettings(formats=["gpkg", "gdb"]))
     return work, summary
 
 
@@ -165,7 +171,7 @@ def test_ignored_entries_are_not_counted_as_photos(tmp_path) -> None:
     work = WorkDir(tmp_path / "out")
     write_synthetic_run(work, _photos())
     _add_entries(work, NOT_PHOTOS)
-    summary = localize(work, LocalizeSettings())
+    summary = _localize_stage(work, LocalizeSettings())
     assert summary["photos"] == 6 and summary["ignored"] == 2 and summary["usable"] == 5
     report = json.loads(work.report_json.read_text())
     assert report["counts"]["ingest"] == {"ignored": 2, "ok": 5, "unreadable": 1, "photos": 6}
@@ -174,6 +180,24 @@ def test_ignored_entries_are_not_counted_as_photos(tmp_path) -> None:
     # The estimates are those of the five photos alone.
     points = _features(work.damage_points_geojson)
     assert sorted(p["properties"]["image"] for p in points) == ["a.jpg", "b.jpg", "c.jpg", "e.jpg"]
+
+
+def test_report_json_has_one_writer_the_stage_runner(tmp_path) -> None:
+    """localize() writes its outputs only; the stage runner records it in report.json
+    (with each photo's problems), once every output is written."""
+    work = WorkDir(tmp_path / "out")
+    write_synthetic_run(
+        work, _photos(), extra_detections=[{"image": "a.jpg", "probability": "high"}]
+    )
+    localize(work, LocalizeSettings())
+    assert work.gpkg.exists() and not work.report_json.exists()
+    summary = _localize_stage(work, LocalizeSettings())
+    report = json.loads(work.report_json.read_text())
+    assert {k: v for k, v in report["localize"].items() if k != "problems"} == summary
+    assert report["localize"]["problems"] == {
+        "a.jpg": ["detection has neither is_damage nor probability"]
+    }
+    assert report["timings_s"]["localize"] == work.marker("localize")["summary"]["seconds"]
 
 
 def test_rerun_is_byte_identical(run: tuple[WorkDir, dict]) -> None:
@@ -196,19 +220,19 @@ def test_horizon_crossing_photo_is_cut_at_the_horizon() -> None:
     ground = project_cam_damage(photo, clip_to_footprint=False)
     assert not ground.is_empty and ground.is_valid
     # Only the pixels on the ground side (y > 600 where w = y/600 - 1 > 0) are kept.
-    visible = apply_homography(h, box(0, 601, 1000, 750))
+    visible = project_homography(h, box(0, 601, 1000, 750))
     assert ground.contains(visible.buffer(-1e-3))
     assert np.all(np.isfinite(shapely.get_coordinates(ground)))
 
 
-def test_overlay_partition_counts() -> None:
+def test_partition_counts() -> None:
     a, b = box(0, 0, 10, 10), box(5, 0, 15, 10)
-    regions = overlay([a, b], context=[box(0, 0, 20, 10)])
+    regions = partition([a, b], context=[box(0, 0, 20, 10)])
     by_votes = {len(r.sources): r.geometry.area for r in regions if len(r.sources) == 2}
     assert by_votes == {2: pytest.approx(50.0)}
     assert sum(r.geometry.area for r in regions) == pytest.approx(150.0)
     assert all(r.seen == 1 for r in regions)
-    assert overlay([]) == [] and overlay([shapely.Polygon()]) == []
+    assert partition([]) == [] and partition([shapely.Polygon()]) == []
 
 
 def test_bad_detections_are_recorded_not_raised(work: WorkDir) -> None:
@@ -252,7 +276,7 @@ def test_clipped_horizon_photo_with_a_true_oblique_camera() -> None:
     from damagemap.georeference.footprint import FootprintFilters, assess
     from damagemap.simulate import Camera, look_rotation
 
-    cam = Camera(
+    camera = Camera(
         width=1200,
         height=800,
         f=1100.0,
@@ -261,7 +285,7 @@ def test_clipped_horizon_photo_with_a_true_oblique_camera() -> None:
         R=look_rotation(30.0, 80.0, 0.0),
         C=np.array([0.0, 0.0, 460.0]),
     )
-    h = cam.pixel_to_ground_homography(10.0)
+    h = camera.pixel_to_ground_homography(10.0)
     fp = assess(
         h,
         1200,
@@ -287,5 +311,5 @@ def test_clipped_horizon_photo_with_a_true_oblique_camera() -> None:
     assert np.all(np.isfinite(shapely.get_coordinates(ground)))
     assert ground.area == pytest.approx(fp.geometry.area, rel=1e-3)  # the whole visible ground
     # Near ground (the bottom rows) is where the camera says it is.
-    near = apply_homography(h, box(500, 700, 700, 800))
+    near = project_homography(h, box(500, 700, 700, 800))
     assert ground.buffer(1.0).contains(near)

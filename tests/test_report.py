@@ -43,7 +43,7 @@ def page_data(html: str) -> dict:
 
 @pytest.fixture(scope="module")
 def evaluated_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[WorkDir, dict]:
-    work = make_run(tmp_path_factory.mktemp("evaluated"))
+    work = make_run(tmp_path_factory.mktemp("evaluated"), method="cam")
     return work, write_report(work)
 
 
@@ -131,7 +131,38 @@ def test_report_without_evaluation(tmp_path: Path) -> None:
         "polygon_tracing.png",
     ]
     summary = dict(map(tuple, page_data(work.map_html.read_text(encoding="utf-8"))["summary"]))
-    assert "SfM + CAM (ours)" not in summary
+    assert not any(key.endswith("(ours)") for key in summary)
+
+
+@pytest.mark.parametrize(
+    ("method", "label", "polygons"),
+    [
+        ("segment", "SfM + segment", "Segmentation polygons"),
+        ("cam", "SfM + CAM", "CAM polygons"),
+        (None, "SfM + detections", "Detected polygons"),
+    ],
+)
+def test_estimate_c_is_named_after_the_detector(
+    tmp_path: Path, method: str | None, label: str, polygons: str
+) -> None:
+    """The map and the PDF name estimate (c) after detections.json's model.method (an
+    imported detections file has none)."""
+    work = make_run(tmp_path, method=method)
+    write_report(work)
+    data = page_data(work.map_html.read_text(encoding="utf-8"))
+    summary = dict(map(tuple, data["summary"]))
+    assert summary[f"{label} (ours)"] == "precision 88.0%, recall 50.0%"
+    damage = next(layer for layer in data["layers"] if layer["id"] == "damage")
+    assert damage["name"] == f"Damage: {label} (colour = votes)"
+    photos = next(layer for layer in data["layers"] if layer["id"] == "photos")
+    rows = dict(map(tuple, photos["geojson"]["features"][0]["properties"]["rows"]))
+    assert polygons in rows
+    others = {"SfM + CAM", "SfM + segment", "SfM + detections"} - {label}
+    page = json.dumps(data)
+    assert not any(o in page for o in others)
+    text = _pdf_text(work.report_pdf)
+    if text is not None:
+        assert f"{label} (ours)" in text and not any(o in text for o in others)
 
 
 def test_stale_evaluation_after_a_failed_reevaluation_is_not_shown(tmp_path: Path) -> None:

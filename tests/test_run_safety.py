@@ -26,11 +26,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from click.testing import CliRunner, Result
 
 import damagemap.workdir as workdir_mod
 from damagemap import pipeline
-from damagemap.cli import cli
 from damagemap.config import Settings
 from damagemap.errors import InputError, describe_os_error
 from damagemap.evaluate import Extent, load_extent, reference_distance_check
@@ -38,33 +36,13 @@ from damagemap.geo import LocalFrame
 from damagemap.gis import VectorData
 from damagemap.localize import write_report_json
 from damagemap.workdir import WorkDir, _tmp_beside, check_output_folder, folder_lock
-from helpers import make_photo
+from helpers import assert_one_line_error, error_lines, invoke, make_photo
 
 DAMAGEMAP = Path(sys.executable).with_name("damagemap")
 LAT, LON = 30.4515, -91.1871
 
 
 # -- helpers --------------------------------------------------------------------------------
-
-
-def invoke(*args: str | Path) -> Result:
-    return CliRunner().invoke(cli, [str(a) for a in args])
-
-
-def error_lines(stderr: str) -> list[str]:
-    return [line for line in stderr.splitlines() if line.startswith("damagemap: error:")]
-
-
-def assert_one_line_error(result: Result, fragment: str) -> str:
-    assert result.exit_code == 2, (result.output, result.exception)
-    assert "Traceback" not in result.output
-    assert result.exception is None or isinstance(result.exception, SystemExit), repr(
-        result.exception
-    )
-    errors = error_lines(result.stderr)
-    assert len(errors) == 1, result.stderr
-    assert fragment in errors[0], errors[0]
-    return errors[0]
 
 
 def digest(root: Path, lock: bool = True) -> dict[str, str]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -79,6 +80,9 @@ def test_photo_probability_definitions() -> None:
     assert segment.photo_probability(m, 0.3, "head", 0.99) == pytest.approx(0.3)
     assert segment.photo_probability(m, 0.3, "quantile", 0.99) == pytest.approx(0.9)
     assert segment.photo_probability(m, 0.3, "quantile", 0.9) == pytest.approx(0.0)
+    # max: head OR enough flood pixels
+    assert segment.photo_probability(m, 0.3, "max", 0.99) == pytest.approx(0.9)
+    assert segment.photo_probability(m, 0.3, "max", 0.9) == pytest.approx(0.3)
 
 
 def _item(label: int, truth: np.ndarray) -> segment.SegItem:
@@ -104,6 +108,51 @@ def test_calibration_chooses_thresholds_on_the_given_photos() -> None:
     assert scores["pixel_iou"] == pytest.approx(1.0)
     assert scores["photo"]["recall"] == 1.0 and scores["photo"]["precision"] == 1.0
     assert scores["whole_photo_precision"] == pytest.approx(8 / 20)
+
+
+def _photo_case() -> tuple[list[segment.SegItem], list[tuple[np.ndarray, float]]]:
+    """10 flooded photos (one the head misses, but 20 % of its pixels are flood) and 10 not."""
+    items, preds = [], []
+    heads_pos = [0.95, 0.9, 0.9, 0.85, 0.8, 0.8, 0.75, 0.7, 0.65, 0.05]
+    heads_neg = [0.6, 0.4, 0.3, 0.2, 0.1, 0.1, 0.05, 0.05, 0.02, 0.01]
+    for label, heads in ((1, heads_pos), (0, heads_neg)):
+        for h in heads:
+            truth = np.zeros((20, 20), bool)
+            if label:
+                truth[:4, :] = True  # 20 % of the photo
+            m = np.where(truth, 0.8, 0.1).astype(np.float32)
+            items.append(_item(label, truth))
+            preds.append((m, h))
+    return items, preds
+
+
+def test_recall_rule_keeps_photo_recall_and_adds_flood_pixels_to_the_head() -> None:
+    items, preds = _photo_case()
+    f1 = segment.calibrate(items, preds)  # the default rule is unchanged: best photo F1
+    assert f1.scores["photo_rule"] == "max photo F1" and "photo_f1_by_score" in f1.scores
+    cal = segment.calibrate(items, preds, photo_rule="recall")
+    # The head alone cannot find the 10th photo; "head OR >= 1 % flood pixels" finds all 10
+    # with no false alarm (not-flooded photos have no pixel above 0.1).
+    assert cal.photo_score in ("max", "quantile")
+    scores = segment.score_items(items, preds, cal)
+    assert scores["photo"]["recall"] == 1.0 and scores["photo"]["precision"] == 1.0
+    assert "photo_by_score" in cal.scores and "0.9" in cal.scores["photo_rule"]
+    # Where no threshold reaches the recall, the rule still returns the most finding one.
+    low = segment.calibrate(items, preds, photo_rule="recall", min_photo_recall=1.01)
+    assert segment.score_items(items, preds, low)["photo"]["recall"] == 1.0
+    with pytest.raises(InputError, match="photo_rule"):
+        segment.calibrate(items, preds, photo_rule="auc")
+
+
+def test_recall_rule_prefers_precision_then_the_lowest_threshold() -> None:
+    labels = np.array([1] * 10 + [0] * 10)
+    scores = np.array([0.9] * 9 + [0.3] + [0.5] + [0.2] * 9)
+    # Recall 90 % at precision 100 %: above the not-flooded 0.5, below the flooded 0.9.
+    t, prec, rec = segment._recall_threshold(labels, scores, 0.9)
+    assert (prec, rec) == (1.0, 0.9) and t == pytest.approx(0.7)
+    # Recall 100 % costs one false alarm anywhere in (0.2, 0.3]: the lowest candidate.
+    t, prec, rec = segment._recall_threshold(labels, scores, 1.0)
+    assert (prec, rec) == (pytest.approx(10 / 11), 1.0) and t == pytest.approx(0.25)
 
 
 def _floodnet_like(root: Path, n: int = 12) -> PhotoDataset:
@@ -132,23 +181,27 @@ def _floodnet_like(root: Path, n: int = 12) -> PhotoDataset:
     return PhotoDataset(samples, ["not_flooded", "flooded"], {"kind": "floodnet"})
 
 
+def _tiny_settings(**kw: Any) -> TrainSettings:
+    """Settings of a seconds-long segment training run on :func:`_floodnet_like` photos."""
+    base: dict[str, Any] = dict(
+        method="segment",
+        pretrained="none",
+        input_size=64,
+        batch_size=4,
+        seed=1,
+        val_fraction=0.25,
+        test_fraction=0.25,
+    )
+    return TrainSettings(**(base | kw))
+
+
 def test_train_segmenter_writes_a_calibrated_model_and_keeps_renders_split(
     tmp_path: Path,
 ) -> None:
     from damagemap.classify.oblique import RenderSettings
 
     ds = _floodnet_like(tmp_path / "fn")
-    settings = TrainSettings(
-        method="segment",
-        pretrained="none",
-        input_size=64,
-        epochs=2,
-        batch_size=4,
-        seed=1,
-        val_fraction=0.25,
-        test_fraction=0.25,
-        oblique_views=2,
-    )
+    settings = _tiny_settings(epochs=2, oblique_views=2)
     rs = RenderSettings(views_per_photo=2, width=64, height=48, source_long_side=96)
     result = segment.train_segmenter(
         ds, settings, tmp_path / "m.safetensors", tmp_path / "renders", rs
@@ -164,6 +217,39 @@ def test_train_segmenter_writes_a_calibrated_model_and_keeps_renders_split(
         assert items[part] == 3 * len(split[part])
     assert meta.training["oblique_renders"]["count"] == 2 * len(ds.samples)
     assert len(result.history) == result.epochs_run
+
+
+def test_segment_training_resumes_from_its_checkpoint_and_starts_from_a_segmenter(
+    tmp_path: Path,
+) -> None:
+    import dataclasses
+
+    ds = _floodnet_like(tmp_path / "fn")
+    base = _tiny_settings(epochs=3, time_budget_s=1e-3)  # the budget stops the first epoch
+    out = tmp_path / "m.safetensors"
+    ckpt = out.with_suffix(".ckpt.pt")
+    first = segment.train_segmenter(ds, base, out, photo_rule="recall", lr_schedule="time")
+    assert first.stopped_by == "time_budget" and first.epochs_run == 1 and ckpt.is_file()
+    with pytest.raises(InputError, match="other settings"):
+        segment.train_segmenter(ds, dataclasses.replace(base, resume=True, lr=1e-4), out)
+    again = segment.train_segmenter(
+        ds,
+        dataclasses.replace(base, resume=True, time_budget_s=None),
+        out,
+        photo_rule="recall",
+        lr_schedule="time",
+    )
+    assert again.stopped_by == "epochs" and [h["epoch"] for h in again.history] == [1, 2, 3]
+    assert not ckpt.is_file()
+    meta = load_model(out)[1]
+    assert meta.training["photo_rule"] == "recall" and meta.training["lr_schedule"] == "time"
+    # --pretrained SEGMENT_MODEL: every weight (heads too) is the file's.
+    model, _ = load_model(out)
+    start = segment._initial_segmenter("efficientnet_lite0", str(out))
+    for k, v in model.state_dict().items():
+        torch.testing.assert_close(start.state_dict()[k], v)
+    with pytest.raises(InputError, match="lr_schedule"):
+        segment.train_segmenter(ds, base, tmp_path / "x.safetensors", lr_schedule="step")
 
 
 def test_segment_needs_masks(tmp_path: Path) -> None:

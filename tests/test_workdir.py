@@ -127,3 +127,29 @@ def test_paths_are_inside_the_root(work: WorkDir) -> None:
     assert work.mask_png("IMG_1.jpg") == work.masks_dir / "IMG_1.png"
     assert work.mask_png("sub/IMG_1.jpg").parent == work.masks_dir  # unique: see mask_name
     assert work.cam_overlay("sub/IMG_1.jpg").parent == work.cam_dir
+
+
+# -- damagemap.digest: the one hashing helper ----------------------------------------------------
+
+
+def test_file_digest_is_sha256_of_the_bytes_and_refuses_what_is_not_a_file(tmp_path: Path) -> None:
+    import hashlib
+    import io
+    import os
+
+    from damagemap.digest import file_digest, stream_digest
+
+    data = os.urandom(3 * 1024 + 7)
+    path = tmp_path / "model.safetensors"
+    path.write_bytes(data)
+    expected = hashlib.sha256(data).hexdigest()
+    assert file_digest(path) == expected
+    assert file_digest(path, chunk=1000) == expected  # chunking never changes the digest
+    stream = io.BytesIO(b"head" + data)
+    stream.read(4)
+    assert stream_digest(stream, chunk=999) == expected  # hashes what is left to read
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for not_a_file in (tmp_path, tmp_path / "missing", fifo):  # a FIFO would block for ever
+        with pytest.raises(InputError, match="is not a regular file"):
+            file_digest(not_a_file)

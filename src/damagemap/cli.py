@@ -59,6 +59,8 @@ COMMAND_EXAMPLES = {
         "damagemap run photos/ --out out/ --basemap tiles.mbtiles        # offline basemap",
         "damagemap run photos/ --out out/ --detections detections.json -q",
         "damagemap --set localize.min_region_area_m2=100 run photos/ --out out/",
+        "damagemap run photos/ --out out/ --cluster local:4             # 4 Dask worker processes",
+        "damagemap run /shared/photos --out /shared/out --scheduler tcp://HOST:8786",
     ],
     "evaluate": [
         "damagemap evaluate out/ --reference flood.geojson",
@@ -135,7 +137,7 @@ class _Group(click.Group):
     "--config",
     "config_path",
     type=click.Path(dir_okay=False, path_type=Path),
-    help="TOML settings file (sections ingest, georeference, detect, localize, evaluate).",
+    help="TOML settings file (sections ingest, georeference, detect, localize, evaluate, run).",
 )
 @click.option(
     "--set",
@@ -183,6 +185,33 @@ def echo_summary(title: str, summary: dict[str, Any]) -> None:
         click.echo(f"  {key}: {value}")
 
 
+def run_one_stage(
+    ctx: click.Context,
+    stage: str,
+    images_dir: Path,
+    out: Path,
+    force: tuple[str, ...],
+    flags: dict[str, Any],
+    ladi_metadata: Path | None = None,
+) -> None:
+    """The body of ``ingest``, ``georeference`` and ``detect``: settings (``flags``: setting ->
+    the command's option, None when not given), the locked OUT, ingest (every stage's input),
+    then ``stage``, and its summary."""
+    from damagemap import pipeline
+
+    settings = load_settings(ctx, **flags)
+    work = open_work(ctx, out, images_dir)
+    # Classifying needs no position: photos without GPS are detected too.
+    result = pipeline.stage_ingest(
+        work, images_dir, settings, ladi_metadata, "ingest" in force, require_gps=stage != "detect"
+    )
+    if stage == "georeference":
+        result = pipeline.stage_georeference(work, images_dir, settings, "georeference" in force)
+    elif stage == "detect":
+        result = pipeline.stage_detect(work, images_dir, settings, None, "detect" in force)
+    echo_summary(stage, result.summary)
+
+
 out_option = click.option(
     "--out",
     "out",
@@ -220,12 +249,7 @@ def ingest(
     force: tuple[str, ...],
 ) -> None:
     """Read GPS, time and optics of every photo in IMAGES_DIR into OUT/images.geojson."""
-    from damagemap import pipeline
-
-    settings = load_settings(ctx)
-    work = open_work(ctx, out, images_dir)
-    result = pipeline.stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)
-    echo_summary("ingest", result.summary)
+    run_one_stage(ctx, "ingest", images_dir, out, force, {}, ladi_metadata=ladi_metadata)
 
 
 @cli.command()
@@ -307,11 +331,13 @@ def georeference(
     force: tuple[str, ...],
 ) -> None:
     """Structure from motion with GPS priors -> footprints.geojson and per-photo homographies."""
-    from damagemap import pipeline
-
-    settings = load_settings(
+    run_one_stage(
         ctx,
-        **{
+        "georeference",
+        images_dir,
+        out,
+        force,
+        {
             "georeference.mapper": mapper,
             "georeference.gps_sigma_horizontal_m": gps_sigma,
             "georeference.min_inlier_ratio": min_inlier_ratio,
@@ -323,10 +349,6 @@ def georeference(
             "georeference.registration": registration,
         },
     )
-    work = open_work(ctx, out, images_dir)
-    pipeline.stage_ingest(work, images_dir, settings, None, "ingest" in force)
-    result = pipeline.stage_georeference(work, images_dir, settings, "georeference" in force)
-    echo_summary("georeference", result.summary)
 
 
 @cli.command()
@@ -367,23 +389,14 @@ def detect(
     force: tuple[str, ...],
 ) -> None:
     """Flood probability and CAM damage polygons per photo -> OUT/detections.json + masks/."""
-    from damagemap import pipeline
-
-    settings = load_settings(
-        ctx,
-        **{
-            "detect.model": model,
-            "detect.threshold": threshold,
-            "detect.long_side": long_side,
-            "detect.device": device,
-            "detect.method": method,
-        },
-    )
-    work = open_work(ctx, out, images_dir)
-    # Classifying needs no position: photos without GPS are detected too.
-    pipeline.stage_ingest(work, images_dir, settings, None, "ingest" in force, require_gps=False)
-    result = pipeline.stage_detect(work, images_dir, settings, None, "detect" in force)
-    echo_summary("detect", result.summary)
+    flags = {
+        "detect.model": model,
+        "detect.threshold": threshold,
+        "detect.long_side": long_side,
+        "detect.device": device,
+        "detect.method": method,
+    }
+    run_one_stage(ctx, "detect", images_dir, out, force, flags)
 
 
 @cli.command()
@@ -436,6 +449,18 @@ def detect(
     ),
 )
 @force_option
+@click.option(
+    "--cluster",
+    metavar="local[:N]",
+    help="Run the detect parts and SfM tiles on a Dask LocalCluster of N worker processes"
+    " (default N: one per core); same stage keys and files as one process (docs/cluster.md).",
+)
+@click.option(
+    "--scheduler",
+    metavar="tcp://HOST:8786",
+    help="Run them on an existing Dask cluster; OUT and the photos must be on storage every"
+    " worker sees at the same paths (docs/cluster.md).",
+)
 @click.pass_context
 def run(
     ctx: click.Context,
@@ -450,6 +475,8 @@ def run(
     crs: str | None,
     basemap: Path | None,
     force: tuple[str, ...],
+    cluster: str | None,
+    scheduler: str | None,
 ) -> None:
     """The whole pipeline: ingest -> detect + georeference -> localize -> GIS outputs, map.html
     and report.pdf."""
@@ -457,6 +484,8 @@ def run(
 
     if model and detections:
         raise click.UsageError("give --model or --detections, not both")
+    if cluster and scheduler:
+        raise click.UsageError("give --cluster or --scheduler, not both")
     fmt = sorted({"gpkg", *formats}) if formats else None
     settings = load_settings(
         ctx,
@@ -468,9 +497,18 @@ def run(
         },
     )
     work = open_work(ctx, out, images_dir)
-    results = pipeline.run_all(
-        work, images_dir, settings, detections, ladi_metadata, reference, boundary, set(force)
-    )
+    if cluster or scheduler:
+        from damagemap.cluster.run import connect, run_on_cluster
+
+        client = ctx.with_resource(connect(cluster, scheduler, settings.cluster))
+        results = run_on_cluster(
+            work, client, images_dir, settings, detections, ladi_metadata, reference, boundary,
+            set(force),
+        )  # fmt: skip
+    else:
+        results = pipeline.run_all(
+            work, images_dir, settings, detections, ladi_metadata, reference, boundary, set(force)
+        )
     for r in results:
         echo_summary(r.stage + (" (cached)" if r.skipped else ""), r.summary)
 
@@ -503,7 +541,7 @@ def evaluate(ctx: click.Context, out: Path, reference: Path, boundary: Path | No
 @cli.command("config")
 @click.option(
     "--section",
-    type=click.Choice(["ingest", "georeference", "detect", "localize", "evaluate"]),
+    type=click.Choice(["ingest", "georeference", "detect", "localize", "evaluate", "run"]),
     help="Print only this section.",
 )
 @click.pass_context

@@ -267,8 +267,33 @@ class DetectSettings:
     cam_refine: str = "none"
     #: Number of SLIC superpixels per photo (at inference size) for cam_refine = superpixel.
     cam_superpixels: int = 300
+    #: Inference engine: "auto" (ONNX Runtime, a runtime dependency, when it imports, the
+    #: device is the CPU and precision is fp32; torch otherwise),
+    #: "torch" or "onnxruntime" (the network exported once per run with torch.onnx.export,
+    #: about 0.6-1.3 CPU s). Same results as torch fp32 (probabilities within 1e-6, masks IoU
+    #: 1.0 on the FloodNet test split) with 3.8x less CPU per photo for the network on one
+    #: thread, 1.6-1.9x for detect end to end on 32 photos (benchmarks/detect_speed.py).
+    runtime: str = "auto"
+    #: Arithmetic of the torch runtime: "fp32" or "bf16" (autocast: convolutions and matrix
+    #: products in bfloat16). bf16 is 2.0-2.3x faster on a CPU with AMX but NOT the default:
+    #: its traced masks drift from fp32 (IoU down to 0.67 for CAM and to 0.97 on a photo the
+    #: segmenter judges damaged, FloodNet test split), beyond the 0.98 this project requires.
+    precision: str = "fp32"
+    #: torch runtime: the channels-last (NHWC) memory layout, which oneDNN's CPU convolutions
+    #: prefer (same results, 1.1-1.2x less CPU in fp32).
+    channels_last: bool = True
 
     def __post_init__(self) -> None:
+        _check(
+            self.runtime in ("auto", "torch", "onnxruntime"),
+            "detect.runtime must be auto, torch or onnxruntime",
+        )
+        _check(self.precision in ("fp32", "bf16"), "detect.precision must be fp32 or bf16")
+        _check(
+            not (self.precision == "bf16" and self.runtime == "onnxruntime"),
+            "detect.precision = bf16 needs detect.runtime = torch (or auto)",
+        )
+        _check(isinstance(self.channels_last, bool), "detect.channels_last must be true or false")
         _check(
             self.cam_output_stride in (8, 16, 32), "detect.cam_output_stride must be 32, 16 or 8"
         )
@@ -391,6 +416,49 @@ class EvaluateSettings:
 
 
 @dataclass
+class RunSettings:
+    """How ``damagemap run`` schedules its stages (never part of a stage key: results and
+    stage keys are the same either way)."""
+
+    #: Run detect and georeference side by side (both only read the photos; torch and
+    #: pycolmap release the GIL in their heavy parts, so they share one process in two
+    #: threads). "auto": when at least 2 cores are idle (cores minus the 1-minute load
+    #: average, rounded); true / false: always / never. An error in one of them stops the
+    #: run after the other has finished, so its results are kept for the rerun.
+    parallel_stages: bool | Literal["auto"] = "auto"
+
+    def __post_init__(self) -> None:
+        _check(
+            isinstance(self.parallel_stages, bool) or self.parallel_stages == "auto",
+            "run.parallel_stages must be auto, true or false",
+        )
+
+
+@dataclass
+class ClusterSettings:
+    """``damagemap run --cluster local[:N]`` / ``--scheduler tcp://HOST:8786`` (Dask
+    distributed, :mod:`damagemap.cluster`). Never part of a stage key: a run gives the same
+    files on one machine and on a cluster."""
+
+    #: Photos per detect task (whole inference batches: a task may take a few more).
+    detect_task_photos: int = 64
+    #: Memory limit of each worker of ``--cluster local[:N]`` (Dask's memory_limit: "4GiB",
+    #: "auto" = the machine's memory / N). Dask pauses a worker at 80 % and restarts it at 95 %.
+    worker_memory: str = "4GiB"
+    #: Threads per worker of ``--cluster local[:N]`` (one task at a time per thread).
+    worker_threads: int = 1
+    #: Times Dask reruns a task that raised; a killed worker's tasks are rescheduled anyway.
+    retries: int = 1
+    #: Dashboard of ``--cluster local[:N]`` (Dask's dashboard_address; needs bokeh installed).
+    dashboard_address: str = ":8787"
+
+    def __post_init__(self) -> None:
+        _check(self.detect_task_photos >= 1, "cluster.detect_task_photos must be >= 1")
+        _check(self.worker_threads >= 1, "cluster.worker_threads must be >= 1")
+        _check(self.retries >= 0, "cluster.retries must be >= 0")
+
+
+@dataclass
 class Settings:
     """All settings of a run."""
 
@@ -399,6 +467,8 @@ class Settings:
     detect: DetectSettings = field(default_factory=DetectSettings)
     localize: LocalizeSettings = field(default_factory=LocalizeSettings)
     evaluate: EvaluateSettings = field(default_factory=EvaluateSettings)
+    run: RunSettings = field(default_factory=RunSettings)
+    cluster: ClusterSettings = field(default_factory=ClusterSettings)
 
     # -- loading -----------------------------------------------------------------------------
     @classmethod

@@ -16,8 +16,8 @@ With a DEM, every pixel's ray is intersected with the terrain instead.
   the span where the ray is between the surface's lowest and highest point, then bisect the
   first crossing. A ray that points up, leaves the DEM before it hits, or does not hit within
   ``max_range`` has no intersection.
-- :class:`CameraModel` is a registered photo's COLMAP camera and pose (world -> camera) in
-  the local frame, as stored in ``footprints.geojson``; it turns pixels into rays.
+- :func:`project_pixels` casts a registered photo's pixels (its
+  :class:`damagemap.camera.CameraModel`) onto a surface.
 """
 
 from __future__ import annotations
@@ -31,9 +31,9 @@ import numpy as np
 from numpy.typing import NDArray
 from pyproj import CRS, Transformer
 
+from damagemap.camera import F64, CameraModel
 from damagemap.errors import InputError
 
-F64 = NDArray[np.float64]
 HeightFn = Callable[[F64, F64], F64]
 
 #: Unit names (as GDAL reports them, lower case) taken to mean metres; anything else warns.
@@ -315,73 +315,6 @@ def raycast(
         out[rays] = o[rays] + hi[:, None] * d[rays]
         hit[rays] = True
     return out, hit
-
-
-@dataclass
-class CameraModel:
-    """A registered photo's COLMAP camera and pose in the local frame (world -> camera).
-
-    ``x_cam = rotation @ X_local + translation``; pixel coordinates are COLMAP's (the centre
-    of the top-left pixel is (0.5, 0.5)), distorted as in the photo.
-    """
-
-    width: int
-    height: int
-    model: str
-    params: list[float]
-    rotation: F64
-    translation: F64
-
-    @property
-    def center(self) -> F64:
-        """Projection centre in the local frame."""
-        return np.asarray(-self.rotation.T @ self.translation, float)
-
-    def rays(self, pixels: Any) -> tuple[F64, F64]:
-        """(origin (3,), unit directions (N, 3)) in the local frame for pixels (N, 2)."""
-        import pycolmap
-
-        cam = pycolmap.Camera(
-            model=self.model, width=self.width, height=self.height, params=list(self.params)
-        )
-        pix = np.asarray(pixels, float).reshape(-1, 2)
-        norm = np.asarray(cam.cam_from_img(pix), float).reshape(-1, 2)
-        rays_cam = np.column_stack([norm, np.ones(len(norm))])
-        dirs = rays_cam @ self.rotation  # = (R^T @ ray)^T for every ray.
-        dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-        return self.center, dirs
-
-    def to_json(self) -> dict[str, Any]:
-        """The ``camera`` property of a footprints.geojson Feature."""
-        return {
-            "width": int(self.width),
-            "height": int(self.height),
-            "model": self.model,
-            "params": [float(f"{v:.12g}") for v in self.params],
-            "rotation": [[float(f"{v:.12g}") for v in row] for row in self.rotation],
-            "translation": [float(f"{v:.12g}") for v in self.translation],
-            "convention": "x_cam = rotation @ X_local + translation; COLMAP pixels",
-        }
-
-    @classmethod
-    def from_json(cls, d: dict[str, Any]) -> CameraModel:
-        """Parse the ``camera`` property; raises ValueError/KeyError/TypeError when malformed."""
-        rot = np.asarray(d["rotation"], float)
-        tr = np.asarray(d["translation"], float)
-        if (
-            rot.shape != (3, 3)
-            or tr.shape != (3,)
-            or not (np.isfinite(rot).all() and np.isfinite(tr).all())
-        ):
-            raise ValueError("camera rotation must be 3x3 and translation 3 finite numbers")
-        return cls(
-            int(d["width"]),
-            int(d["height"]),
-            str(d["model"]),
-            [float(v) for v in d["params"]],
-            rot,
-            tr,
-        )
 
 
 def project_pixels(

@@ -19,18 +19,25 @@ resolution, rasterised from the polygons) and ``OUT/cam/NAME.jpg`` overlays.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
 
 from damagemap import cam as camlib
 from damagemap.config import DetectSettings
-from damagemap.errors import InputError
+from damagemap.digest import file_digest
+from damagemap.errors import ConfigError, InputError
 from damagemap.ingest import PhotoRecord, classifiable_photos, usable_photos
 from damagemap.progress import log, track
 from damagemap.workdir import WorkDir
+
+if TYPE_CHECKING:
+    import torch
 
 #: The shipped model of each method inside ``damagemap/models/``.
 DEFAULT_MODELS = {
@@ -117,25 +124,306 @@ def _write_mask(work: WorkDir, image: str, mask: np.ndarray) -> None:
             raise InputError(f"cannot write {work.mask_png(image)}")
 
 
-def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[str, Any]:
-    """Classify every usable photo, trace CAM polygons of the damaged ones, write the outputs."""
+def native_bf16_cpu() -> bool:
+    """Whether this CPU computes bfloat16 natively (AMX tiles or AVX512-BF16), where bf16
+    autocast is faster than fp32; elsewhere oneDNN emulates it and it is slower."""
+    import torch
+
+    cpu: Any = torch.cpu
+    try:
+        return bool(cpu._is_amx_tile_supported() or cpu._is_avx512_bf16_supported())
+    except AttributeError:  # an older torch: read the flags the kernel reports
+        try:
+            flags = Path("/proc/cpuinfo").read_text(encoding="ascii", errors="replace").split()
+        except OSError:
+            return False
+        return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def onnxruntime_available() -> bool:
+    """Whether ONNX Runtime and the ``onnx`` package (torch.onnx.export needs it) import."""
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("onnxruntime", "onnx"))
+
+
+def resolve_runtime(settings: DetectSettings, device: torch.device) -> str:
+    """``detect.runtime`` -> ``"torch"`` or ``"onnxruntime"``.
+
+    ``auto`` is ONNX Runtime on the CPU when it is installed and the arithmetic is fp32
+    (bf16 autocast is torch's); torch otherwise (CUDA included).
+    """
+    if settings.runtime == "onnxruntime":
+        if device.type != "cpu":
+            raise ConfigError(
+                "detect.runtime = onnxruntime runs on the CPU: set detect.device = cpu"
+            )
+        if not onnxruntime_available():
+            raise ConfigError(
+                "detect.runtime = onnxruntime needs the onnxruntime and onnx packages "
+                "(runtime dependencies of damagemap: reinstall it, e.g. 'make install')"
+            )
+        return "onnxruntime"
+    if (
+        settings.runtime == "auto"
+        and device.type == "cpu"
+        and settings.precision == "fp32"
+        and onnxruntime_available()
+    ):
+        return "onnxruntime"
+    return "torch"
+
+
+class OnnxNetwork:
+    """A detect network exported to ONNX (in memory) and run by ONNX Runtime.
+
+    Stands in for the torch module where detect and :mod:`damagemap.cam` call it:
+    ``forward_with_features`` (CAM classifier) or ``predict`` (segmenter) take and return torch
+    tensors; ``head`` and ``set_output_stride`` are the torch module's. One graph per output
+    stride and input dtype (uint8 photos; float when ``detect.cam_scales`` resamples), batch,
+    height and width dynamic, exported on first use.
+    """
+
+    def __init__(self, model: Any, method: str, threads: int, fallback: bool = False) -> None:
+        self.model = model
+        self.method = method
+        self.threads = threads
+        #: On a failed export: run torch (runtime auto) instead of raising ConfigError.
+        self.fallback = fallback
+        self.failed: str | None = None
+        self._sessions: dict[tuple[int, str], Any] = {}
+
+    @classmethod
+    def of(cls, model: Any, method: str, threads: int, fallback: bool = False) -> OnnxNetwork:
+        """The one kept on ``model`` (a model detect reuses across calls exports once)."""
+        kept = getattr(model, "_damagemap_onnx", None)
+        if not isinstance(kept, cls) or (kept.method, kept.threads, kept.fallback) != (
+            method,
+            threads,
+            fallback,
+        ):
+            kept = cls(model, method, threads, fallback)
+            model.__dict__["_damagemap_onnx"] = kept
+        return kept
+
+    @property
+    def head(self) -> Any:
+        return self.model.head
+
+    @property
+    def output_stride(self) -> int:
+        return int(getattr(self.model, "output_stride", 32))
+
+    def set_output_stride(self, output_stride: int) -> None:
+        self.model.set_output_stride(output_stride)
+
+    def _session(self, x: torch.Tensor) -> Any:
+        """The session for ``x``'s output stride and dtype; None once an export failed and
+        ``fallback`` allows torch (the reason is kept in ``failed``)."""
+        key = (self.output_stride, str(x.dtype))
+        if key not in self._sessions and self.failed is None:
+            try:
+                self._sessions[key] = self._export(x)
+            except Exception as exc:  # torch.onnx and onnxruntime raise many kinds
+                reason = (
+                    f"{type(exc).__name__}: {str(exc).splitlines()[0][:200] if str(exc) else ''}"
+                )
+                if not self.fallback:
+                    raise ConfigError(
+                        f"detect.runtime = onnxruntime: exporting the network failed ({reason}); "
+                        "use detect.runtime = torch"
+                    ) from None
+                log.warning("ONNX export failed (%s); detect runs on torch", reason)
+                self.failed = reason
+        return self._sessions.get(key)
+
+    def _export(self, x: torch.Tensor) -> Any:
+        import tempfile
+        import warnings
+
+        import onnxruntime as ort
+        import torch
+
+        method, net = self.method, self.model
+
+        class Graph(torch.nn.Module):
+            def __init__(self) -> None:
+                super().__init__()
+                self.net = net
+
+            def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                if method == "cam":
+                    logits, feats = self.net.forward_with_features(images)
+                    return logits, feats
+                probs, heads = self.net.predict(images)
+                return probs, heads
+
+        out_axes = (
+            {"a": {0: "n"}, "b": {0: "n", 2: "fh", 3: "fw"}}
+            if method == "cam"
+            else {"a": {0: "n", 1: "h", 2: "w"}, "b": {0: "n"}}
+        )
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = self.threads
+        opts.inter_op_num_threads = 1
+        opts.log_severity_level = 3
+        with tempfile.TemporaryDirectory(prefix="damagemap-onnx-") as tmp:
+            path = Path(tmp) / f"{method}.onnx"
+            with warnings.catch_warnings():
+                # The TorchScript exporter warns about its own deprecation and constant folding.
+                warnings.simplefilter("ignore")
+                torch.onnx.export(
+                    Graph().eval(),
+                    (x[:1].contiguous(),),
+                    str(path),
+                    input_names=["images"],
+                    output_names=["a", "b"],
+                    dynamic_axes={"images": {0: "n", 2: "h", 3: "w"}, **out_axes},
+                    dynamo=False,
+                )
+            return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+    def _run(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        import torch
+
+        session = self._session(x)
+        if session is None:  # the export failed (runtime auto): the torch module runs
+            torch_net = (
+                self.model.forward_with_features if self.method == "cam" else self.model.predict
+            )
+            first, second = torch_net(x)
+            return first, second
+        a, b = session.run(None, {"images": x.detach().cpu().contiguous().numpy()})
+        return torch.from_numpy(a), torch.from_numpy(b)
+
+    def forward_with_features(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(logits, feature map) of a CAM classifier's batch."""
+        return self._run(images)
+
+    def predict(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(pixel probabilities, photo-head probabilities) of a segmenter's batch."""
+        return self._run(images)
+
+
+def runtime_version(runtime: str) -> str:
+    """``"onnxruntime 1.x"`` or ``"torch 2.x"``: recorded in detections.json."""
+    if runtime == "onnxruntime":
+        import onnxruntime
+
+        return f"onnxruntime {onnxruntime.__version__}"
+    import torch
+
+    return f"torch {torch.__version__}"
+
+
+@contextmanager
+def inference_context(precision: str, device: torch.device) -> Iterator[None]:
+    """No autograd bookkeeping (``torch.inference_mode``) and, for ``"bf16"``, autocast:
+    convolutions and matrix products in bfloat16, everything downstream of the network
+    (``.float()`` in the CAM and segment paths) in float32. ``"fp32"`` also for ONNX Runtime
+    (its export runs inside: tracing needs no autograd either)."""
+    import torch
+
+    with torch.inference_mode():
+        if precision == "bf16":
+            with torch.autocast(device_type=device.type, dtype=torch.bfloat16):
+                yield
+        else:
+            yield
+
+
+def prepare_for_inference(model: Any, channels_last: bool) -> Any:
+    """The network in the memory layout ``channels_last`` asks for (in place; returns it)."""
+    import torch
+
+    if channels_last:
+        model.to(memory_format=torch.channels_last)
+    return model
+
+
+def inference_batch(imgs: list[Any], device: torch.device, channels_last: bool) -> torch.Tensor:
+    """uint8 (3, H, W) photos of one size -> a (N, 3, H, W) batch on ``device`` in the layout
+    the network runs in."""
+    import torch
+
+    x = torch.stack(imgs).to(device)
+    return x.contiguous(memory_format=torch.channels_last) if channels_last else x
+
+
+@dataclass
+class DetectPart:
+    """One part of a distributed detect (:mod:`damagemap.cluster`): the photos of whole
+    inference batches (:func:`inference_groups`, so every batch is the one a single process
+    forms, bit for bit), and the model the worker loaded once (``(model, meta)``)."""
+
+    images: list[str]
+    model: tuple[Any, Any] | None = None
+
+
+def detect_long_side(settings: DetectSettings, meta: Any) -> int:
+    """The long side (pixels) photos are scaled to for the network."""
+    # A segment model runs at the size it was calibrated at unless told otherwise.
+    return int(
+        (settings.segment_long_side or meta.input_size)
+        if meta.method == "segment"
+        else settings.long_side
+    )
+
+
+def inference_groups(sizes: list[tuple[int, int]], long_side: int, batch_size: int) -> list[int]:
+    """How many photos each inference batch takes, photos (full-resolution ``sizes``) in run
+    order: consecutive photos of equal inference size, at most ``batch_size``."""
+    counts: list[int] = []
+    last: tuple[int, int] | None = None
+    for w, h in sizes:
+        size = _inference_size(w, h, long_side)
+        if counts and counts[-1] < batch_size and size == last:
+            counts[-1] += 1
+        else:
+            counts.append(1)
+        last = size
+    return counts
+
+
+def detect(
+    work: WorkDir, images_dir: Path, settings: DetectSettings, part: DetectPart | None = None
+) -> dict[str, Any]:
+    """Classify every usable photo, trace CAM polygons of the damaged ones, write the outputs.
+
+    With ``part`` (a cluster task): only its photos, with its model when given; their
+    ``masks/`` and ``cam/`` files are written and ``{"document": ...}`` (their part of
+    ``detections.json``) is returned for :func:`write_detections` to merge.
+    """
     import torch
 
     from damagemap.classify.modelfile import load_model
     from damagemap.classify.train import choose_threads, load_rgb, resolve_device
-    from damagemap.pipeline import file_digest
 
     images_dir = Path(images_dir)
     # Classifying needs no position: photos without GPS are detected too.
     photos = classifiable_photos(work)
     _check_unique_stems(photos)
+    if part is not None:
+        wanted = set(part.images)
+        photos = [p for p in photos if p.image in wanted]
     # Float reductions (so probabilities in their last bits) depend on the thread count:
     # it is recorded in detections.json; set detect.num_threads for reproducible runs.
     threads = choose_threads(settings.num_threads)
     torch.set_num_threads(threads)
     device = resolve_device(settings.device)
     model_path = resolve_model_path(settings.model, settings.method)
-    model, meta = load_model(model_path, device)
+    preloaded = part.model if part is not None else None
+    model, meta = preloaded if preloaded is not None else load_model(model_path, device)
+    runtime = resolve_runtime(settings, device)
+    precision = settings.precision if runtime == "torch" else "fp32"
+    channels_last = settings.channels_last and runtime == "torch"
+    net: Any = model
+    if runtime == "onnxruntime":
+        net = OnnxNetwork.of(model, meta.method, threads, fallback=settings.runtime == "auto")
+    else:
+        prepare_for_inference(model, channels_last)
+        if precision == "bf16" and device.type == "cpu" and not native_bf16_cpu():
+            log.warning("detect.precision = bf16 on a CPU without native bf16: emulated, slower")
     if settings.method is not None and settings.method != meta.method:
         raise InputError(
             f"model {model_path.name} is a {meta.method} model; detect.method {settings.method} "
@@ -145,12 +433,7 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
     pixel_threshold = (
         meta.pixel_threshold if settings.pixel_threshold is None else settings.pixel_threshold
     )
-    # A segment model runs at the size it was calibrated at unless told otherwise.
-    long_side = (
-        (settings.segment_long_side or meta.input_size)
-        if meta.method == "segment"
-        else settings.long_side
-    )
+    long_side = detect_long_side(settings, meta)
 
     # Full-resolution sizes first (cheap header reads), then batches of equal inference size.
     jobs: list[tuple[PhotoRecord, Path, int, int]] = []
@@ -170,21 +453,13 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
             )
         jobs.append((p, path, w, h))
     batches: list[list[tuple[PhotoRecord, Path, int, int]]] = []
-    for job in jobs:
-        size = _inference_size(job[2], job[3], long_side)
-        last = batches[-1] if batches else None
-        if (
-            last
-            and len(last) < settings.batch_size
-            and _inference_size(last[0][2], last[0][3], long_side) == size
-        ):
-            last.append(job)
-        else:
-            batches.append([job])
+    for count in inference_groups([(j[2], j[3]) for j in jobs], long_side, settings.batch_size):
+        start = sum(len(b) for b in batches)
+        batches.append(jobs[start : start + count])
 
     entries: list[dict[str, Any]] = []
     n_polygons = 0
-    with torch.no_grad():
+    with inference_context(precision, device):
         for batch in track(batches, "detect", total=len(batches), unit="batch"):
             size = _inference_size(batch[0][2], batch[0][3], long_side)
             imgs = []
@@ -203,14 +478,14 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
                         .to(torch.uint8)
                     )
                 imgs.append(img)
-            x = torch.stack(imgs).to(device)
+            x = inference_batch(imgs, device, channels_last)
             if meta.method == "segment":
                 n_polygons += _segment_batch(
-                    work, model, meta, x, imgs, batch, settings, threshold, pixel_threshold, entries
+                    work, net, meta, x, imgs, batch, settings, threshold, pixel_threshold, entries
                 )
                 continue
             # Stride, scales, flip and refinement per detect.cam_* (defaults: the paper's CAM).
-            scores = camlib.cam_score_maps(model, x, settings, meta.positive_index)
+            scores = camlib.cam_score_maps(net, x, settings, meta.positive_index)
             for i, (rec, _path, w, h) in enumerate(batch):
                 cam = scores[i].score_map
                 prob = scores[i].probability
@@ -238,9 +513,7 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
                         "logit": round(scores[i].logit, 6),
                     }
                 )
-    _clear_stale(work.masks_dir, {work.mask_png(p.image).name for p in photos}, ".png")
-    if settings.write_overlays:
-        _clear_stale(work.cam_dir, {work.cam_overlay(p.image).name for p in photos}, ".jpg")
+    export_error = net.failed if isinstance(net, OnnxNetwork) else None
     model_info = {
         "name": model_path.name,
         "path": str(model_path),
@@ -269,21 +542,40 @@ def detect(work: WorkDir, images_dir: Path, settings: DetectSettings) -> dict[st
         ),
         "long_side": long_side,
         "device": str(device),
+        # How the network ran: the engine (detect.runtime resolved for this machine), its
+        # arithmetic ("fp32" or torch's "bf16" autocast) and torch's memory layout.
+        "runtime": runtime_version("torch" if export_error else runtime),
+        # runtime auto: why the ONNX export failed and torch ran instead (else absent).
+        **({"onnx_export_error": export_error} if export_error else {}),
+        "precision": precision,
+        "channels_last": channels_last,
         "num_threads": threads,
         "version": meta.version,
         "training_data": meta.training.get("data", {}).get("kind"),
     }
-    work.write_json(
-        work.detections_json,
-        {"model": model_info, "pixel_convention": PIXEL_CONVENTION, "images": entries},
-    )
-    damaged = sum(e["is_damage"] for e in entries)
+    document = {"model": model_info, "pixel_convention": PIXEL_CONVENTION, "images": entries}
+    if part is not None:
+        return {"document": document, "polygons": n_polygons}
+    return write_detections(work, document, settings)
+
+
+def write_detections(
+    work: WorkDir, document: dict[str, Any], settings: DetectSettings
+) -> dict[str, Any]:
+    """The end of detect (in one process, or the merge of a cluster's parts): remove the
+    masks and overlays of photos no longer in the run, write ``detections.json``, return the
+    stage summary. ``document["images"]`` lists every photo of the run, in run order."""
+    entries = document["images"]
+    _clear_stale(work.masks_dir, {work.mask_png(e["image"]).name for e in entries}, ".png")
+    if settings.write_overlays:
+        _clear_stale(work.cam_dir, {work.cam_overlay(e["image"]).name for e in entries}, ".jpg")
+    work.write_json(work.detections_json, document)
     return {
         "photos": len(entries),
-        "damage": damaged,
-        "polygons": n_polygons,
-        "model": model_path.name,
-        "threshold": threshold,
+        "damage": sum(bool(e["is_damage"]) for e in entries),
+        "polygons": sum(len(e["polygons"]) for e in entries),
+        "model": document["model"]["name"],
+        "threshold": document["model"]["threshold"],
     }
 
 

@@ -16,9 +16,9 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -31,7 +31,6 @@ from pyproj import CRS
 from shapely.geometry.base import BaseGeometry
 
 from damagemap.errors import InputError
-from damagemap.workdir import atomic_path
 
 #: GDAL driver per output format name (``--format``).
 DRIVERS = {"gpkg": "GPKG", "gdb": "OpenFileGDB"}
@@ -111,14 +110,27 @@ def _as_multi(geom: BaseGeometry | None, geometry_type: str) -> BaseGeometry | N
     return geom
 
 
+#: How a caller replaces a file atomically: a context manager yielding a temporary path
+#: beside the target that replaces it on success (``WorkDir.atomic_path``).
+AtomicPath = Callable[[Path], AbstractContextManager[Path]]
+
+
 def write_layers(
-    target: str | Path, layers: Sequence[Layer], crs: CRS | str, fmt: str = "gpkg"
+    target: str | Path,
+    layers: Sequence[Layer],
+    crs: CRS | str,
+    fmt: str = "gpkg",
+    *,
+    atomic_path: AtomicPath,
 ) -> Path:
-    """Write ``layers`` into one dataset at ``target`` (replaced atomically)."""
+    """Write ``layers`` into one dataset at ``target``, replaced through ``atomic_path``.
+
+    Temporaries a killed earlier run left beside ``target`` are the run folder's to sweep
+    (``WorkDir.remove_stale_temporaries``, before each stage).
+    """
     driver = DRIVERS[fmt]
     crs_text = crs.to_wkt() if isinstance(crs, CRS) else CRS.from_user_input(crs).to_wkt()
     target = Path(target)
-    _remove_stale_temporaries(target)
     # SQLite would fsync after every layer (about 0.1 s each): the dataset is a temporary
     # file renamed into place only when complete, so one fsync at the end is enough.
     previous = pyogrio.get_gdal_config_option("OGR_SQLITE_SYNCHRONOUS")
@@ -152,20 +164,6 @@ def _raise_if_disk_full(folder: Path) -> None:
             os.fsync(fh.fileno())
     finally:
         probe.unlink(missing_ok=True)
-
-
-def _remove_stale_temporaries(target: Path) -> None:
-    """Delete temporaries of ``target`` left by a killed earlier run (``.NAME.*.tmp.EXT*``).
-
-    A run folder has one writer at a time, so any such file is an orphan.
-    """
-    if not target.parent.is_dir():
-        return
-    for stale in target.parent.glob(f".{target.stem}.*.tmp{target.suffix}*"):
-        if stale.is_dir():
-            shutil.rmtree(stale, ignore_errors=True)
-        else:
-            stale.unlink(missing_ok=True)
 
 
 def _fsync_tree(path: Path) -> None:

@@ -62,7 +62,6 @@ from __future__ import annotations
 import contextlib
 import csv
 import errno
-import hashlib
 import math
 import os
 import re
@@ -81,6 +80,7 @@ from PIL import Image, UnidentifiedImageError
 from shapely.geometry import Point
 
 from damagemap.config import IngestSettings
+from damagemap.digest import stream_digest
 from damagemap.errors import InputError
 from damagemap.geo import GEOJSON_DECIMALS, feature, read_geojson, write_geojson
 from damagemap.progress import log, track
@@ -143,7 +143,7 @@ _MAX_ALTITUDE_M = 100_000.0
 #: FocalPlaneResolutionUnit -> millimetres per unit (2 = inch, 3 = cm, 4 = mm, 5 = um).
 _RES_UNIT_MM = {1: 25.4, 2: 25.4, 3: 10.0, 4: 1.0, 5: 0.001}
 #: Diagonal of a 36 x 24 mm frame: the 35 mm equivalent focal length scales by diagonals.
-_FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
+FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
 
 
 @dataclass
@@ -619,14 +619,12 @@ def _read_optics(record: PhotoRecord, exif_ifd: dict[int, Any]) -> None:
     if record.focal_35mm is None and record.focal_mm and record.sensor_width_mm and width:
         # 35 mm equivalent by the diagonal ratio, the usual definition of the crop factor.
         diagonal = record.sensor_width_mm * math.hypot(1.0, height / width)
-        record.focal_35mm = record.focal_mm * _FULL_FRAME_DIAGONAL_MM / diagonal
+        record.focal_35mm = record.focal_mm * FULL_FRAME_DIAGONAL_MM / diagonal
     if width and height:
         if record.focal_mm and record.sensor_width_mm:
             record.focal_px = record.focal_mm / record.sensor_width_mm * width
         elif record.focal_35mm:
-            record.focal_px = (
-                record.focal_35mm / _FULL_FRAME_DIAGONAL_MM * math.hypot(width, height)
-            )
+            record.focal_px = record.focal_35mm / FULL_FRAME_DIAGONAL_MM * math.hypot(width, height)
 
 
 def open_photo(path: Path) -> BinaryIO:
@@ -690,10 +688,7 @@ def _read_photo(
     with fh, pillow_pixel_limit(settings.max_pixels):
         try:
             record.file_size = os.fstat(fh.fileno()).st_size
-            h = hashlib.sha256()
-            while block := fh.read(1 << 20):
-                h.update(block)
-            record.sha256 = h.hexdigest()
+            record.sha256 = stream_digest(fh)
             fh.seek(0)
         except OSError as exc:
             record.status = STATUS_UNREADABLE

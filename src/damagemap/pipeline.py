@@ -9,8 +9,12 @@ so a process killed mid-stage simply redoes that stage on the next run.
 
 from __future__ import annotations
 
+import atexit
+import contextlib
+import contextvars
 import glob
-import hashlib
+import os
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,9 +22,16 @@ from pathlib import Path
 from typing import Any
 
 from damagemap.config import Settings, hash_jsonable
+from damagemap.digest import file_digest
 from damagemap.errors import ConfigError, InputError
 from damagemap.progress import log
 from damagemap.workdir import WorkDir, check_output_folder
+
+#: Set in the threads of :func:`_run_side_by_side`: the stages there skip their own sweep
+#: of stale temporaries (done once before they start), which would delete each other's files.
+_SIDE_BY_SIDE: contextvars.ContextVar[bool] = contextvars.ContextVar(
+    "damagemap_side_by_side", default=False
+)
 
 
 @dataclass
@@ -63,25 +74,27 @@ def _run_stage(
         return StageResult(stage, True, marker.get("summary", {}), 0.0)
     # Downstream results are stale once this stage reruns.
     work.invalidate(stage)
-    # A process killed mid-write (SIGKILL, power loss) left its temporaries: remove them.
-    for stale in work.remove_stale_temporaries():
+    # A process killed mid-write (SIGKILL, power loss) left its temporaries: remove them
+    # (side by side with another stage, _run_side_by_side did it before both started).
+    for stale in [] if _SIDE_BY_SIDE.get() else work.remove_stale_temporaries():
         log.info("%s: removed %s left by an interrupted run", stage, stale)
     start = time.perf_counter()
     summary = func()
     seconds = time.perf_counter() - start
+    if stage == "localize":
+        # Only the runner invalidates outputs: evaluate's scored the previous estimates, so
+        # they go, but only now that every new output is written (a failed localize, e.g. a
+        # full disk, leaves the previous run's files intact).
+        for stale in (work.evaluation_json, work.evaluation_md, work.closeup_png):
+            if stale.exists():
+                log.info("localize: removing %s (it scored the previous estimates)", stale.name)
+                stale.unlink()
+    if stage in ("localize", "evaluate"):
+        from damagemap.localize import record_stage
+
+        record_stage(work, stage, summary, seconds)  # report.json has this one writer
     work.mark_done(stage, key, {**summary, "seconds": round(seconds, 3)})
     return StageResult(stage, False, summary, seconds)
-
-
-def file_digest(path: str | Path, chunk: int = 1 << 20) -> str:
-    """SHA-256 of a file's bytes (identifies models and detection files in stage keys)."""
-    if not Path(path).is_file():  # missing, a folder, or a FIFO (reading one blocks for ever)
-        raise InputError(f"{path} is not a regular file")
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            h.update(block)
-    return h.hexdigest()
 
 
 def vector_digest(path: Path) -> list[tuple[str, str]] | str:
@@ -227,8 +240,12 @@ def stage_detect(
     settings: Settings,
     detections: Path | None = None,
     force: bool = False,
+    detector: Callable[[], dict[str, Any]] | None = None,
 ) -> StageResult:
-    """Run the classifier, or take a ``detections.json`` from any other detector."""
+    """Run the classifier, or take a ``detections.json`` from any other detector.
+
+    ``detector`` runs the classifier instead of :func:`damagemap.detect.detect` in this
+    process (the Dask driver of :mod:`damagemap.cluster`): same key, same outputs."""
     from damagemap import detect
 
     if detections is not None:
@@ -256,7 +273,11 @@ def stage_detect(
     # The classifier replaces any detections file an earlier run of this folder imported.
     forget_inputs(work, "detections")
     return run_stage(
-        work, "detect", own, lambda: detect.detect(work, Path(images_dir), settings.detect), force
+        work,
+        "detect",
+        own,
+        detector or (lambda: detect.detect(work, Path(images_dir), settings.detect)),
+        force,
     )
 
 
@@ -364,10 +385,129 @@ def _run_all(
         if boundary is not None:
             load_extent(boundary, LocalFrame(4326), "boundary")
     results = [stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)]
-    results.append(stage_detect(work, images_dir, settings, detections, "detect" in force))
-    results.append(stage_georeference(work, images_dir, settings, "georeference" in force))
+    # detect and georeference only read the photos and ingest's outputs: side by side when
+    # the cores allow (run.parallel_stages), one after the other otherwise. Same keys, same
+    # outputs, same order of results.
+    results.extend(
+        _run_side_by_side(
+            work,
+            [
+                (
+                    "detect",
+                    lambda: stage_detect(work, images_dir, settings, detections, "detect" in force),
+                ),
+                (
+                    "georeference",
+                    lambda: stage_georeference(work, images_dir, settings, "georeference" in force),
+                ),
+            ],
+            _parallel_stages(settings.run.parallel_stages),
+        )
+    )
     results.append(stage_localize(work, settings, "localize" in force))
     if reference is not None:
         results.append(stage_evaluate(work, settings, reference, boundary, "evaluate" in force))
     results.append(stage_report(work, settings, "report" in force))
     return results
+
+
+def _idle_cores() -> int:
+    """Cores this process may use minus the 1-minute load average, rounded (>= 0)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:
+        load = 0.0
+    return max(0, int(cores - load + 0.5))
+
+
+def _parallel_stages(setting: bool | str) -> bool:
+    """``run.parallel_stages``: true / false, or "auto" = at least 2 idle cores."""
+    if isinstance(setting, bool):
+        return setting
+    return _idle_cores() >= 2
+
+
+def _exit_at_once(code: int) -> None:
+    """End the process now (no interpreter teardown under native threads still running)."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
+
+
+def _run_side_by_side(
+    work: WorkDir, jobs: list[tuple[str, Callable[[], StageResult]]], parallel: bool
+) -> list[StageResult]:
+    """Run independent stages, in threads when ``parallel``; results in the order given.
+
+    Threads, not processes: the heavy parts (torch, COLMAP) release the GIL, the folder lock
+    is this process's (re-entrant across its threads), and an error arrives as the stage's own
+    exception. The stale-temporary sweep a stage does before it runs would delete the other
+    stage's files in progress, so it is done once here, before both start, and skipped inside.
+    A stage that fails does not stop the other: that one finishes and writes its marker (its
+    results are kept for the rerun), then the first error is raised (the CLI prints it as one
+    line); a later error is logged as a warning. Ctrl-C stops at once (daemon threads; the
+    temporaries and missing markers left are what any interrupted run leaves, and the rerun
+    cleans them up and resumes).
+    """
+    if not parallel or len(jobs) < 2:
+        return [job() for _, job in jobs]
+    import queue
+    import threading
+
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
+    for stale in work.remove_stale_temporaries():
+        log.info("run: removed %s left by an interrupted run", stale)
+    log.info("run: %s side by side", " and ".join(name for name, _ in jobs))
+    done: queue.Queue[tuple[int, StageResult | BaseException]] = queue.Queue()
+
+    def worker(i: int, job: Callable[[], StageResult]) -> None:
+        _SIDE_BY_SIDE.set(True)  # In this thread's own context copy only.
+        try:
+            done.put((i, job()))
+        except BaseException as exc:  # handed to the main thread, raised there
+            done.put((i, exc))
+
+    results: dict[int, StageResult] = {}
+    errors: list[tuple[int, BaseException]] = []
+    # Log lines are printed above the progress bars instead of through them.
+    with logging_redirect_tqdm(loggers=[log]):
+        for i, (name, job) in enumerate(jobs):
+            threading.Thread(
+                target=contextvars.copy_context().run,
+                args=(worker, i, job),
+                name=f"damagemap-{name}",
+                daemon=True,
+            ).start()
+        try:
+            for _ in jobs:
+                i, value = done.get()
+                if not isinstance(value, BaseException):
+                    results[i] = value
+                    continue
+                errors.append((i, value))
+                finished = set(results) | {k for k, _ in errors}
+                running = [jobs[k][0] for k in range(len(jobs)) if k not in finished]
+                if len(errors) == 1 and running:
+                    log.info(
+                        "run: %s failed; %s goes on so that its results are kept "
+                        "(Ctrl-C stops now)",
+                        jobs[i][0],
+                        " and ".join(running),
+                    )
+        except KeyboardInterrupt:
+            # The stage threads cannot be stopped, and tearing the interpreter down under
+            # COLMAP's threads aborts with a C++ stack dump: once the caller has reported the
+            # interrupt (the CLI prints its line), the process ends at once, code 130.
+            atexit.register(_exit_at_once, 130)
+            raise
+    if errors:
+        for k, exc in errors[1:]:
+            log.warning("%s also failed: %s", jobs[k][0], exc)
+        raise errors[0][1]
+    return [results[i] for i in range(len(jobs))]

@@ -18,13 +18,21 @@ import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 from xml.sax.saxutils import escape, quoteattr
 
 from matplotlib import colormaps
 
-if TYPE_CHECKING:
-    from damagemap.gis import Layer
+
+class Layer(Protocol):
+    """What a style needs of a layer (a :class:`damagemap.gis.Layer` is one; gis writes the
+    styles, so this module does not import it)."""
+
+    name: str
+    geometry_type: str
+    columns: dict[str, list[Any]]
+    description: str
+
 
 #: The QGIS version the QML header names (the format is read by every QGIS 3).
 QGIS_VERSION = "3.28.0-Firenze"

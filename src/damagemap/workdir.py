@@ -36,6 +36,12 @@ RUN_MARKERS: tuple[str, ...] = (".stages", "run.json", LOCK_NAME)
 #: What a folder may hold and still count as empty (desktop litter, a fresh disk's lost+found).
 IGNORED_ENTRIES = frozenset({".DS_Store", "Thumbs.db", "desktop.ini", "lost+found"})
 
+#: Files inside each SfM cache level (``sfm/features-KEY/``, ``matches-KEY/``, ``cache-KEY/``):
+#: the COLMAP database, what the level was built from (its key's inputs), the matched pairs.
+SFM_DATABASE = "database.db"
+SFM_MANIFEST = "manifest.json"
+SFM_PAIRS = "pairs.txt"
+
 #: Stage names, in pipeline order, with the stages each depends on.
 STAGE_DEPENDENCIES: dict[str, tuple[str, ...]] = {
     "ingest": (),
@@ -187,6 +193,11 @@ class WorkDir:
         return self.root / "figures"
 
     @property
+    def closeup_png(self) -> Path:
+        """evaluate's close-up of true and false positives of (b) and (c), in ``figures/``."""
+        return self.figures_dir / "closeup.png"
+
+    @property
     def sfm_dir(self) -> Path:
         return self.root / "sfm"
 
@@ -206,6 +217,16 @@ class WorkDir:
     def sfm_model_dir(self) -> Path:
         """The georegistered COLMAP models of the last georeference run (one folder per model)."""
         return self.sfm_dir / "georegistered"
+
+    @property
+    def sfm_frame_json(self) -> Path:
+        """The local frame of the georegistered models (CRS, each model's origin)."""
+        return self.sfm_model_dir / "frame.json"
+
+    @property
+    def cluster_json(self) -> Path:
+        """Tasks of the last ``run --cluster/--scheduler``: what ran where, cost, peak memory."""
+        return self.root / "cluster.json"
 
     @property
     def config_toml(self) -> Path:

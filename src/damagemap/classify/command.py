@@ -203,6 +203,22 @@ def _fmt(v: Any) -> str:
     type=click.Path(file_okay=False, path_type=Path),
     help="Folder for the cached oblique renders (default: oblique-renders/ beside --out).",
 )
+@click.option(
+    "--photo-rule",
+    type=click.Choice(["f1", "recall"]),
+    default="f1",
+    show_default=True,
+    help="segment: how validation chooses the photo decision: best photo F1, or the most "
+    "precise rule (head, pixel quantile, or head OR enough flood pixels) at photo recall >= 90 %.",
+)
+@click.option(
+    "--lr-schedule",
+    type=click.Choice(["epochs", "time"]),
+    default="epochs",
+    show_default=True,
+    help="segment: cosine decay over the epochs, or over whichever of the epochs and "
+    "--time-budget ends first.",
+)
 @click.option("--half", is_flag=True, help="Store weights as float16.")
 @click.option("--resume", is_flag=True, help="Continue from NAME.ckpt.pt when the settings match.")
 @click.option("--time-budget", type=float, help="Stop training after this many seconds.")
@@ -237,6 +253,8 @@ def train_command(
     oblique_views: int,
     oblique_views_per_epoch: int,
     render_cache: Path | None,
+    photo_rule: str,
+    lr_schedule: str,
     half: bool,
     resume: bool,
     time_budget: float | None,
@@ -289,7 +307,14 @@ def train_command(
         if oblique_views < 1:
             raise click.UsageError("--oblique-views must be >= 1")
         cache = render_cache or Path(out_model).parent / "oblique-renders"
-        result = train_segmenter(dataset, settings, out_model, cache if segment_oblique else None)
+        result = train_segmenter(
+            dataset,
+            settings,
+            out_model,
+            cache if segment_oblique else None,
+            photo_rule=photo_rule,
+            lr_schedule=lr_schedule,
+        )
         _echo_segment(result)
         return
     result = train_classifier(dataset, settings, out_model)

@@ -53,8 +53,8 @@ class ModelMeta:
     method: str = "cam"
     #: segment: a pixel is flood when its probability is >= this.
     pixel_threshold: float = 0.5
-    #: segment: the photo's probability: "head" (the photo head) or "quantile" (the
-    #: ``photo_quantile`` quantile of its pixel probabilities).
+    #: segment: the photo's probability: "head" (the photo head), "quantile" (the
+    #: ``photo_quantile`` quantile of its pixel probabilities) or "max" (the larger of both).
     photo_score: str = "head"
     photo_quantile: float = 0.99
     #: segment: decoder name (see :mod:`damagemap.classify.segment`).
@@ -86,8 +86,9 @@ class ModelMeta:
             out["photo_quantile"] = self.photo_quantile
             out["segment"] = (
                 "per-pixel flood/water probability (sigmoid of one logit); photo probability = "
-                "the photo head's sigmoid (photo_score head) or the photo_quantile quantile of "
-                "the pixel probabilities (photo_score quantile); mask = pixel probability >= "
+                "the photo head's sigmoid (photo_score head), the photo_quantile quantile of "
+                "the pixel probabilities (photo_score quantile) or the larger of the two "
+                "(photo_score max); mask = pixel probability >= "
                 "pixel_threshold when the photo probability >= threshold, else empty"
             )
         out.update(

@@ -14,9 +14,9 @@ and tapped at output strides 8, 16 and 32 without changing the backbone:
   probability that the photo is flooded (FloodNet's ``flooded`` flag).
 
 A photo's probability (``detections.json`` ``probability``) is, per the model file's
-``photo_score``: ``head`` = the photo head's sigmoid, or ``quantile`` = the
+``photo_score``: ``head`` = the photo head's sigmoid, ``quantile`` = the
 ``photo_quantile`` quantile of the pixel probabilities (``q = 0.99``: 1 % of the photo is at
-least that likely flood). Which one, the decision ``threshold`` and the ``pixel_threshold``
+least that likely flood), or ``max`` = the larger of the two (head OR enough flood pixels). Which one, the decision ``threshold`` and the ``pixel_threshold``
 are chosen on the VALIDATION photos (nadir + oblique renders) by :func:`calibrate` and stored
 in the model file; the test split is scored once, after. A photo's mask is
 ``pixel probability >= pixel_threshold`` when ``probability >= threshold``, else empty:
@@ -50,13 +50,21 @@ from damagemap.errors import InputError
 from damagemap.progress import log, track
 
 DECODERS = ("lraspp",)
-PHOTO_SCORES = ("head", "quantile")
+PHOTO_SCORES = ("head", "quantile", "max")
 #: Candidate quantiles for ``photo_score = quantile`` (chosen on validation).
 QUANTILES = (0.9, 0.95, 0.98, 0.99, 0.995)
 PIXEL_THRESHOLDS = tuple(round(0.05 + 0.05 * i, 2) for i in range(19))  # 0.05 .. 0.95
 #: The pixel threshold is the most precise one whose pooled validation recall is at least
 #: this (the targets ask for precision at a recall >= 60 %; 70 % leaves a margin).
 MIN_PIXEL_RECALL = 0.7
+#: Photo decision rules of :func:`calibrate`: ``f1`` (photo score and threshold by photo F1 on
+#: validation) or ``recall`` (the most precise photo score and threshold whose validation
+#: recall is at least :data:`MIN_PHOTO_RECALL`; ties -> the lowest threshold).
+PHOTO_RULES = ("f1", "recall")
+MIN_PHOTO_RECALL = 0.9
+#: Learning-rate schedules of :func:`train_segmenter`: cosine decay over the epochs, or over
+#: whichever of the epochs and the time budget runs out first.
+LR_SCHEDULES = ("epochs", "time")
 
 
 def _conv_bn_relu(cin: int, cout: int, k: int = 1) -> nn.Sequential:
@@ -183,10 +191,14 @@ class FloodSegmenter(nn.Module):
 
 
 def photo_probability(prob_map: np.ndarray, head_prob: float, score: str, quantile: float) -> float:
-    """A photo's probability of flood damage (see the module docstring)."""
+    """A photo's probability of flood damage (see the module docstring): the photo head's
+    sigmoid (``head``), the ``quantile`` quantile of the pixel probabilities (``quantile``),
+    or the larger of the two (``max``: the photo is flooded when the head says so OR when at
+    least ``1 - quantile`` of its pixels are at least that likely flood)."""
     if score == "head":
         return float(head_prob)
-    return float(np.quantile(prob_map, quantile))
+    q = float(np.quantile(prob_map, quantile))
+    return max(float(head_prob), q) if score == "max" else q
 
 
 def build_segmenter(backbone: str, pretrained: str = "imagenet") -> FloodSegmenter:
@@ -196,6 +208,27 @@ def build_segmenter(backbone: str, pretrained: str = "imagenet") -> FloodSegment
         donor = build_model(backbone, pretrained)
         model.features.load_state_dict(donor.features.state_dict())
     return model
+
+
+def _initial_segmenter(backbone: str, pretrained: str) -> FloodSegmenter:
+    """:func:`build_segmenter`, or every weight of a segment model file named by ``pretrained``
+    (to continue training a segmenter)."""
+    path = Path(pretrained)
+    if pretrained not in ("imagenet", "none") and path.suffix == ".safetensors" and path.is_file():
+        from damagemap.classify.modelfile import load_meta, load_model
+
+        if load_meta(path).method == "segment":
+            model, meta = load_model(path)
+            if meta.backbone != backbone:
+                raise InputError(f"{path} is a {meta.backbone} segmenter, not {backbone}")
+            return model.train()  # type: ignore[no-any-return]
+    return build_segmenter(backbone, pretrained)
+
+
+def _as_rng_state(state: Any) -> tuple[Any, ...]:
+    """A ``random.Random`` state back from a checkpoint (lists -> tuples)."""
+    version, internal, gauss = state
+    return (int(version), tuple(int(v) for v in internal), gauss)
 
 
 # -- data ------------------------------------------------------------------------------------
@@ -397,22 +430,76 @@ def _best_threshold(labels: np.ndarray, scores: np.ndarray) -> tuple[float, floa
     return float(min(max(best[0], 1e-4), 0.9999)), best[1]
 
 
-def calibrate(items: list[SegItem], preds: list[tuple[np.ndarray, float]]) -> Calibration:
-    """Choose the photo score, decision threshold and pixel threshold on validation items:
-    the photo score and threshold by photo F1, then the pixel threshold as the most precise
-    one (pooled pixels of the gated masks against the flood truth) whose recall is at least
+def _recall_threshold(
+    labels: np.ndarray, scores: np.ndarray, min_recall: float
+) -> tuple[float, float, float]:
+    """(threshold, precision, recall): the most precise threshold whose recall is at least
+    ``min_recall``; ties -> the higher recall, then the LOWER threshold (a margin for photos
+    unlike the validation ones). Candidates: midpoints between distinct scores and 0.5."""
+    cands = np.unique(scores)
+    mids = set(float(m) for m in ((cands[:-1] + cands[1:]) / 2 if len(cands) > 1 else []))
+    mids.add(0.5)
+    best: tuple[float, float, float] | None = None  # (precision, recall, -threshold)
+    for t in sorted(mids):
+        pred = scores >= t
+        tp = int((pred & (labels == 1)).sum())
+        fp = int((pred & (labels == 0)).sum())
+        fn = int((~pred & (labels == 1)).sum())
+        rec = tp / (tp + fn) if tp + fn else 0.0
+        prec = tp / (tp + fp) if tp + fp else 0.0
+        if rec >= min_recall and (best is None or (prec, rec, -t) > best):
+            best = (prec, rec, -t)
+    if best is None:  # no threshold reaches the recall: the one that finds the most
+        t = float(cands.min()) if len(cands) else 0.5
+        pred = scores >= t
+        tp = int((pred & (labels == 1)).sum())
+        best = (tp / max(1, int(pred.sum())), tp / max(1, int((labels == 1).sum())), -t)
+    prec, rec, neg_t = best
+    return float(min(max(-neg_t, 1e-4), 0.9999)), prec, rec
+
+
+def calibrate(
+    items: list[SegItem],
+    preds: list[tuple[np.ndarray, float]],
+    photo_rule: str = "f1",
+    min_photo_recall: float = MIN_PHOTO_RECALL,
+) -> Calibration:
+    """Choose the photo score, decision threshold and pixel threshold on validation items.
+
+    Photo decision (``photo_rule``): ``f1`` = the photo score (``head`` or a ``quantile``)
+    and threshold with the best photo F1; ``recall`` = among ``head``, ``quantile`` and
+    ``max`` (head OR enough flood pixels) at every quantile, the most precise score and
+    threshold whose photo recall is at least ``min_photo_recall`` (ties: higher recall, then
+    ``head``, then the lower threshold). Then the pixel threshold: the most precise one (pooled
+    pixels of the gated masks against the flood truth) whose recall is at least
     :data:`MIN_PIXEL_RECALL`; the IoU-best one when none reaches that recall."""
+    if photo_rule not in PHOTO_RULES:
+        raise InputError(f"photo_rule must be one of {', '.join(PHOTO_RULES)}, got {photo_rule!r}")
     labels = np.array([it.label for it in items])
     options: list[tuple[str, float]] = [("head", 0.0)] + [("quantile", q) for q in QUANTILES]
-    best: tuple[float, str, float, float] = (-1.0, "head", 0.99, 0.5)
-    table: dict[str, float] = {}
-    for score, q in options:
-        s = np.array([photo_probability(m, h, score, q) for m, h in preds])
-        t, f1 = _best_threshold(labels, s)
-        table[f"{score}{'' if score == 'head' else f'@{q}'}"] = round(f1, 4)
-        if f1 > best[0]:
-            best = (f1, score, q if score == "quantile" else 0.99, t)
-    _, score, q, thr = best
+    if photo_rule == "recall":
+        options += [("max", q) for q in QUANTILES]
+    best: tuple[float, ...] = (-1.0,)
+    score, q, thr = "head", 0.99, 0.5
+    table: dict[str, Any] = {}
+    for rank, (sc, qq) in enumerate(options):
+        s = np.array([photo_probability(m, h, sc, qq) for m, h in preds])
+        name = f"{sc}{'' if sc == 'head' else f'@{qq}'}"
+        if photo_rule == "f1":
+            t, f1 = _best_threshold(labels, s)
+            table[name] = round(f1, 4)
+            key: tuple[float, ...] = (f1,)
+        else:
+            t, prec, rec = _recall_threshold(labels, s, min_photo_recall)
+            table[name] = {
+                "threshold": round(t, 4),
+                "precision": round(prec, 4),
+                "recall": round(rec, 4),
+            }
+            key = (float(rec >= min_photo_recall), prec, rec, -rank)
+        if key > best:
+            best = key
+            score, q, thr = sc, (qq if sc != "head" else 0.99), t
     gate = [photo_probability(m, h, score, q) >= thr for m, h in preds]
     iou_by_t: dict[float, float] = {}
     prec_by_t: dict[float, float] = {}
@@ -439,7 +526,12 @@ def calibrate(items: list[SegItem], preds: list[tuple[np.ndarray, float]]) -> Ca
         thr,
         pixel_t,
         {
-            "photo_f1_by_score": table,
+            ("photo_f1_by_score" if photo_rule == "f1" else "photo_by_score"): table,
+            "photo_rule": (
+                "max photo F1"
+                if photo_rule == "f1"
+                else f"max photo precision at recall >= {min_photo_recall}"
+            ),
             "rule": f"max pixel precision at recall >= {MIN_PIXEL_RECALL}",
             "gated_by_pixel_threshold": {
                 str(t): {
@@ -458,10 +550,11 @@ def recalibrate(
     dataset: Any,
     render_root: str | Path | None = None,
     render_settings: Any = None,
+    photo_rule: str = "f1",
 ) -> dict[str, Any]:
     """Re-choose a segment model's thresholds on its validation photos (nadir + oblique
-    renders of the validation photos) with :func:`calibrate`, rescore val and test, and
-    rewrite the model description; the weights are unchanged."""
+    renders of the validation photos) with :func:`calibrate` (``photo_rule``), rescore val
+    and test, and rewrite the model description; the weights are unchanged."""
     import json
 
     from damagemap.classify.modelfile import load_model, meta_path
@@ -491,7 +584,7 @@ def recalibrate(
         for part in ("val", "test"):
             items[part] += [render_item(r, by_key[r.source], meta.input_size) for r in parts[part]]
     preds = {part: predict_items(model, items[part]) for part in items}
-    cal = calibrate(items["val"], preds["val"])
+    cal = calibrate(items["val"], preds["val"], photo_rule=photo_rule)
     metrics: dict[str, Any] = {"calibration": cal.scores}
     for part in ("val", "test"):
         for kind, sel in (("nadir", False), ("oblique", True)):
@@ -554,14 +647,36 @@ def train_segmenter(
     out_model_path: str | Path,
     render_root: str | Path | None = None,
     render_settings: Any = None,
+    photo_rule: str = "f1",
+    lr_schedule: str = "epochs",
 ) -> Any:
     """Train a :class:`FloodSegmenter` on ``dataset`` (+ oblique renders of its training
-    photos when ``render_root`` is given) and write the model file; returns a TrainResult."""
+    photos when ``render_root`` is given) and write the model file; returns a TrainResult.
+
+    ``settings.pretrained`` may also name a segment model file: training then starts from
+    all of its weights (backbone and heads). ``photo_rule`` is :func:`calibrate`'s.
+    ``lr_schedule``: ``epochs`` = cosine decay over ``settings.epochs``; ``time`` = over
+    whichever of the epochs and ``settings.time_budget_s`` runs out first (so a run the
+    budget stops still ends at a low learning rate). A checkpoint ``NAME.ckpt.pt`` is written
+    after every epoch; ``settings.resume`` continues from it when the settings and split
+    match (it is kept when the time budget stopped training, removed otherwise)."""
     from damagemap.classify.datasets import split_dataset
     from damagemap.classify.modelfile import ModelMeta, save_model
-    from damagemap.classify.train import TrainResult, choose_threads, resolve_device, split_path
-    from damagemap.workdir import write_json_atomic
+    from damagemap.classify.train import (
+        TrainResult,
+        checkpoint_path,
+        choose_threads,
+        resolve_device,
+        split_path,
+    )
+    from damagemap.workdir import atomic_path, write_json_atomic
 
+    if photo_rule not in PHOTO_RULES:
+        raise InputError(f"photo_rule must be one of {', '.join(PHOTO_RULES)}, got {photo_rule!r}")
+    if lr_schedule not in LR_SCHEDULES:
+        raise InputError(
+            f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {lr_schedule!r}"
+        )
     started = time.perf_counter()
     out_model_path = Path(out_model_path)
     if out_model_path.suffix != ".safetensors":
@@ -613,7 +728,7 @@ def train_segmenter(
             raise InputError("training split needs photos of both classes")
         n_pos = sum(it.label for it in train_items)
         photo_pos_weight = (len(train_items) - n_pos) / max(1, n_pos)
-        model = build_segmenter(settings.backbone, settings.pretrained).to(device)
+        model = _initial_segmenter(settings.backbone, settings.pretrained).to(device)
         stages = model._stages()
         frozen = min(settings.frozen_blocks, len(stages))
         for i, (stage, _) in enumerate(stages):
@@ -636,9 +751,33 @@ def train_segmenter(
         best_state = copy.deepcopy(model.state_dict())
         history: list[dict[str, float]] = []
         stopped_by = "epochs"
-        epoch = -1
-        for epoch in range(settings.epochs):
+        start_epoch = 0
+        ckpt = checkpoint_path(out_model_path)
+        ckpt_key = {"settings": settings.key(), "split": split, "lr_schedule": lr_schedule}
+        if settings.resume and ckpt.is_file():
+            state: Any = torch.load(ckpt, map_location=device, weights_only=True)
+            if state.get("key") != ckpt_key:
+                raise InputError(
+                    f"{ckpt} was written with other settings or data; remove it or drop --resume"
+                )
+            model.load_state_dict(state["model"])
+            opt.load_state_dict(state["optimizer"])
+            best_state = state["best_state"]
+            best_loss, best_epoch = float(state["best_loss"]), int(state["best_epoch"])
+            history = list(state["history"])
+            start_epoch = int(state["epoch"]) + 1
+            rng.setstate(_as_rng_state(state["rng"]))
+            log.info("resuming from %s after epoch %d", ckpt, start_epoch)
+        epoch = start_epoch - 1
+        epoch_started = time.perf_counter()
+        for epoch in range(start_epoch, settings.epochs):
             prog = epoch / max(1, settings.epochs)
+            if lr_schedule == "time" and settings.time_budget_s is not None and epoch > start_epoch:
+                # Progress by time: the budget spent so far plus the next epoch (estimated by
+                # the mean epoch of this run) over the budget.
+                per_epoch = (time.perf_counter() - epoch_started) / (epoch - start_epoch)
+                spent = time.perf_counter() - started
+                prog = max(prog, min(1.0, (spent + 0.5 * per_epoch) / settings.time_budget_s))
             for g, lr0 in zip(opt.param_groups, base, strict=True):
                 g["lr"] = lr0 * 0.5 * (1 + math.cos(math.pi * prog))
             model.train()
@@ -699,6 +838,21 @@ def train_segmenter(
             if val_loss < best_loss:
                 best_loss, best_epoch = val_loss, epoch
                 best_state = copy.deepcopy(model.state_dict())
+            with atomic_path(ckpt) as tmp:
+                torch.save(
+                    {
+                        "model": model.state_dict(),
+                        "optimizer": opt.state_dict(),
+                        "best_state": best_state,
+                        "best_loss": best_loss,
+                        "best_epoch": best_epoch,
+                        "epoch": epoch,
+                        "history": history,
+                        "rng": rng.getstate(),
+                        "key": ckpt_key,
+                    },
+                    tmp,
+                )
             if out_of_time:
                 stopped_by = "time_budget"
                 break
@@ -709,7 +863,7 @@ def train_segmenter(
         model.eval()
         val_items = items["val"] or train_items
         val_preds = predict_items(model, val_items)
-        cal = calibrate(val_items, val_preds)
+        cal = calibrate(val_items, val_preds, photo_rule=photo_rule)
         metrics: dict[str, Any] = {"calibration": cal.scores}
         for part in ("val", "test"):
             if not items[part]:
@@ -756,10 +910,16 @@ def train_segmenter(
                 "device": str(device),
                 "num_threads": threads,
                 "history": history,
+                "lr_schedule": lr_schedule,
+                "photo_rule": photo_rule,
             },
             metrics=metrics,
         )
         save_model(model, meta, out_model_path, half=settings.half)
+        if stopped_by == "time_budget":
+            log.info("time budget reached after epoch %d; %s kept for --resume", epoch + 1, ckpt)
+        else:
+            ckpt.unlink(missing_ok=True)
     finally:
         torch.use_deterministic_algorithms(was_det)
     return TrainResult(

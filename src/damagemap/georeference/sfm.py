@@ -23,6 +23,12 @@ estimate that needs no DEM and no ground elevation); then GPS neighbours ranked 
 overlap of their estimated views; then, for photos left with too few verified pairs, the next
 candidates (:func:`select_pairs`, :func:`view_ranges`).
 
+Names: COLMAP's pair lists are text split at spaces (and ``#`` starts a comment), so a photo
+whose name is not plain ASCII (:func:`colmap_names`) is known to COLMAP by a deterministic
+alias ``dm_HASH16.ext``: features are extracted under the real name (the API takes it as it
+is), the database is then renamed to the aliases, and the mapper's models get the real names
+back before they are stored, so nothing that leaves this module carries an alias.
+
 Coordinates: pose priors are written in the local UTM frame minus ``origin`` (metres, z =
 EXIF altitude), so the mapper's models come out roughly metric and near the GPS positions;
 the small origin keeps the numbers well conditioned.
@@ -30,9 +36,11 @@ the small origin keeps the numbers well conditioned.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
+import re
 import shutil
 import sys
 import time
@@ -49,9 +57,9 @@ from tqdm import tqdm
 
 from damagemap.config import GeoreferenceSettings, hash_jsonable
 from damagemap.geo import LocalFrame
-from damagemap.ingest import PhotoRecord
+from damagemap.ingest import FULL_FRAME_DIAGONAL_MM, PhotoRecord
 from damagemap.progress import is_quiet, log
-from damagemap.workdir import WorkDir, atomic_path
+from damagemap.workdir import SFM_DATABASE, SFM_MANIFEST, SFM_PAIRS, WorkDir, atomic_path
 
 #: Bump when the cache layout or the SfM recipe changes, so old caches are not reused.
 SFM_VERSION = 3
@@ -90,13 +98,48 @@ SFM_FIELDS = FEATURE_FIELDS + PAIR_FIELDS + MAPPER_FIELDS
 
 #: Focal length (pixels) = this x the long side when the EXIF gives none (COLMAP's default).
 DEFAULT_FOCAL_FACTOR = 1.2
-#: Diagonal of a 35 mm frame (mm); the 35 mm-equivalent focal length refers to it.
-FULL_FRAME_DIAGONAL_MM = math.hypot(36.0, 24.0)
 #: A pair counts as verified (an edge of the view graph) with at least this many inliers.
 MIN_VERIFIED_INLIERS = 15
 #: Photos per SIFT extraction call and pairs per matching call (the progress bars' steps).
 EXTRACT_BATCH = 8
 MATCH_BATCH = 48
+
+
+#: A photo name COLMAP takes as it is: ASCII letters, digits and ``_ . + -``, each path part
+#: starting with a letter, digit or ``_``. Its pair lists are split at spaces, a line starting
+#: with ``#`` is a comment, and a leading ``-`` reads as an option; anything else gets an alias.
+_COLMAP_SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.+-]*(?:/[A-Za-z0-9_][A-Za-z0-9_.+-]*)*")
+
+
+def colmap_names(photos: list[PhotoRecord]) -> dict[str, str]:
+    """Real photo name -> the name COLMAP knows it by (its database, pair lists, models).
+
+    A safe name (:data:`_COLMAP_SAFE_NAME`, at most 200 bytes) is its own alias, so plain
+    flights keep their caches; any other becomes ``dm_HASH16.ext`` (the SHA-256 of the real
+    name; the extension lowercased when plain): deterministic and independent of the other
+    photos of the set (a tile gets the same alias as the whole flight). An alias that equals
+    another photo's real name or alias (a 64-bit collision, or a photo named like an alias)
+    gets ``-N`` appended, N its position in ``photos``.
+    """
+    out: dict[str, str] = {}
+    taken = {p.image for p in photos if _COLMAP_SAFE_NAME.fullmatch(p.image)}
+    for i, p in enumerate(photos):
+        real = p.image
+        if real in taken and len(real.encode("utf-8", "surrogatepass")) <= 200:
+            out[real] = real
+            continue
+        digest = hashlib.sha256(real.encode("utf-8", "surrogatepass")).hexdigest()[:16]
+        ext = Path(real).suffix.lower()
+        alias = f"dm_{digest}{ext if re.fullmatch(r'[.][a-z0-9]{1,8}', ext) else ''}"
+        if alias in taken:
+            alias = f"{alias}-{i}"
+        taken.add(alias)
+        out[real] = alias
+    return out
+
+
+def _uses_aliases(photos: list[PhotoRecord]) -> bool:
+    return any(alias != real for real, alias in colmap_names(photos).items())
 
 
 class MapperError(RuntimeError):
@@ -175,6 +218,9 @@ def features_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> s
             "version": SFM_VERSION,
             "settings": {name: getattr(settings, name) for name in FEATURE_FIELDS},
             "photos": [_optics_fingerprint(p) for p in photos],
+            # The database holds aliases for unsafe names (older caches held the real ones);
+            # absent for plain names, so their keys are unchanged.
+            **({"colmap_names": "alias-1"} if _uses_aliases(photos) else {}),
         }
     )
 
@@ -394,7 +440,7 @@ class SfmResult:
 
 
 def _read_manifest(folder: Path, key: str) -> dict[str, Any] | None:
-    path = folder / "manifest.json"
+    path = folder / SFM_MANIFEST
     if not path.exists():
         return None
     try:
@@ -511,7 +557,7 @@ def _features(
         key,
         "extract",
         "SIFT features",
-        lambda tmp: _extract(tmp / "database.db", images_dir, photos, settings),
+        lambda tmp: _extract(tmp / SFM_DATABASE, images_dir, photos, settings),
         timings,
     )
 
@@ -527,7 +573,7 @@ def _cached_level(
     """One cache level (features, matches): reuse ``folder`` when its manifest has ``key``,
     else ``build`` it in a temporary folder (timed as ``step_name``) renamed into place."""
     manifest = _read_manifest(folder, key)
-    if manifest is not None and (folder / "database.db").is_file():
+    if manifest is not None and (folder / SFM_DATABASE).is_file():
         log.info("georeference: reusing cached %s %s", what, folder.name)
         timings[step_name] = {**manifest["timings"][step_name], "cached": True}
         return _Level(folder, manifest)
@@ -539,7 +585,7 @@ def _cached_level(
             manifest = build(tmp)
         manifest["key"] = key
         manifest["timings"] = step
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+        (tmp / SFM_MANIFEST).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
     timings[step_name] = {**step[step_name], "cached": False}
     return _Level(folder, manifest)
 
@@ -610,6 +656,13 @@ def _extract(
                 if any(images[n].camera_id == cam.camera_id for n in default_focal if n in images):
                     cam.has_prior_focal_length = False
                     db.update_camera(cam)
+        # Extracted under the real names (the API takes them as they are); from here on
+        # COLMAP knows each photo by its alias (its pair lists are text split at spaces).
+        aliases = colmap_names(photos)
+        for name, im in images.items():
+            if aliases.get(name, name) != name:
+                im.name = aliases[name]
+                db.update_image(im)
     finally:
         db.close()
     return {
@@ -633,7 +686,7 @@ def _matches(
     key = matching_key(photos, settings)
 
     def build(tmp: Path) -> dict[str, Any]:
-        shutil.copy2(feats.folder / "database.db", tmp / "database.db")
+        shutil.copy2(feats.folder / SFM_DATABASE, tmp / SFM_DATABASE)
         manifest = _match(tmp, photos, positions, feats.manifest, settings)
         manifest["features"] = feats.folder.name
         return manifest
@@ -770,18 +823,20 @@ def _match(
     settings: GeoreferenceSettings,
 ) -> dict[str, Any]:
     """Pairs in three rounds (capture order, view overlap, weak photos), matched and verified."""
-    db_path = folder / "database.db"
-    db = pycolmap.Database.open(db_path)
-    try:
-        ids = {im.name: int(im.image_id) for im in db.read_all_images()}
-    finally:
-        db.close()
+    db_path = folder / SFM_DATABASE
+    ids = _image_ids(db_path, photos)
     intr = {name: Intrinsics(**v) for name, v in feats["intrinsics"].items()}
     n = len(photos)
     present = [p.image in ids for p in photos]
+    alias = colmap_names(photos)
 
     def names_of(pairs: list[tuple[int, int]]) -> list[tuple[str, str]]:
-        return [(photos[i].image, photos[j].image) for i, j in pairs if present[i] and present[j]]
+        """The pairs as COLMAP's pair lists name them (aliases)."""
+        return [
+            (alias[photos[i].image], alias[photos[j].image])
+            for i, j in pairs
+            if present[i] and present[j]
+        ]
 
     rounds: dict[str, int] = {}
     matched: set[tuple[int, int]] = set()
@@ -823,7 +878,7 @@ def _match(
         rounds["weak_photos"] = len(weak)
         rounds["extra"] = len(extra)
     all_pairs = sorted(matched)
-    (folder / "pairs.txt").write_text(
+    (folder / SFM_PAIRS).write_text(
         "".join(f"{a} {b}\n" for a, b in names_of(all_pairs)), encoding="utf-8"
     )
 
@@ -849,6 +904,27 @@ def _match(
         **range_info,
         "verified": verified,
     }
+
+
+def _image_ids(db_path: Path, photos: list[PhotoRecord]) -> dict[str, int]:
+    """Real photo name -> COLMAP image id (the database knows the photos by their aliases)."""
+    real = {a: r for r, a in colmap_names(photos).items()}
+    db = pycolmap.Database.open(db_path)
+    try:
+        return {real.get(im.name, im.name): int(im.image_id) for im in db.read_all_images()}
+    finally:
+        db.close()
+
+
+def _real_names(recs: list[pycolmap.Reconstruction], photos: list[PhotoRecord]) -> None:
+    """Give the mapper's models the photos' real names back (in place)."""
+    real = {a: r for r, a in colmap_names(photos).items() if a != r}
+    if not real:
+        return
+    for rec in recs:
+        for im in rec.images.values():
+            if im.name in real:
+                im.name = real[im.name]
 
 
 def _weak_photos(
@@ -889,8 +965,8 @@ def _mapping(
     step: dict[str, dict[str, float]] = {}
     m = matches.manifest
     with timed(step, "map"):
-        db_path = folder / "database.db"
-        shutil.copy2(matches.folder / "database.db", db_path)
+        db_path = folder / SFM_DATABASE
+        shutil.copy2(matches.folder / SFM_DATABASE, db_path)
         _write_priors(db_path, photos, rel, settings)
         models_dir = folder / "models"
         models_dir.mkdir()
@@ -898,6 +974,8 @@ def _mapping(
         if int(m["verified_pairs"]) > 0:
             raw = _map(db_path, images_dir, models_dir / "raw", settings, len(photos))
         raw.sort(key=lambda r: r.num_reg_images(), reverse=True)
+        # The models are stored (binary: any name) and returned under the real names.
+        _real_names(raw, photos)
         names = []
         for k, rec in enumerate(raw):
             path = models_dir / str(k)
@@ -960,7 +1038,7 @@ def _mapping(
             k: {kk: vv for kk, vv in v.items() if kk != "cached"} for k, v in timings.items()
         },
     }
-    (folder / "manifest.json").write_text(json.dumps(manifest, indent=1), encoding="utf-8")
+    (folder / SFM_MANIFEST).write_text(json.dumps(manifest, indent=1), encoding="utf-8")
     return SfmResult(
         key, folder, frame.epsg, origin, raw, photo_info, stats, cached=False, timings=timings
     )
@@ -982,8 +1060,9 @@ def _write_priors(
                 settings.gps_sigma_vertical_m**2,
             ]
         )
+        alias = colmap_names(photos)
         for p, xyz in zip(photos, rel, strict=True):
-            im = images.get(p.image)
+            im = images.get(alias[p.image])
             if im is None:
                 continue
             prior = pycolmap.PosePrior()

@@ -22,7 +22,13 @@ from damagemap.dem import CameraModel, Dem, DemTie, Surface, tie_to_dem
 from damagemap.errors import InputError
 from damagemap.geo import LocalFrame, feature, write_geojson
 from damagemap.georeference import upright
-from damagemap.georeference.footprint import Footprint, FootprintFilters, assess, assess_dem
+from damagemap.georeference.footprint import (
+    STATUS_USED,
+    Footprint,
+    FootprintFilters,
+    assess,
+    assess_dem,
+)
 from damagemap.georeference.homography import HomographyFit, fit_homography
 from damagemap.georeference.sfm import MapperError, SfmResult, run_sfm, timed
 from damagemap.georeference.tiles import Tile, centrality, partition
@@ -247,23 +253,19 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
     """Run the stage; writes footprints.geojson, georeference.json, statuses in images.geojson."""
     start = time.perf_counter()
     all_records = load_photos(work)
-    candidates = [p for p in all_records if p.ok and p.lat is not None and p.lon is not None]
+    candidates, photos = sfm_photos(all_records, images_dir)
     results: dict[str, PhotoResult] = {p.image: PhotoResult(p, NOT_REGISTERED) for p in candidates}
     # A photo listed by ingest but gone from the folder (moved, renamed) is reported, not fatal.
-    photos = []
+    present = {p.image for p in photos}
     for p in candidates:
-        if (Path(images_dir) / p.image).is_file():
-            photos.append(p)
-        else:
+        if p.image not in present:
             results[p.image].status = MISSING_FILE
             results[p.image].reason = f"file not found in {images_dir}"
     models: list[ModelReport] = []
     units: list[SfmUnit] = []
     timings: dict[str, dict[str, Any]] = {}
     mapper_error: str | None = None
-    lons = [float(p.lon) for p in photos if p.lon is not None]
-    lats = [float(p.lat) for p in photos if p.lat is not None]
-    frame = LocalFrame.for_points(lons, lats) if photos else None
+    frame = flight_frame(photos)
     rng = np.random.default_rng(settings.seed)
     # Loaded up front so that a missing, unreadable or CRS-less DEM fails before the SfM.
     dem = Dem(settings.dem, frame.epsg) if (settings.dem and frame is not None) else None
@@ -283,9 +285,8 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
                 "structure from motion needs at least 2 overlapping photos",
             )
     elif frame is not None:
-        x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
-        spread = float(np.hypot(np.ptp(np.atleast_1d(x)), np.ptp(np.atleast_1d(y))))
-        if spread < max(1.0, settings.gps_sigma_horizontal_m):
+        baseline, spread = has_baseline(photos, frame, settings)
+        if not baseline:
             for r in results.values():
                 if r.status == MISSING_FILE:
                     continue
@@ -335,7 +336,7 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
         "footprints": sum(
             1 for r in results.values() if r.fit is not None and r.fit.homography is not None
         ),
-        "used": counts.get("used", 0),
+        "used": counts.get(STATUS_USED, 0),
         "statuses": counts,
         "gps_residual_median_m": round(float(np.median(res)), 2) if res else None,
         "sfm_cached": bool(units) and all(u.sfm.cached for u in units),
@@ -364,8 +365,35 @@ def _run_units(
     settings: GeoreferenceSettings,
 ) -> list[SfmUnit]:
     """The SfM of the whole flight, or of each tile when the flight is large (tiles.py)."""
+    plans = plan_units(photos, frame, settings)
+    units = []
+    for plan in plans:
+        if plan.tile is not None:
+            log.info(
+                "georeference: tile %d/%d (%d photos)",
+                plan.tile.index + 1,
+                len(plans),
+                len(plan.photos),
+            )
+        units.append(run_unit(work, images_dir, plan, frame, settings))
+    return units
+
+
+@dataclass
+class UnitPlan:
+    """One SfM unit before it runs: its photos (capture order) and its tile (None: the
+    whole flight is one unit)."""
+
+    photos: list[PhotoRecord]
+    tile: Tile | None = None
+
+
+def plan_units(
+    photos: list[PhotoRecord], frame: LocalFrame, settings: GeoreferenceSettings
+) -> list[UnitPlan]:
+    """The whole flight as one unit, or its tiles when it is large (tiles.py)."""
     if settings.tile_min_photos <= 0 or len(photos) <= settings.tile_min_photos:
-        return [SfmUnit(photos, run_sfm(work, images_dir, photos, frame, settings))]
+        return [UnitPlan(photos)]
     x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
     tiles = partition(
         np.column_stack([np.atleast_1d(x), np.atleast_1d(y)]),
@@ -379,12 +407,67 @@ def _run_units(
         settings.tile_size,
         100 * settings.tile_overlap,
     )
-    units = []
-    for tile in tiles:
-        members = [photos[i] for i in tile.members]
-        log.info("georeference: tile %d/%d (%d photos)", tile.index + 1, len(tiles), len(members))
-        units.append(SfmUnit(members, run_sfm(work, images_dir, members, frame, settings), tile))
-    return units
+    return [UnitPlan([photos[i] for i in tile.members], tile) for tile in tiles]
+
+
+def run_unit(
+    work: WorkDir,
+    images_dir: Path,
+    plan: UnitPlan,
+    frame: LocalFrame,
+    settings: GeoreferenceSettings,
+) -> SfmUnit:
+    """One SfM unit of work, the one a cluster worker runs per tile (:mod:`damagemap.cluster`):
+    features, matches and mapping under the unit's own cache keys, written atomically.
+
+    The models are always those read back from the cache: COLMAP's in-memory models iterate
+    their 3D points in another order than the ones read from disk, which moved the RANSAC fits
+    after them by about 1 cm, so a fresh run, a resumed one and a cluster run (whose driver
+    reads the workers' caches) now give identical footprints.
+    """
+    sfm = run_sfm(work, images_dir, plan.photos, frame, settings)
+    if not sfm.cached:
+        stored = run_sfm(work, images_dir, plan.photos, frame, settings)  # reads the cache
+        stored.cached, stored.timings = False, sfm.timings
+        sfm = stored
+    return SfmUnit(plan.photos, sfm, plan.tile)
+
+
+def plan_flight(
+    work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
+) -> tuple[LocalFrame | None, list[UnitPlan]]:
+    """The SfM units :func:`georeference` will run on this run folder's photos (none when it
+    runs no SfM: fewer than 2 photos, or no GPS baseline); what the cluster hands out."""
+    _, photos = sfm_photos(load_photos(work), images_dir)
+    frame = flight_frame(photos)
+    if frame is None or len(photos) < 2 or not has_baseline(photos, frame, settings)[0]:
+        return frame, []
+    return frame, plan_units(photos, frame, settings)
+
+
+def sfm_photos(
+    records: list[PhotoRecord], images_dir: Path
+) -> tuple[list[PhotoRecord], list[PhotoRecord]]:
+    """The photos the stage georeferences (usable, with GPS) and those of them whose file is
+    in ``images_dir`` (both in capture order)."""
+    candidates = [p for p in records if p.ok and p.lat is not None and p.lon is not None]
+    return candidates, [p for p in candidates if (Path(images_dir) / p.image).is_file()]
+
+
+def flight_frame(photos: list[PhotoRecord]) -> LocalFrame | None:
+    """The local UTM frame of the photos' GPS centroid (None without photos)."""
+    lons = [float(p.lon) for p in photos if p.lon is not None]
+    lats = [float(p.lat) for p in photos if p.lat is not None]
+    return LocalFrame.for_points(lons, lats) if photos else None
+
+
+def has_baseline(
+    photos: list[PhotoRecord], frame: LocalFrame, settings: GeoreferenceSettings
+) -> tuple[bool, float]:
+    """Whether the GPS positions spread enough to fix scale and orientation, and the spread."""
+    x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
+    spread = float(np.hypot(np.ptp(np.atleast_1d(x)), np.ptp(np.atleast_1d(y))))
+    return spread >= max(1.0, settings.gps_sigma_horizontal_m), spread
 
 
 def _sum_timings(units: list[SfmUnit]) -> dict[str, dict[str, Any]]:
@@ -666,7 +749,7 @@ def _write_outputs(
                     m.reconstruction.write(str(tmp / str(m.index)))
                     origins[str(m.index)] = model_origin.get(id(m.reconstruction), [0, 0, 0])
             first = next(iter(origins.values()))
-            (tmp / "frame.json").write_text(
+            (tmp / work.sfm_frame_json.name).write_text(
                 json.dumps(
                     {
                         "crs": f"EPSG:{units[0].sfm.epsg}",

@@ -5,8 +5,9 @@ GPS positions leaves the roll about that line free, so the ground plane can come
 by tens of degrees. The paper's fix (section "Reconstruction using structure from motion"):
 fit a plane to the reconstructed points with RANSAC, take the normal that points toward the
 cameras as up, rotate it to vertical, and only then fit the remaining yaw, scale and
-translation to GPS. Well-spread tracks get the full 7-DOF similarity, checked against the
-plane.
+translation to GPS. That is the default (``georeference.up_vector = "plane"``) for every
+track; with ``up_vector = "auto"`` only near-collinear tracks do so, and well-spread ones get
+the full 7-DOF similarity unless it tilts the plane by more than ``max_plane_tilt_deg``.
 
 All functions work on plain numpy arrays (N, 3) so they are testable without COLMAP.
 """

@@ -1,11 +1,11 @@
 """The paper's figures for a run, as PNGs in ``OUT/figures/`` (matplotlib, Agg backend).
 
-- ``polygon_tracing.png`` (paper Fig. 1 and the appendix sample): original photo, CAM mask
-  and traced damage polygons for a few photos classified as damage;
+- ``polygon_tracing.png`` (paper Fig. 1 and the appendix sample): original photo, damage
+  mask (CAM or segmentation) and traced damage polygons for a few damage photos;
 - ``photos_map.png`` (Fig. 2): the photos' GPS tags coloured by damage probability, with
   the evaluation boundary and the reference extent when evaluated;
-- ``estimates.png`` (Fig. 3): the three estimates (GPS tags, image footprints, SfM + CAM)
-  against the reference, precision in each title when evaluated;
+- ``estimates.png`` (Fig. 3): the three estimates (GPS tags, image footprints, SfM + the
+  detector) against the reference, precision in each title when evaluated;
 - ``sensitivity_grid.png`` (Table 1): precision of the two footprint-based estimates over
   the gamma_aspect x gamma_area grid, when evaluation.json has the grid.
 
@@ -32,14 +32,15 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.collections import PatchCollection  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.patches import PathPatch  # noqa: E402
-from matplotlib.path import Path as MplPath  # noqa: E402
 from matplotlib.ticker import FuncFormatter  # noqa: E402
 from shapely.geometry.base import BaseGeometry  # noqa: E402
 
+from damagemap.evaluate.figure import polygon_path  # noqa: E402
 from damagemap.geo import LocalFrame, feature_geometry  # noqa: E402
+from damagemap.localize import estimate_c_label  # noqa: E402
 from damagemap.progress import log  # noqa: E402
 from damagemap.report.inputs import RunOutputs, run_frame, union_of  # noqa: E402
-from damagemap.report.summary import ESTIMATES, fmt_share  # noqa: E402
+from damagemap.report.summary import estimates, fmt_share  # noqa: E402
 from damagemap.report.webmap import PROBABILITY_CMAP  # noqa: E402
 
 #: Photos shown in polygon_tracing.png.
@@ -55,7 +56,7 @@ def write_figures(out: RunOutputs) -> list[str]:
     makers = [
         ("polygon_tracing.png", lambda: _polygon_tracing(out)),
         ("photos_map.png", lambda: _photos_map(out, frame) if frame else None),
-        ("estimates.png", lambda: _estimates(out, frame) if frame else None),
+        ("estimates.png", lambda: estimates_figure(out, frame) if frame else None),
         ("sensitivity_grid.png", lambda: _sensitivity_grid(out)),
     ]
     for name, make in makers:
@@ -77,29 +78,6 @@ def write_figures(out: RunOutputs) -> list[str]:
 # -- geometry drawing ---------------------------------------------------------------------
 
 
-def _ring_codes(n: int) -> list[np.uint8]:
-    return [MplPath.MOVETO] + [MplPath.LINETO] * (n - 2) + [MplPath.CLOSEPOLY]
-
-
-def _polygon_path(geom: BaseGeometry) -> MplPath | None:
-    """A shapely (Multi)Polygon as one matplotlib path with holes (even-odd)."""
-    verts: list[np.ndarray] = []
-    codes: list[np.uint8] = []
-    polys = getattr(geom, "geoms", [geom])
-    for poly in polys:
-        if poly.geom_type != "Polygon" or poly.is_empty:
-            continue
-        for ring in [poly.exterior, *poly.interiors]:
-            xy = np.asarray(ring.coords)[:, :2]
-            if len(xy) < 4:
-                continue
-            verts.append(xy)
-            codes.extend(_ring_codes(len(xy)))
-    if not verts:
-        return None
-    return MplPath(np.concatenate(verts), codes)
-
-
 def _draw_geometry(ax: Axes, geom: BaseGeometry | None, frame: LocalFrame, **style: Any) -> None:
     if geom is None or geom.is_empty:
         return
@@ -109,7 +87,7 @@ def _draw_geometry(ax: Axes, geom: BaseGeometry | None, frame: LocalFrame, **sty
     ]
     patches = []
     for p in polys:
-        path = _polygon_path(p)
+        path = polygon_path(p)
         if path is not None:
             patches.append(PathPatch(path))
     if patches:
@@ -188,86 +166,99 @@ def _sample_images(out: RunOutputs) -> list[dict[str, Any]]:
     return (partial + rest)[:SAMPLE_PHOTOS]
 
 
-def _polygon_tracing(out: RunOutputs) -> Figure | None:
-    from PIL import Image
+#: The detector's mask per method (detections.json ``model.method``): panel title and the
+#: name in the figure's title.
+_MASK_NAMES = {
+    "cam": ("CAM mask", "class activation map"),
+    "segment": ("Segmentation mask", "segmentation mask"),
+}
 
+
+def _polygon_tracing(out: RunOutputs) -> Figure | None:
     samples = _sample_images(out)
     if not samples:
         return None
+    mask_title, mask_name = _MASK_NAMES.get(
+        str(out.model.get("method")), ("Damage mask", "damage mask")
+    )
     fig, axes = plt.subplots(len(samples), 3, figsize=(11, 2.6 * len(samples)), squeeze=False)
     for row, det in zip(axes, samples, strict=True):
-        image = str(det.get("image"))
-        w, h = int(det.get("width") or 0), int(det.get("height") or 0)
-        photo_path = out.photo_path(image)
-        photo = None
-        if photo_path is not None:
-            with Image.open(photo_path) as img:
-                if not (w and h):
-                    w, h = img.size
-                img.thumbnail((900, 900))  # polygons stay in full-resolution pixels (extent)
-                photo = np.asarray(img.convert("RGB"))
-        mask_path = out.work.mask_png(image)
-        mask = None
-        if mask_path.is_file():
-            with Image.open(mask_path) as m:
-                mask = np.asarray(m.convert("L"), dtype=float) / 255.0
-        extent = (0, w, h, 0) if w and h else None
-        titles = ("Original image", "CAM mask", "Polygon tracing")
-        for ax, title in zip(row, titles, strict=True):
-            ax.set_xticks([])
-            ax.set_yticks([])
-            ax.set_title(title, fontsize=9)
-        if photo is not None:
-            row[0].imshow(photo, extent=extent)
-            row[2].imshow(photo, extent=extent)
-        else:
-            # The photo folder moved: show the detect stage's overlay instead, if any.
-            overlay = out.work.cam_overlay(image)
-            if overlay.is_file():
-                with Image.open(overlay) as img:
-                    row[0].imshow(np.asarray(img.convert("RGB")))
-            else:
-                row[0].text(
-                    0.5,
-                    0.5,
-                    "photo not found",
-                    ha="center",
-                    va="center",
-                    transform=row[0].transAxes,
-                )
-        if mask is not None:
-            row[1].imshow(mask, cmap="inferno", vmin=0, vmax=1, extent=extent)
-        else:
-            row[1].text(0.5, 0.5, "no mask", ha="center", va="center", transform=row[1].transAxes)
-        for poly in det.get("polygons") or []:
-            ext = np.asarray(poly.get("exterior") or [], dtype=float)
-            if len(ext) >= 3:
-                row[2].fill(
-                    ext[:, 0],
-                    ext[:, 1],
-                    facecolor="#ff2020",
-                    alpha=0.35,
-                    edgecolor="#ff2020",
-                    linewidth=1.2,
-                )
-            for hole in poly.get("holes") or []:
-                hxy = np.asarray(hole, dtype=float)
-                if len(hxy) >= 3:
-                    row[2].plot(hxy[:, 0], hxy[:, 1], color="#ffff00", linewidth=0.8)
-        if extent is not None:
-            # Photo, mask and polygons share full-resolution pixel coordinates (not the overlay).
-            for ax, has_pixels in zip(
-                row, (photo is not None, mask is not None, True), strict=True
-            ):
-                if has_pixels:
-                    ax.set_xlim(0, w)
-                    ax.set_ylim(h, 0)
-        prob = det.get("probability")
-        label = f"{image}\np = {prob:.2f}" if isinstance(prob, int | float) else image
-        row[0].set_ylabel(label, fontsize=7, rotation=0, ha="right", va="center", labelpad=8)
-    fig.suptitle("Stages of polygon tracing: photo, class activation map, damage polygons")
+        _tracing_row(out, row, det, mask_title)
+    fig.suptitle(f"Stages of polygon tracing: photo, {mask_name}, damage polygons")
     fig.tight_layout()
     return fig
+
+
+def _tracing_row(out: RunOutputs, row: Any, det: dict[str, Any], mask_title: str) -> None:
+    """One photo: the photo, the detector's mask and the traced polygons over the photo."""
+    from PIL import Image
+
+    image = str(det.get("image"))
+    w, h = int(det.get("width") or 0), int(det.get("height") or 0)
+    photo_path = out.photo_path(image)
+    photo = None
+    if photo_path is not None:
+        with Image.open(photo_path) as img:
+            if not (w and h):
+                w, h = img.size
+            img.thumbnail((900, 900))  # polygons stay in full-resolution pixels (extent)
+            photo = np.asarray(img.convert("RGB"))
+    mask_path = out.work.mask_png(image)
+    mask = None
+    if mask_path.is_file():
+        with Image.open(mask_path) as m:
+            mask = np.asarray(m.convert("L"), dtype=float) / 255.0
+    extent = (0, w, h, 0) if w and h else None
+    for ax, title in zip(row, ("Original image", mask_title, "Polygon tracing"), strict=True):
+        ax.set_xticks([])
+        ax.set_yticks([])
+        ax.set_title(title, fontsize=9)
+    if photo is not None:
+        row[0].imshow(photo, extent=extent)
+        row[2].imshow(photo, extent=extent)
+    else:
+        # The photo folder moved: show the detect stage's overlay instead, if any.
+        overlay = out.work.cam_overlay(image)
+        if overlay.is_file():
+            with Image.open(overlay) as img:
+                row[0].imshow(np.asarray(img.convert("RGB")))
+        else:
+            row[0].text(
+                0.5, 0.5, "photo not found", ha="center", va="center", transform=row[0].transAxes
+            )
+    if mask is not None:
+        row[1].imshow(mask, cmap="inferno", vmin=0, vmax=1, extent=extent)
+    else:
+        row[1].text(0.5, 0.5, "no mask", ha="center", va="center", transform=row[1].transAxes)
+    _draw_pixel_polygons(row[2], det.get("polygons") or [])
+    if extent is not None:
+        # Photo, mask and polygons share full-resolution pixel coordinates (not the overlay).
+        for ax, has_pixels in zip(row, (photo is not None, mask is not None, True), strict=True):
+            if has_pixels:
+                ax.set_xlim(0, w)
+                ax.set_ylim(h, 0)
+    prob = det.get("probability")
+    label = f"{image}\np = {prob:.2f}" if isinstance(prob, int | float) else image
+    row[0].set_ylabel(label, fontsize=7, rotation=0, ha="right", va="center", labelpad=8)
+
+
+def _draw_pixel_polygons(ax: Axes, polygons: list[dict[str, Any]]) -> None:
+    """detections.json polygons (pixels): filled exteriors, outlined holes."""
+    for poly in polygons:
+        ext = np.asarray(poly.get("exterior") or [], dtype=float)
+        if len(ext) >= 3:
+            ax.fill(
+                ext[:, 0],
+                ext[:, 1],
+                facecolor="#ff2020",
+                alpha=0.35,
+                edgecolor="#ff2020",
+                linewidth=1.2,
+            )
+        for hole in poly.get("holes") or []:
+            hxy = np.asarray(hole, dtype=float)
+            if len(hxy) >= 3:
+                ax.plot(hxy[:, 0], hxy[:, 1], color="#ffff00", linewidth=0.8)
 
 
 def _photos_map(out: RunOutputs, frame: LocalFrame) -> Figure | None:
@@ -326,13 +317,14 @@ def _draw_context(ax: Axes, out: RunOutputs, frame: LocalFrame, boundary_width: 
     )
 
 
-def _estimates(out: RunOutputs, frame: LocalFrame) -> Figure | None:
+def estimates_figure(out: RunOutputs, frame: LocalFrame) -> Figure | None:
+    """The three estimates side by side (paper Fig. 3), with their precision and recall."""
     layers = {"gps": out.damage_points, "footprints": out.damage_footprints, "cam": out.damage}
     if not any(layers.values()):
         return None
     fig, axes = plt.subplots(1, 3, figsize=(15, 5.2))
     extent = _map_extent(out)
-    for ax, (key, label) in zip(axes, ESTIMATES, strict=True):
+    for ax, (key, label) in zip(axes, estimates(out.model), strict=True):
         _draw_context(ax, out, frame, boundary_width=1.0)
         # The union, not each region: the vote regions partition it, and their shared edges
         # would hide the fill.
@@ -399,7 +391,9 @@ def _sensitivity_grid(out: RunOutputs) -> Figure | None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 1.2 + 0.45 * len(aspects)))
     cmap = matplotlib.colormaps["Greens"]
     for ax, (estimate, title) in zip(
-        axes, (("footprints", "SfM + binary classification"), ("cam", "SfM + CAM")), strict=True
+        axes,
+        (("footprints", "SfM + binary classification"), ("cam", estimate_c_label(out.model))),
+        strict=True,
     ):
         ax.axis("off")
         text, colours = [], []

@@ -20,6 +20,7 @@ import shapely
 from shapely.geometry.base import BaseGeometry
 
 from damagemap.errors import DamagemapError
+from damagemap.evaluate import load_extent as evaluate_load_extent
 from damagemap.geo import WGS84, LocalFrame, feature_geometry, read_geojson, transform_geometry
 from damagemap.ingest import STATUS_IGNORED
 from damagemap.progress import log
@@ -156,8 +157,8 @@ def run_frame(out: RunOutputs) -> LocalFrame | None:
 def load_extent(path: Path, what: str, frame: LocalFrame | None) -> BaseGeometry | None:
     """A reference or boundary file (any GDAL vector format, any CRS) as one WGS84 geometry.
 
-    Uses the evaluate stage's loader when there is one (so the map shows exactly the
-    polygons that were scored, repaired the same way), else reads the file with pyogrio.
+    Uses the evaluate stage's loader when the run's frame is known (so the map shows exactly
+    the polygons that were scored, repaired the same way), else reads the file with pyogrio.
     Failures are logged, never raised: the map is still useful without the layer.
     """
     if not path.exists():
@@ -178,16 +179,8 @@ def load_extent(path: Path, what: str, frame: LocalFrame | None) -> BaseGeometry
 def _load_with_evaluate(path: Path, what: str, frame: LocalFrame | None) -> BaseGeometry | None:
     if frame is None:
         return None
-    try:
-        from damagemap import evaluate
-    except ImportError:
-        return None
-    loader = getattr(evaluate, "load_extent", None)
-    if loader is None:
-        return None
-    extent = loader(path, frame, what)  # geometry in the run's local frame
-    geom = getattr(extent, "geometry", None)
-    return frame.geometry_to_wgs84(geom) if isinstance(geom, BaseGeometry) else None
+    extent = evaluate_load_extent(path, frame, what)  # geometry in the run's local frame
+    return frame.geometry_to_wgs84(extent.geometry)
 
 
 def _load_with_pyogrio(path: Path) -> BaseGeometry | None:

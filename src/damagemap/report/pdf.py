@@ -25,7 +25,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from damagemap import __version__  # noqa: E402
 from damagemap.progress import log  # noqa: E402
 from damagemap.report.inputs import RunOutputs, run_frame  # noqa: E402
-from damagemap.report.summary import ESTIMATES, fmt_share  # noqa: E402
+from damagemap.report.summary import estimates, fmt_share  # noqa: E402
 
 A4 = (8.27, 11.69)
 M2_PER_ACRE = 4046.8564224
@@ -90,7 +90,7 @@ def _estimates_table(out: RunOutputs) -> str:
     areas = (out.report.get("localize") or {}).get("area_km2") or out.report.get("areas_km2") or {}
     head = ["estimate", "area", "precision", "recall", "IoU", "F1"]
     rows = [head]
-    for key, label in ESTIMATES:
+    for key, label in estimates(out.model):
         m = (out.evaluation or {}).get(key) or {}
         if key == "gps":
             area = f"{len(out.damage_points)} GPS points"
@@ -150,7 +150,10 @@ def _ingest_counts(out: RunOutputs, c: dict[str, Any]) -> str:
     return text
 
 
-def _evaluation_blocks(ev: dict[str, Any]) -> list[tuple[str, str]]:
+def _evaluation_blocks(
+    ev: dict[str, Any], labels: tuple[tuple[str, str], ...]
+) -> list[tuple[str, str]]:
+    """The evaluation page: reference, the estimates (``labels``) and the gamma grids."""
     blocks: list[tuple[str, str]] = []
     ref = ev.get("reference") or {}
     bnd = ev.get("boundary") or {}
@@ -163,7 +166,7 @@ def _evaluation_blocks(ev: dict[str, Any]) -> list[tuple[str, str]]:
         )
     )
     rows = [["estimate", "precision", "recall", "IoU", "F1"]]
-    for key, label in ESTIMATES:
+    for key, label in labels:
         m = ev.get(key) or {}
         rows.append([label, *(fmt_share(m.get(k)) for k in ("precision", "recall", "iou", "f1"))])
         for k, vm in sorted(((m.get("votes") or {}) if isinstance(m, dict) else {}).items()):
@@ -193,7 +196,7 @@ def _evaluation_blocks(ev: dict[str, Any]) -> list[tuple[str, str]]:
             blocks += [
                 (
                     "h",
-                    f"Precision per gamma_area x gamma_aspect: {dict(ESTIMATES)[est]}",
+                    f"Precision per gamma_area x gamma_aspect: {dict(labels)[est]}",
                 ),
                 ("m", _table([head, *body], [18] + [9] * len(areas))),
             ]
@@ -201,10 +204,10 @@ def _evaluation_blocks(ev: dict[str, Any]) -> list[tuple[str, str]]:
 
 
 def _map_page(pdf: PdfPages, out: RunOutputs) -> bool:
-    from damagemap.report.figures import _estimates
+    from damagemap.report.figures import estimates_figure
 
     frame = run_frame(out)
-    fig: Figure | None = _estimates(out, frame) if frame is not None else None
+    fig: Figure | None = estimates_figure(out, frame) if frame is not None else None
     if fig is None:
         return False
     # Landscape A4: the three maps side by side.
@@ -252,7 +255,7 @@ def write_pdf(out: RunOutputs) -> dict[str, Any]:
         if _map_page(pdf, out):
             sections.append("map")
         if out.evaluation is not None:
-            _text_page(pdf, "Evaluation", _evaluation_blocks(out.evaluation))
+            _text_page(pdf, "Evaluation", _evaluation_blocks(out.evaluation, estimates(out.model)))
             sections.append("evaluation")
         settings_blocks: list[tuple[str, str]] = [
             ("p", f"damagemap version {__version__}. Settings from {out.work.config_toml.name}:"),

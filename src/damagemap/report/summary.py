@@ -9,14 +9,21 @@ from __future__ import annotations
 import math
 from typing import Any
 
+from damagemap.localize import estimate_c_label
 from damagemap.report.inputs import RunOutputs
 
-#: The three estimates of the paper, as evaluation.json names them, with display labels.
-ESTIMATES: tuple[tuple[str, str], ...] = (
-    ("gps", "GPS tags"),
-    ("footprints", "Image footprints (SfM + binary)"),
-    ("cam", "SfM + CAM (ours)"),
-)
+#: The three estimates of the paper, as evaluation.json names them.
+ESTIMATE_KEYS = ("gps", "footprints", "cam")
+
+
+def estimates(model: dict[str, Any]) -> tuple[tuple[str, str], ...]:
+    """(key, display label) of the three estimates; (c) is named after the detector that
+    wrote ``model`` (detections.json): "SfM + segment", "SfM + CAM" or "SfM + detections"."""
+    return (
+        ("gps", "GPS tags"),
+        ("footprints", "Image footprints (SfM + binary)"),
+        ("cam", f"{estimate_c_label(model)} (ours)"),
+    )
 
 
 def run_summary(out: RunOutputs) -> dict[str, Any]:
@@ -42,7 +49,7 @@ def run_summary(out: RunOutputs) -> dict[str, Any]:
     }
     if out.evaluation is not None:
         metrics: dict[str, Any] = {}
-        for key, _label in ESTIMATES:
+        for key in ESTIMATE_KEYS:
             m = out.evaluation.get(key)
             if isinstance(m, dict):
                 metrics[key] = {
@@ -63,8 +70,8 @@ def fmt_share(value: Any) -> str:
     return f"{100.0 * float(value):.1f}%"
 
 
-def summary_rows(summary: dict[str, Any]) -> list[list[str]]:
-    """[label, value] rows for a small table."""
+def summary_rows(summary: dict[str, Any], model: dict[str, Any]) -> list[list[str]]:
+    """[label, value] rows for a small table (``model``: detections.json's, for the labels)."""
     rows = [
         ["Photos", str(summary["photos"])],
     ]
@@ -76,7 +83,7 @@ def summary_rows(summary: dict[str, Any]) -> list[list[str]]:
         ["Used (after filters)", str(summary["used"])],
         ["Classified as damage", str(summary["classified_damage"])],
     ]
-    for key, label in ESTIMATES:
+    for key, label in estimates(model):
         m = summary.get("metrics", {}).get(key)
         if m:
             rows.append(

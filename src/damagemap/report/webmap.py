@@ -37,6 +37,7 @@ from shapely.geometry import shape
 from shapely.geometry.base import BaseGeometry
 
 from damagemap.geo import geometry_to_geojson
+from damagemap.localize import estimate_c_label
 from damagemap.progress import log
 from damagemap.report.basemap import embed_tiles
 from damagemap.report.inputs import RunOutputs, thumbnail_data_uri
@@ -150,13 +151,20 @@ class _Thumbs:
         return key
 
 
+def _polygons_label(model: dict[str, Any]) -> str:
+    """What a photo's damage polygons are called in its popup, after the detector."""
+    return {"cam": "CAM polygons", "segment": "Segmentation polygons"}.get(
+        str(model.get("method")), "Detected polygons"
+    )
+
+
 def _photo_rows(image: str, out: RunOutputs, footprint: dict[str, Any] | None) -> list[list[str]]:
     det = out.detections.get(image)
     rows: list[list[str]] = []
     if det is not None:
         rows.append(["Damage probability", _num(det.get("probability"))])
         rows.append(["Classified as damage", _num(bool(det.get("is_damage")))])
-        rows.append(["CAM polygons", str(len(det.get("polygons") or []))])
+        rows.append([_polygons_label(out.model), str(len(det.get("polygons") or []))])
     else:
         rows.append(["Damage probability", "not detected"])
     if footprint is not None:
@@ -186,13 +194,56 @@ def build_page_data(
 
     ``basemap`` (an XYZ tile folder or an .mbtiles file) embeds the tiles over the run's
     extent as an offline base layer (:mod:`damagemap.report.basemap`)."""
-    footprints = out.footprint_by_image()
-    n_photos = len(out.images)
-    thumbs = _Thumbs(out, n_photos)
-    layers: list[dict[str, Any]] = []
-    legend: list[dict[str, Any]] = []
+    page = _Page(out)
+    survey = survey_bounds(out)
+    page.add_extent_layers(survey)
+    page.add_footprint_layers()
+    page.add_damage_layers()
+    page.add_photo_layer()
+    if page.thumbs.skipped:
+        log.warning(
+            "report: thumbnail budget reached; %d popups show numbers only", page.thumbs.skipped
+        )
+    view = initial_view(out)
+    if view is not None and not all(math.isfinite(v) for v in view):
+        view = None  # The page then fits the layers it draws.
+    tiles = embed_tiles(basemap, view or survey, max_tiles) if basemap else None
+    return {
+        "title": f"damagemap: {out.work.root.resolve().name}",
+        "layers": page.layers,
+        "legend": page.legend,
+        "gradient": _gradient_css(),
+        "votes": [
+            {
+                "label": c.label,
+                "color": "#{:02x}{:02x}{:02x}".format(*c.rgb),
+                "min": round((c.lower or 0) + 0.5),
+            }
+            for c in page.vote_classes
+        ],
+        "max_votes": page.max_votes,
+        "view": None if view is None else [[view[1], view[0]], [view[3], view[2]]],
+        "thumbs": page.thumbs.data,
+        "summary": summary_rows(run_summary(out), out.model),
+        "basemap": {"url": OSM_TILES, "attribution": OSM_ATTRIBUTION},
+        "offline_tiles": tiles,
+    }
+
+
+class _Page:
+    """The map's layers and legend, added in drawing order (bottom first)."""
+
+    def __init__(self, out: RunOutputs) -> None:
+        self.out = out
+        self.thumbs = _Thumbs(out, len(out.images))
+        self.layers: list[dict[str, Any]] = []
+        self.legend: list[dict[str, Any]] = []
+        self.max_votes = max((_votes(f) for f in out.damage + out.damage_footprints), default=1)
+        # The GeoPackage's QGIS style uses the same classes and colours.
+        self.vote_classes = votes_classes(self.max_votes)
 
     def add_layer(
+        self,
         layer_id: str,
         name: str,
         features: list[dict[str, Any]],
@@ -200,7 +251,7 @@ def build_page_data(
         visible: bool = True,
         kind: str = "polygon",
     ) -> None:
-        layers.append(
+        self.layers.append(
             {
                 "id": layer_id,
                 "name": name,
@@ -210,119 +261,135 @@ def build_page_data(
                 "geojson": _fc(features),
             }
         )
-        legend.append(
+        self.legend.append(
             {"id": layer_id, "label": name, "kind": kind, "style": style, "count": len(features)}
         )
 
-    def geometry_layer(geom: BaseGeometry | None, title: str) -> list[dict[str, Any]]:
-        feat = _display_feature(
-            geometry_to_geojson(geom), {"title": title, "thumb": None, "rows": []}
-        )
-        return [feat] if feat else []
-
-    survey = survey_bounds(out)
-
-    if out.evaluation is not None and out.reference is not None:
-        add_layer(
-            "reference",
-            "Reference flood extent",
-            geometry_layer(
-                display_reference(out.reference, out.boundary, survey),
-                "Reference flood extent (clipped to the survey area, simplified for display)",
-            ),
-            {"color": "#1f4e9c", "weight": 1, "fillColor": "#4a90d9", "fillOpacity": 0.3},
-        )
-    if out.evaluation is not None and out.boundary is not None:
-        add_layer(
-            "boundary",
-            "Evaluation boundary",
-            geometry_layer(out.boundary, "Evaluation boundary"),
-            {"color": "#222222", "weight": 2, "dashArray": "6 4", "fill": False},
-        )
-
-    filtered: list[dict[str, Any]] = []
-    used: list[dict[str, Any]] = []
-    for f in out.footprints:
-        props = f["properties"]
-        image = str(props.get("image"))
-        status = str(props.get("status"))
-        det = out.detections.get(image)
-        rows = _photo_rows(image, out, f)
-        display = _display_feature(
-            f.get("geometry"),
-            {
-                "title": image,
-                "thumb": thumbs.key(image),
-                "rows": rows,
-                "style": {"color": probability_color(det.get("probability") if det else None)},
-            },
-        )
-        if display is None:
-            continue
-        (used if status == "used" else filtered).append(display)
-    add_layer(
-        "filtered_footprints",
-        "Filtered footprints (reason in popup)",
-        filtered,
-        {"color": "#7a7a7a", "weight": 1, "dashArray": "4 4", "fillOpacity": 0.03},
-        visible=False,
-    )
-    add_layer(
-        "used_footprints",
-        "Used footprints (outline colour = damage probability)",
-        used,
-        {"color": "#555555", "weight": 1.5, "fillOpacity": 0.05},
-    )
-
-    max_votes = max(
-        (_votes(f) for f in out.damage + out.damage_footprints),
-        default=1,
-    )
-    # The GeoPackage's QGIS style uses the same classes and colours.
-    vote_classes = votes_classes(max_votes)
-
-    def vote_colour(votes: int) -> str:
-        for c in vote_classes:
+    def vote_colour(self, votes: int) -> str:
+        for c in self.vote_classes:
             if (c.lower or 0) <= votes < (c.upper or 0):
                 return "#{:02x}{:02x}{:02x}".format(*c.rgb)
-        return "#{:02x}{:02x}{:02x}".format(*vote_classes[-1].rgb)
+        return "#{:02x}{:02x}{:02x}".format(*self.vote_classes[-1].rgb)
 
-    if out.damage_footprints:
-        fp_damage = []
-        for feat in _estimate_features(out.damage_footprints, "Damage estimate (SfM + binary)"):
-            feat["properties"]["style"] = {"color": vote_colour(feat["properties"]["votes"])}
-            fp_damage.append(feat)
-        add_layer(
-            "damage_footprints",
-            "Damage: image footprints (SfM + binary), outline = votes",
-            fp_damage,
-            {"color": "#e08a00", "weight": 1.5, "fillColor": "#f5b041", "fillOpacity": 0.15},
+    def add_extent_layers(self, survey: tuple[float, float, float, float] | None) -> None:
+        """The reference flood extent and the evaluation boundary (evaluated runs only)."""
+        out = self.out
+        if out.evaluation is not None and out.reference is not None:
+            self.add_layer(
+                "reference",
+                "Reference flood extent",
+                _geometry_layer(
+                    display_reference(out.reference, out.boundary, survey),
+                    "Reference flood extent (clipped to the survey area, simplified for display)",
+                ),
+                {"color": "#1f4e9c", "weight": 1, "fillColor": "#4a90d9", "fillOpacity": 0.3},
+            )
+        if out.evaluation is not None and out.boundary is not None:
+            self.add_layer(
+                "boundary",
+                "Evaluation boundary",
+                _geometry_layer(out.boundary, "Evaluation boundary"),
+                {"color": "#222222", "weight": 2, "dashArray": "6 4", "fill": False},
+            )
+
+    def add_footprint_layers(self) -> None:
+        """Used and filtered footprints, outlined by damage probability, with popups."""
+        filtered: list[dict[str, Any]] = []
+        used: list[dict[str, Any]] = []
+        for f in self.out.footprints:
+            props = f["properties"]
+            image = str(props.get("image"))
+            det = self.out.detections.get(image)
+            display = _display_feature(
+                f.get("geometry"),
+                {
+                    "title": image,
+                    "thumb": self.thumbs.key(image),
+                    "rows": _photo_rows(image, self.out, f),
+                    "style": {"color": probability_color(det.get("probability") if det else None)},
+                },
+            )
+            if display is not None:
+                (used if str(props.get("status")) == "used" else filtered).append(display)
+        self.add_layer(
+            "filtered_footprints",
+            "Filtered footprints (reason in popup)",
+            filtered,
+            {"color": "#7a7a7a", "weight": 1, "dashArray": "4 4", "fillOpacity": 0.03},
             visible=False,
         )
-    damage = []
-    for feat in _estimate_features(out.damage, "Damage (SfM + CAM)"):
-        feat["properties"]["style"] = {
-            "fillColor": vote_colour(feat["properties"]["votes"]),
-            "fillOpacity": 0.7,
-        }
-        damage.append(feat)
-    add_layer(
-        "damage",
-        "Damage: SfM + CAM (colour = votes)",
-        damage,
-        # Thin outlines: the regions partition the union, so thick edges would hide the fill.
-        {"color": "#67000d", "weight": 0.4, "fillColor": "#de2d26", "fillOpacity": 0.7},
-    )
+        self.add_layer(
+            "used_footprints",
+            "Used footprints (outline colour = damage probability)",
+            used,
+            {"color": "#555555", "weight": 1.5, "fillOpacity": 0.05},
+        )
 
-    points: list[dict[str, Any]] = []
-    for f in out.images:
+    def add_damage_layers(self) -> None:
+        """Estimates (b) and (c), coloured by votes."""
+        out = self.out
+        if out.damage_footprints:
+            fp_damage = []
+            for feat in _estimate_features(out.damage_footprints, "Damage estimate (SfM + binary)"):
+                feat["properties"]["style"] = {
+                    "color": self.vote_colour(feat["properties"]["votes"])
+                }
+                fp_damage.append(feat)
+            self.add_layer(
+                "damage_footprints",
+                "Damage: image footprints (SfM + binary), outline = votes",
+                fp_damage,
+                {"color": "#e08a00", "weight": 1.5, "fillColor": "#f5b041", "fillOpacity": 0.15},
+                visible=False,
+            )
+        label = estimate_c_label(out.model)
+        damage = []
+        for feat in _estimate_features(out.damage, f"Damage ({label})"):
+            feat["properties"]["style"] = {
+                "fillColor": self.vote_colour(feat["properties"]["votes"]),
+                "fillOpacity": 0.7,
+            }
+            damage.append(feat)
+        self.add_layer(
+            "damage",
+            f"Damage: {label} (colour = votes)",
+            damage,
+            # Thin outlines: the regions partition the union, so thick edges would hide the fill.
+            {"color": "#67000d", "weight": 0.4, "fillColor": "#de2d26", "fillOpacity": 0.7},
+        )
+
+    def add_photo_layer(self) -> None:
+        """One point per located photo, filled by damage probability, with its popup."""
+        footprints = self.out.footprint_by_image()
+        points: list[dict[str, Any]] = []
+        for f in self.out.images:
+            point = self._photo_point(f, footprints)
+            if point is not None:
+                points.append(point)
+        self.add_layer(
+            "photos",
+            "Photo GPS points (colour = damage probability)",
+            points,
+            {
+                "radius": 6,
+                "color": "#222222",
+                "weight": 1,
+                "fillColor": NO_DETECTION_COLOR,
+                "fillOpacity": 0.9,
+            },
+            kind="point",
+        )
+
+    def _photo_point(
+        self, f: dict[str, Any], footprints: dict[str, dict[str, Any]]
+    ) -> dict[str, Any] | None:
         geom = f.get("geometry")
         if not geom:
-            continue
+            return None
         props = f["properties"]
         image = str(props.get("image"))
-        det = out.detections.get(image)
-        rows = _photo_rows(image, out, footprints.get(image))
+        det = self.out.detections.get(image)
+        rows = _photo_rows(image, self.out, footprints.get(image))
         rows += [
             ["GPS", f"{_num(props.get('lat'), 8)}, {_num(props.get('lon'), 8)}"],
             ["Altitude (m)", _num(props.get("alt"), 5)],
@@ -335,58 +402,20 @@ def build_page_data(
                     f"{props.get('georeference_status')} {props.get('georeference_reason') or ''}".strip(),
                 ]
             )
-        point = _display_feature(
+        return _display_feature(
             geom,
             {
                 "title": image,
-                "thumb": thumbs.key(image),
+                "thumb": self.thumbs.key(image),
                 "rows": rows,
                 "style": {"fillColor": probability_color(det.get("probability") if det else None)},
             },
         )
-        if point is not None:
-            points.append(point)
-    add_layer(
-        "photos",
-        "Photo GPS points (colour = damage probability)",
-        points,
-        {
-            "radius": 6,
-            "color": "#222222",
-            "weight": 1,
-            "fillColor": NO_DETECTION_COLOR,
-            "fillOpacity": 0.9,
-        },
-        kind="point",
-    )
-    if thumbs.skipped:
-        log.warning("report: thumbnail budget reached; %d popups show numbers only", thumbs.skipped)
 
-    summary = run_summary(out)
-    view = initial_view(out)
-    if view is not None and not all(math.isfinite(v) for v in view):
-        view = None  # The page then fits the layers it draws.
-    tiles = embed_tiles(basemap, view or survey, max_tiles) if basemap else None
-    return {
-        "title": f"damagemap: {out.work.root.resolve().name}",
-        "layers": layers,
-        "legend": legend,
-        "gradient": _gradient_css(),
-        "votes": [
-            {
-                "label": c.label,
-                "color": "#{:02x}{:02x}{:02x}".format(*c.rgb),
-                "min": round((c.lower or 0) + 0.5),
-            }
-            for c in vote_classes
-        ],
-        "max_votes": max_votes,
-        "view": None if view is None else [[view[1], view[0]], [view[3], view[2]]],
-        "thumbs": thumbs.data,
-        "summary": summary_rows(summary),
-        "basemap": {"url": OSM_TILES, "attribution": OSM_ATTRIBUTION},
-        "offline_tiles": tiles,
-    }
+
+def _geometry_layer(geom: BaseGeometry | None, title: str) -> list[dict[str, Any]]:
+    feat = _display_feature(geometry_to_geojson(geom), {"title": title, "thumb": None, "rows": []})
+    return [feat] if feat else []
 
 
 def _votes(feat: dict[str, Any]) -> int:

@@ -14,6 +14,25 @@ from damagemap.errors import InputError
 _OPTIONS: list[tuple[str, str, Any, str]] = [
     ("--images", "images", int, "Number of photos."),
     ("--lines", "lines", int, "Number of near-straight flight lines (flown back and forth)."),
+    (
+        "--sorties",
+        "sorties",
+        int,
+        "Separate flights over the same area, each of --lines lines, hours apart.",
+    ),
+    (
+        "--sortie-heading-step",
+        "sortie_heading_step_deg",
+        float,
+        "Each sortie's lines turn by this much from the previous sortie's, deg.",
+    ),
+    (
+        "--sortie-offset",
+        "sortie_offset_m",
+        float,
+        "Shift between consecutive sorties' tracks (along the look direction), metres.",
+    ),
+    ("--sortie-gap", "sortie_gap_s", float, "Time between sorties, seconds."),
     ("--agl", "agl_m", float, "Height above ground, metres (150-900 m is typical)."),
     ("--heading", "heading_deg", float, "Direction of travel of the first line, deg from north."),
     ("--line-spacing", "line_spacing_m", float, "Distance between flight lines, metres."),
@@ -138,6 +157,7 @@ Examples:
   damagemap simulate sim/ --images 60 --lines 2 --agl 300 --tilt 40 70
   damagemap simulate sim/ --horizon-fraction 0.3 --gps-sigma 10 --seed 7
   damagemap simulate sim/ --dem-relief 15 --k1 -0.05   # terrain and lens distortion
+  damagemap simulate sim/ --images 800 --lines 2 --sorties 4   # a response: 4 sorties
 \b
 Writes OUT_DIR/images/*.jpg (EXIF: GPS with error, time, focal length, camera) and
 OUT_DIR/truth/: cameras.json (true pose and intrinsics; conventions inside), footprints.geojson,

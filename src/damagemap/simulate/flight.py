@@ -60,6 +60,18 @@ class FlightSpec:
     images: int = 24
     #: Number of near-straight flight lines (flown back and forth, camera on the same side).
     lines: int = 1
+    #: Sorties: separate flights over the same area at other times (a response flies several,
+    #: often other aircraft and photographers). Each flies ``lines`` lines; photos are split
+    #: evenly over all lines of all sorties.
+    sorties: int = 1
+    #: Heading of sortie k = ``heading_deg`` + k x this (deg): later sorties may cross the
+    #: first one's lines.
+    sortie_heading_step_deg: float = 0.0
+    #: Distance between the centres of consecutive sorties' line patterns (metres), along
+    #: each sortie's look direction: sorties re-fly the area on shifted tracks.
+    sortie_offset_m: float = 200.0
+    #: Time between the end of one sortie and the start of the next (seconds).
+    sortie_gap_s: float = 5400.0
     #: Height above ground (metres).
     agl_m: float = 450.0
     #: Altitude wander along the line (metres, 1 sigma of a smooth random walk).
@@ -129,6 +141,11 @@ class FlightSpec:
 
         check(self.images >= 1, "--images must be >= 1")
         check(1 <= self.lines <= self.images, "--lines must be between 1 and the number of images")
+        check(
+            self.sorties >= 1 and self.sorties * self.lines <= self.images,
+            "--sorties must be >= 1 and sorties x lines at most the number of images",
+        )
+        check(self.sortie_gap_s >= 0, "--sortie-gap must be >= 0 s")
         check(20.0 <= self.agl_m <= 5000.0, "--agl must be between 20 and 5000 m")
         check(
             0.0 <= self.tilt_min_deg <= self.tilt_max_deg < 89.0,
@@ -201,6 +218,8 @@ class PlannedPhoto:
     roll_deg: float
     line: int
     gps_local: np.ndarray
+    #: Which sortie flew it (0-based); ``line`` counts lines over all sorties.
+    sortie: int = 0
 
 
 @dataclass
@@ -290,18 +309,22 @@ def plan_flight(spec: FlightSpec, frame: LocalFrame) -> list[PlannedPhoto]:
     ox, oy = (float(v) for v in frame.to_local(spec.lon, spec.lat))
     h, w, f = spec.image_height, spec.width, spec.focal_px
     spacing = auto_spacing(spec)
+    n_lines = spec.lines * spec.sorties
     per_line = [
-        spec.images // spec.lines + (1 if i < spec.images % spec.lines else 0)
-        for i in range(spec.lines)
+        spec.images // n_lines + (1 if i < spec.images % n_lines else 0) for i in range(n_lines)
     ]
     side = 1.0 if spec.side == "right" else -1.0
-    h0 = math.radians(spec.heading_deg)
-    look0 = np.array([math.sin(h0 + side * math.pi / 2), math.cos(h0 + side * math.pi / 2)])
     t = datetime.fromisoformat(spec.start_time)
     photos: list[PlannedPhoto] = []
     index = 0
     for line, n in enumerate(per_line):
-        heading = spec.heading_deg + (180.0 if line % 2 else 0.0)
+        # Line j of sortie k: sorties repeat the pattern, turned and shifted (sortie 0 and a
+        # single-sortie flight are the same as before sorties existed).
+        sortie, j = divmod(line, spec.lines)
+        base = spec.heading_deg + sortie * spec.sortie_heading_step_deg
+        h0 = math.radians(base)
+        look0 = np.array([math.sin(h0 + side * math.pi / 2), math.cos(h0 + side * math.pi / 2)])
+        heading = base + (180.0 if j % 2 else 0.0)
         hr = math.radians(heading)
         d = np.array([math.sin(hr), math.cos(hr)])
         gaps = spacing * rng.uniform(
@@ -309,7 +332,10 @@ def plan_flight(spec: FlightSpec, frame: LocalFrame) -> list[PlannedPhoto]:
         )
         s = np.concatenate([[0.0], np.cumsum(gaps)])
         s -= s[-1] / 2  # Centre each line on the site.
-        centre = np.array([ox, oy]) + look0 * spec.line_spacing_m * (line - (spec.lines - 1) / 2)
+        centre = np.array([ox, oy]) + look0 * (
+            spec.line_spacing_m * (j - (spec.lines - 1) / 2)
+            + spec.sortie_offset_m * (sortie - (spec.sorties - 1) / 2)
+        )
         wander = np.clip(np.cumsum(rng.normal(0, spec.heading_wander_deg, n)), -6, 6)
         # Integrate the wandering heading so the track bends gently, anchored at the first photo.
         pos = [centre + s[0] * d]
@@ -362,10 +388,12 @@ def plan_flight(spec: FlightSpec, frame: LocalFrame) -> list[PlannedPhoto]:
                     roll_deg=float(roll[i]),
                     line=line,
                     gps_local=gps,
+                    sortie=sortie,
                 )
             )
-        # Turn onto the next line: a few minutes later.
-        t += timedelta(seconds=150)
+        # Turn onto the next line a few minutes later, or fly the next sortie hours later.
+        last_of_sortie = j == spec.lines - 1
+        t += timedelta(seconds=spec.sortie_gap_s if last_of_sortie else 150.0)
     return photos
 
 
@@ -597,6 +625,7 @@ def simulate_flight(
                     sensor_width_mm=spec.sensor_width_mm,
                     extra={
                         "line": p.line,
+                        "sortie": p.sortie,
                         "agl_m": float(p.camera.C[2] - spec.ground_elevation_m),
                         "gps_error_local": (p.gps_local - p.camera.C).tolist(),
                         "pixel_to_ground_homography": p.camera.pixel_to_ground_homography(

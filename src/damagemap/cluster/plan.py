@@ -1,0 +1,316 @@
+"""Units of work of a distributed run, and the functions a Dask worker runs for them.
+
+Each unit is a pure function of its inputs (the run folder's ingest outputs, the photos, the
+settings) whose outputs go atomically under ``OUT/`` (a temporary beside the target, then a
+rename), exactly where the single-process stage puts them:
+
+- **detect part** (:func:`detect_parts`, :func:`detect_task`): whole inference batches of
+  about ``cluster.detect_task_photos`` photos in run order; writes their ``masks/`` and
+  ``cam/`` files and returns their part of ``detections.json`` (the driver merges the parts
+  in order and writes the file). The model is loaded once per worker process
+  (:func:`worker_model`), not per task.
+- **SfM tile** (:func:`sfm_task`): features, matches and mapping of one GPS tile
+  (:func:`damagemap.georeference.stage.plan_flight`) under its own cache keys in
+  ``OUT/sfm/``; the driver's georeference stage then reads every tile's models from the cache
+  (:func:`damagemap.georeference.stage.run_unit`, the function a single process runs too).
+
+A task returns only small JSON-able results (the detect document of its photos, the tile's
+cache key) and its cost: wall and CPU seconds and the worker process's peak resident memory
+while it ran (:func:`measured`). :func:`project_plan` turns measured per-unit costs into a plan
+for a larger flight (a projection, not a measurement).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import resource
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from damagemap.config import DetectSettings, GeoreferenceSettings, Settings
+from damagemap.georeference.stage import UnitPlan
+from damagemap.workdir import SFM_MANIFEST, WorkDir
+
+_PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+_MIB = 1024 * 1024
+
+
+def _rss_bytes() -> int | None:
+    """Resident memory of this process now (Linux ``/proc``; None elsewhere)."""
+    try:
+        with open("/proc/self/statm", encoding="ascii") as fh:
+            return int(fh.read().split()[1]) * _PAGE
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _maxrss_mib() -> float:
+    """Peak resident memory of this process since it started (``getrusage``)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 1024 / (1024 if sys.platform == "darwin" else 1)  # bytes on macOS, KiB else
+
+
+@contextmanager
+def measured(interval_s: float = 0.05) -> Iterator[dict[str, Any]]:
+    """Cost of the enclosed task: wall and CPU seconds, and the peak resident memory of the
+    worker process while it ran (sampled every ``interval_s``; it includes what the process
+    already held, e.g. a cached model), plus the process's lifetime peak (``getrusage``)."""
+    start_rss = _rss_bytes()
+    stats: dict[str, Any] = {"rss_start_mib": round(start_rss / _MIB, 1) if start_rss else None}
+    peak = [start_rss or 0]
+    stop = threading.Event()
+
+    def sample() -> None:
+        while not stop.wait(interval_s):
+            peak[0] = max(peak[0], _rss_bytes() or 0)
+
+    sampler = threading.Thread(target=sample, name="damagemap-rss", daemon=True)
+    sampler.start()
+    w0, c0 = time.perf_counter(), time.process_time()
+    try:
+        yield stats
+    finally:
+        stop.set()
+        sampler.join()
+        peak[0] = max(peak[0], _rss_bytes() or 0)
+        stats["wall_s"] = round(time.perf_counter() - w0, 3)
+        stats["cpu_s"] = round(time.process_time() - c0, 3)
+        stats["peak_rss_mib"] = round(peak[0] / _MIB, 1) if peak[0] else None
+        stats["process_maxrss_mib"] = round(_maxrss_mib(), 1)
+        stats["pid"] = os.getpid()
+
+
+def _worker_console() -> None:
+    """No progress bars on a worker (its stderr is a log, or the driver's terminal for a
+    LocalCluster); warnings and errors still go to the worker's log."""
+    from damagemap.progress import configure, is_quiet
+
+    if not is_quiet():
+        configure(quiet=True)
+
+
+# -- detect ------------------------------------------------------------------------------------
+
+
+def detect_parts(work: WorkDir, settings: Settings) -> list[list[str]]:
+    """The photos of each detect task: detect's own photo list in its order, cut only between
+    the inference batches a single process forms (so every batch, and so every probability,
+    is the same), about ``cluster.detect_task_photos`` photos per task."""
+    from damagemap.classify.modelfile import load_meta
+    from damagemap.detect import detect_long_side, inference_groups, resolve_model_path
+    from damagemap.ingest import classifiable_photos
+
+    photos = classifiable_photos(work)
+    if not photos:
+        return []
+    if not all(p.width and p.height for p in photos):
+        # Sizes from ingest are what the grouping needs; without them (an older run folder)
+        # one task does it all, which is still exactly one process's detect.
+        return [[p.image for p in photos]]
+    meta = load_meta(resolve_model_path(settings.detect.model, settings.detect.method))
+    sizes = [(int(p.width or 0), int(p.height or 0)) for p in photos]
+    groups = inference_groups(
+        sizes, detect_long_side(settings.detect, meta), settings.detect.batch_size
+    )
+    parts: list[list[str]] = [[]]
+    start = 0
+    for count in groups:
+        if len(parts[-1]) >= settings.cluster.detect_task_photos:
+            parts.append([])
+        parts[-1].extend(p.image for p in photos[start : start + count])
+        start += count
+    return parts
+
+
+_MODEL_LOCK = threading.Lock()
+#: The models this worker process loaded, by (file, size, mtime, device).
+_MODELS: dict[tuple[str, int, int, str], tuple[Any, Any]] = {}
+
+
+def worker_model(settings: DetectSettings) -> tuple[tuple[Any, Any], bool]:
+    """The detect model of this worker process, loaded on its first task only; returns
+    ``((model, meta), loaded_now)``. A model file replaced in place is loaded again."""
+    from damagemap.classify.modelfile import load_model
+    from damagemap.classify.train import resolve_device
+    from damagemap.detect import resolve_model_path
+
+    path = resolve_model_path(settings.model, settings.method)
+    device = resolve_device(settings.device)
+    st = path.stat()
+    key = (str(path), st.st_size, st.st_mtime_ns, str(device))
+    with _MODEL_LOCK:
+        if key in _MODELS:
+            return _MODELS[key], False
+        _MODELS.clear()  # One model per worker: a new file replaces the old one.
+        _MODELS[key] = load_model(path, device)
+        return _MODELS[key], True
+
+
+def detect_task(
+    root: str, images_dir: str, settings: Settings, images: list[str]
+) -> dict[str, Any]:
+    """One detect part on a worker (see :func:`detect_parts`)."""
+    from damagemap.detect import DetectPart, detect
+
+    _worker_console()
+    with measured() as stats:
+        model, loaded = worker_model(settings.detect)
+        out = detect(
+            WorkDir(root, create=False),
+            Path(images_dir),
+            settings.detect,
+            DetectPart(images, model),
+        )
+    return {
+        "kind": "detect",
+        "photos": len(images),
+        "document": out["document"],
+        "model_loaded": loaded,
+        **stats,
+    }
+
+
+# -- SfM tiles ---------------------------------------------------------------------------------
+
+
+def sfm_task(
+    root: str, images_dir: str, settings: GeoreferenceSettings, epsg: int, plan: UnitPlan
+) -> dict[str, Any]:
+    """One SfM unit (a GPS tile, or the whole flight) on a worker: its features, matches and
+    mapping cached under its own keys in ``OUT/sfm/``. A failing mapper is reported, not
+    raised: the driver's georeference stage retries that unit and records the error as a
+    single process does."""
+    from damagemap.geo import LocalFrame
+    from damagemap.georeference.sfm import MapperError, run_sfm
+
+    _worker_console()
+    result: dict[str, Any] = {
+        "kind": "sfm",
+        "tile": plan.tile.index if plan.tile is not None else None,
+        "photos": len(plan.photos),
+    }
+    with measured() as stats:
+        try:
+            sfm = run_sfm(
+                WorkDir(root, create=False),
+                Path(images_dir),
+                plan.photos,
+                LocalFrame(epsg),
+                settings,
+            )
+        except MapperError as exc:
+            result["mapper_error"] = str(exc)
+        else:
+            result.update(
+                key=sfm.key,
+                cached=sfm.cached,
+                models=[r.num_reg_images() for r in sfm.reconstructions],
+                timings=sfm.timings,
+            )
+    return {**result, **stats}
+
+
+def sfm_is_cached(work: WorkDir, plan: UnitPlan, settings: GeoreferenceSettings) -> bool:
+    """Whether the unit's mapping is already in the cache (its task can be skipped)."""
+    import json
+
+    from damagemap.georeference.sfm import sfm_key
+
+    key = sfm_key(plan.photos, settings)
+    manifest = work.sfm_cache_dir(key) / SFM_MANIFEST
+    try:
+        return bool(json.loads(manifest.read_text(encoding="utf-8")).get("key") == key)
+    except (OSError, ValueError):
+        return False
+
+
+# -- projection --------------------------------------------------------------------------------
+
+
+@dataclass
+class UnitCosts:
+    """Measured costs the projection scales (per photo unless named otherwise)."""
+
+    #: Detect task wall seconds per photo (one worker thread).
+    detect_s_per_photo: float
+    #: SfM task wall seconds per photo of a tile (members, overlap included).
+    sfm_s_per_photo: float
+    #: Driver seconds per photo after the tasks (georegistration, localize, report).
+    driver_s_per_photo: float
+    #: Bytes a task's arguments and result take on the wire, per photo.
+    task_bytes_per_photo: float
+    #: Bytes read from the shared storage per photo (the photo file).
+    photo_bytes: float
+    #: Bytes written under OUT per photo by detect (masks, overlays) and by SfM (cache).
+    detect_out_bytes_per_photo: float
+    sfm_out_bytes_per_photo: float
+    #: Peak worker memory (MiB) of an SfM tile: what the worker holds before it (imports, a
+    #: cached detect model) and the growth per photo of the tile.
+    sfm_mib_base: float
+    sfm_mib_per_photo: float
+
+
+def project_plan(
+    photos: int,
+    workers: int,
+    costs: UnitCosts,
+    tile_size: int = 180,
+    tile_overlap: float = 0.25,
+    detect_task_photos: int = 64,
+) -> dict[str, Any]:
+    """A projected plan (not a measurement) for ``photos`` on ``workers`` one-thread workers:
+    tasks, data moved per task, and the critical path, from measured per-unit costs.
+
+    Tiles: ``ceil(photos / tile_size)`` cores of equal size, each + ``tile_overlap`` members.
+    Workers take the longest tasks first (SfM tiles, then detect parts); the makespan is at
+    least the longest task and at least the total work over the workers; the driver's serial
+    part (georegistration, localize, report) follows it.
+    """
+    tiles = math.ceil(photos / tile_size)
+    tile_photos = round(photos / tiles * (1 + tile_overlap))
+    parts = math.ceil(photos / detect_task_photos)
+    part_photos = photos / parts
+    sfm_task_s = tile_photos * costs.sfm_s_per_photo
+    detect_task_s = part_photos * costs.detect_s_per_photo
+    work_s = tiles * sfm_task_s + parts * detect_task_s
+    # Longest-processing-time-first list scheduling: tiles dealt round-robin first.
+    loads = [0.0] * workers
+    for t in [sfm_task_s] * tiles + [detect_task_s] * parts:
+        k = loads.index(min(loads))
+        loads[k] += t
+    parallel_s = max(loads)
+    driver_s = photos * costs.driver_s_per_photo
+    return {
+        "projection": True,
+        "photos": photos,
+        "workers": workers,
+        "tasks": {"sfm_tiles": tiles, "detect_parts": parts, "total": tiles + parts},
+        "sfm_tile": {
+            "photos": tile_photos,
+            "seconds": round(sfm_task_s, 1),
+            "wire_bytes": round(tile_photos * costs.task_bytes_per_photo),
+            "read_bytes": round(tile_photos * costs.photo_bytes),
+            "written_bytes": round(tile_photos * costs.sfm_out_bytes_per_photo),
+            "peak_mib": round(costs.sfm_mib_base + tile_photos * costs.sfm_mib_per_photo),
+        },
+        "detect_part": {
+            "photos": round(part_photos, 1),
+            "seconds": round(detect_task_s, 1),
+            "wire_bytes": round(part_photos * costs.task_bytes_per_photo),
+            "read_bytes": round(part_photos * costs.photo_bytes),
+            "written_bytes": round(part_photos * costs.detect_out_bytes_per_photo),
+        },
+        "work_s": round(work_s, 1),
+        "lower_bound_s": round(max(work_s / workers, sfm_task_s), 1),
+        "parallel_s": round(parallel_s, 1),
+        "driver_s": round(driver_s, 1),
+        "critical_path_s": round(parallel_s + driver_s, 1),
+        "utilisation": round(work_s / (workers * parallel_s), 3) if parallel_s else None,
+    }

@@ -1,0 +1,365 @@
+"""The Dask driver of ``damagemap run --cluster local[:N]`` / ``--scheduler ADDRESS``.
+
+The driver (the process that runs ``damagemap run``) holds ``OUT/.lock`` as a single process
+does and runs the stages with the same keys (:mod:`damagemap.pipeline`); only the heavy units
+go to the workers:
+
+1. ingest (driver; one pass over the folder, it writes one ``images.geojson``);
+2. the SfM of every GPS tile not yet cached and the detect parts, all submitted at once
+   (tiles first: the longest tasks) so detect and SfM overlap on the workers; the detect
+   stage's function gathers the parts and writes ``detections.json`` (same key as today);
+3. :func:`damagemap.pipeline.run_all` as today: ingest and detect are then up to date, the
+   georeference stage reads every tile's models from the cache and georegisters them (in the
+   driver: its RANSAC generator runs through the tiles in order), then localize (one merge),
+   evaluate and report.
+
+Resume: finished stages are skipped by their keys, finished tiles by their SfM cache keys; a
+killed worker's tasks are rescheduled by Dask (each unit writes atomically, so a half-written
+unit leaves only a temporary, swept by the next stage). Workers must see ``OUT`` and the photo
+folder at the same paths (a shared filesystem): checked before any task is submitted.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import os
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from damagemap.config import ClusterSettings, Settings
+from damagemap.errors import ConfigError, InputError
+from damagemap.progress import is_quiet, log
+from damagemap.workdir import WorkDir, check_output_folder
+
+if TYPE_CHECKING:
+    from dask.distributed import Client, Future
+
+    from damagemap.pipeline import StageResult
+
+
+def parse_cluster(spec: str) -> int:
+    """``local`` (one worker per core) or ``local:N`` -> the number of worker processes."""
+    name, _, count = spec.partition(":")
+    if name != "local":
+        raise ConfigError(
+            f"--cluster {spec!r}: expected local or local:N (use --scheduler tcp://HOST:8786 "
+            "for an existing cluster)"
+        )
+    if not count:
+        try:
+            return len(os.sched_getaffinity(0))
+        except (AttributeError, OSError):
+            return os.cpu_count() or 1
+    if not count.isdigit() or int(count) < 1:
+        raise ConfigError(f"--cluster {spec!r}: N must be a whole number >= 1")
+    return int(count)
+
+
+def dashboard_note(client: Client) -> str:
+    """Where the Dask dashboard is, or why there is none."""
+    if importlib.util.find_spec("bokeh") is None:
+        return "not available (the Dask dashboard needs bokeh: pip install 'bokeh>=3.1')"
+    link = getattr(client, "dashboard_link", None)
+    return str(link) if link else "not reported by the scheduler"
+
+
+@contextmanager
+def connect(
+    cluster: str | None, scheduler: str | None, settings: ClusterSettings
+) -> Iterator[Client]:
+    """A client of a new ``LocalCluster`` (``cluster``) or of a running scheduler."""
+    from dask.distributed import Client, LocalCluster
+
+    if (cluster is None) == (scheduler is None):
+        raise ConfigError("give --cluster local[:N] or --scheduler ADDRESS, not both")
+    if cluster is not None:
+        n = parse_cluster(cluster)
+        with (
+            LocalCluster(
+                n_workers=n,
+                threads_per_worker=settings.worker_threads,
+                processes=True,
+                memory_limit=settings.worker_memory,
+                dashboard_address=settings.dashboard_address,
+            ) as local,
+            Client(local) as client,
+        ):
+            yield client
+        return
+    assert scheduler is not None
+    try:
+        client = Client(scheduler, timeout="30s")
+    except (OSError, TimeoutError) as exc:
+        raise InputError(f"cannot reach the Dask scheduler {scheduler}: {exc}") from None
+    with client:
+        yield client
+
+
+def _worker_view(root: str, images_dir: str) -> dict[str, Any]:
+    """What a worker sees of the run (runs on each worker)."""
+    import damagemap
+
+    out = Path(root)
+    return {
+        "out": (out / "images.geojson").is_file(),
+        "writable": os.access(out, os.W_OK),
+        "photos": Path(images_dir).is_dir(),
+        "version": damagemap.__version__,
+    }
+
+
+def check_workers(client: Client, work: WorkDir, images_dir: Path) -> int:
+    """Every connected worker sees OUT (writable) and the photos at the driver's paths and
+    runs this damagemap version; returns the number of workers."""
+    import damagemap
+
+    views = client.run(_worker_view, str(work.root), str(images_dir))
+    for address, v in sorted(views.items()):
+        if not (v["out"] and v["writable"] and v["photos"]):
+            raise InputError(
+                f"Dask worker {address} does not see {work.root} (writable, with images.geojson)"
+                f" and {images_dir}: a cluster run needs OUT and the photos on a filesystem "
+                "shared at the same paths by the driver and every worker (docs/cluster.md)"
+            )
+        if v["version"] != damagemap.__version__:
+            raise InputError(
+                f"Dask worker {address} runs damagemap {v['version']}, the driver "
+                f"{damagemap.__version__}: install the same version everywhere"
+            )
+    if not views:
+        log.warning("cluster: no worker connected yet; the tasks wait for workers")
+    return len(views)
+
+
+class _Tasks:
+    """Submitted tasks, their results in submission order, progress on the console."""
+
+    def __init__(self, client: Client, retries: int) -> None:
+        self.client = client
+        self.retries = retries
+        self.futures: list[Future] = []
+        self.labels: dict[Any, str] = {}
+        self.results: dict[Any, dict[str, Any]] = {}
+        self.errors: dict[Any, BaseException] = {}
+        #: perf_counter of the first submission and of the last result (the task phase).
+        self.first: float | None = None
+        self.last: float | None = None
+
+    def submit(self, label: str, func: Any, *args: Any) -> Future:
+        if self.first is None:
+            self.first = time.perf_counter()
+        future = self.client.submit(func, *args, retries=self.retries, pure=False)
+        self.futures.append(future)
+        self.labels[future.key] = label
+        return future
+
+    def wait(self, futures: list[Future]) -> None:
+        """Wait for ``futures`` (submitted here), reporting every task as it finishes (tasks
+        done / total submitted so far); a task's error is kept for :meth:`results_of`, so
+        the other tasks finish and keep their outputs."""
+        from dask.distributed import KilledWorker, as_completed
+
+        done = self.results.keys() | self.errors.keys()
+        for future in as_completed([f for f in futures if f.key not in done]):
+            label = self.labels[future.key]
+            try:
+                result = future.result()
+            except KilledWorker as exc:
+                self.errors[future.key] = InputError(
+                    f"cluster: {label} killed its worker repeatedly ({exc}); if it ran out of "
+                    "memory, raise cluster.worker_memory (workers are restarted at 95 %)"
+                )
+            except Exception as exc:  # the task's own error, re-raised by results_of
+                self.errors[future.key] = exc
+            else:
+                self.results[future.key] = {"task": label, **result}
+                self._report(label, result)
+            self.last = time.perf_counter()
+
+    def results_of(self, futures: list[Future]) -> list[dict[str, Any]]:
+        """The results of ``futures`` in their order (waits); raises the first task error."""
+        self.wait(futures)
+        for f in futures:
+            if f.key in self.errors:
+                raise self.errors[f.key]
+        return [self.results[f.key] for f in futures]
+
+    def _report(self, label: str, r: dict[str, Any]) -> None:
+        done, total = len(self.results), len(self.futures)
+        peak = r.get("peak_rss_mib")
+        log.info(
+            "cluster: %d/%d tasks done (%s: %.1f s wall, %.1f CPU-s, peak %s MiB)",
+            done,
+            total,
+            label,
+            r.get("wall_s", 0.0),
+            r.get("cpu_s", 0.0),
+            "?" if peak is None else f"{peak:.0f}",
+        )
+
+
+def for_workers(settings: Settings) -> Settings:
+    """The settings the tasks get: a model path made absolute (a worker's working folder is
+    not the driver's; the file must be on the shared storage). Stage keys use ``settings``."""
+    model = settings.detect.model
+    if model == "default":
+        return settings
+    detect = dataclasses.replace(settings.detect, model=str(Path(model).expanduser().resolve()))
+    return dataclasses.replace(settings, detect=detect)
+
+
+def _merge_parts(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """The parts' detect documents as one ``detections.json`` (photos in run order)."""
+    docs = [p["document"] for p in parts]
+    return {**docs[0], "images": [e for d in docs for e in d["images"]]}
+
+
+def run_on_cluster(
+    work: WorkDir,
+    client: Client,
+    images_dir: Path,
+    settings: Settings,
+    detections: Path | None = None,
+    ladi_metadata: Path | None = None,
+    reference: Path | None = None,
+    boundary: Path | None = None,
+    force: set[str] | None = None,
+) -> list[StageResult]:
+    """:func:`damagemap.pipeline.run_all` with the detect parts and SfM tiles on ``client``'s
+    workers; the same stage keys and the same files as one process."""
+    check_output_folder(work.root, images_dir)
+    with work.locked():
+        return _run(
+            work, client, Path(images_dir).resolve(), settings, detections, ladi_metadata,
+            reference, boundary, set(force or ()),
+        )  # fmt: skip
+
+
+def _run(
+    work: WorkDir,
+    client: Client,
+    images_dir: Path,
+    settings: Settings,
+    detections: Path | None,
+    ladi_metadata: Path | None,
+    reference: Path | None,
+    boundary: Path | None,
+    force: set[str],
+) -> list[StageResult]:
+    from damagemap import pipeline
+    from damagemap.cluster.plan import detect_parts, detect_task, sfm_is_cached, sfm_task
+    from damagemap.detect import write_detections
+    from damagemap.georeference.stage import plan_flight
+
+    start = time.perf_counter()
+    if reference is not None:
+        # As run_all: a reference evaluate cannot use fails now, not after the cluster's work.
+        from damagemap.evaluate import load_extent
+        from damagemap.geo import LocalFrame
+
+        for path, what in ((reference, "reference"), (boundary, "boundary")):
+            if path is not None:
+                load_extent(path, LocalFrame(4326), what)
+    ingest = pipeline.stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)
+    workers = check_workers(client, work, images_dir)
+    log.info("cluster: %d workers, dashboard %s", workers, dashboard_note(client))
+    tasks = _Tasks(client, settings.cluster.retries)
+    root, photos_dir = str(work.root.resolve()), str(images_dir)
+    remote = for_workers(settings)
+    geo = settings.georeference
+    tiles: list[Future] = []
+    submitted = False
+
+    def submit_tiles() -> None:
+        # Only once the detect stage swept stale temporaries (never while tasks write).
+        nonlocal submitted
+        submitted = True
+        frame, plans = plan_flight(work, images_dir, geo)
+        for plan in plans:
+            if frame is None or sfm_is_cached(work, plan, geo):
+                continue
+            label = "sfm " + ("flight" if plan.tile is None else f"tile {plan.tile.index}")
+            tiles.append(tasks.submit(label, sfm_task, root, photos_dir, geo, frame.epsg, plan))
+
+    def cluster_detect() -> dict[str, Any]:
+        submit_tiles()
+        parts = [
+            tasks.submit(f"detect part {k} ({len(images)} photos)", detect_task, root,
+                         photos_dir, remote, images)
+            for k, images in enumerate(detect_parts(work, settings))
+        ]  # fmt: skip
+        if not parts:  # no photo to classify: what one process writes then
+            from damagemap.detect import detect
+
+            return detect(work, images_dir, settings.detect)
+        tasks.wait(parts + tiles)  # all of them: progress counts every task
+        done = tasks.results_of(parts)
+        summary = write_detections(work, _merge_parts(done), settings.detect)
+        return summary
+
+    detect = pipeline.stage_detect(
+        work,
+        images_dir,
+        settings,
+        detections,
+        "detect" in force,
+        detector=cluster_detect if detections is None else None,
+    )
+    if not submitted:  # detect was up to date (or imported): the tiles alone
+        submit_tiles()
+    tasks.results_of(tiles)
+    results = pipeline.run_all(
+        work,
+        images_dir,
+        settings,
+        detections,
+        ladi_metadata,
+        reference,
+        boundary,
+        force - {"ingest", "detect"},
+    )
+    # This command ran ingest and detect (run_all found them up to date).
+    results = [{"ingest": ingest, "detect": detect}.get(r.stage, r) for r in results]
+    cluster = _record(work, tasks, workers, client, time.perf_counter() - start)
+    results.append(pipeline.StageResult("cluster", False, cluster, cluster["seconds"]))
+    return results
+
+
+def _record(
+    work: WorkDir, tasks: _Tasks, workers: int, client: Client, seconds: float
+) -> dict[str, Any]:
+    """Write ``OUT/cluster.json`` (every task: where, cost, peak memory); return a summary."""
+    rows = [
+        {k: v for k, v in r.items() if k not in ("document", "timings")}
+        for r in tasks.results.values()
+    ]
+    peaks = [r["peak_rss_mib"] for r in rows if r.get("peak_rss_mib") is not None]
+    # From the first submission to the last result; the rest of the run is the driver's.
+    phase = (tasks.last - tasks.first) if tasks.first and tasks.last else 0.0
+    doc = {
+        "workers": workers,
+        "scheduler": getattr(client.scheduler, "address", None),
+        "dashboard": dashboard_note(client),
+        "seconds": round(seconds, 2),
+        "tasks_s": round(phase, 2),
+        "tasks": rows,
+    }
+    work.write_json(work.cluster_json, doc)
+    summary = {
+        "workers": workers,
+        "tasks": len(rows),
+        "sfm_tiles": sum(r["kind"] == "sfm" for r in rows),
+        "detect_parts": sum(r["kind"] == "detect" for r in rows),
+        "task_peak_rss_mib_max": max(peaks) if peaks else None,
+        "task_wall_s_max": max((r["wall_s"] for r in rows), default=None),
+        "dashboard": doc["dashboard"],
+        "tasks_s": round(phase, 2),
+        "seconds": round(seconds, 2),
+    }
+    if not is_quiet():
+        log.info("cluster: tasks recorded in %s", work.cluster_json)
+    return summary

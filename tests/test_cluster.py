@@ -1,0 +1,280 @@
+"""`damagemap run` on Dask distributed (damagemap.cluster) gives the files of one process.
+
+A simulated two-sortie flight of 16 photos is cut into two GPS tiles (tile thresholds lowered
+through the settings), then run three ways: in one process (the reference), on a
+``LocalCluster`` of 2 worker processes, and on one whose worker is SIGKILLed in the middle of
+an SfM tile. Footprints, the damage GeoJSON (features sorted), detections, masks and the
+evaluation numbers must be identical. COLMAP and torch run with 1 thread (deterministic).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from conftest import BATON_ROUGE
+from damagemap import pipeline
+from damagemap.cluster.plan import UnitCosts, detect_parts, project_plan
+from damagemap.cluster.run import parse_cluster, run_on_cluster
+from damagemap.config import Settings
+from damagemap.errors import ConfigError
+from damagemap.simulate import FlightSpec, simulate_flight
+from damagemap.workdir import WorkDir
+from helpers import SMALL_FLIGHT, invoke, make_photo
+
+distributed = pytest.importorskip("dask.distributed")
+
+OVERRIDES: dict[str, Any] = {
+    "georeference.sift_max_image_size": 600,
+    "georeference.num_threads": 1,
+    "georeference.tile_min_photos": 10,
+    "georeference.tile_size": 8,
+    "georeference.tile_overlap": 0.5,
+    "detect.num_threads": 1,
+    # The shipped segmenter sees little flood in these renders: a low photo threshold makes
+    # damage polygons (so the damage GeoJSON comparison is not vacuous).
+    "detect.threshold": 0.01,
+    "cluster.detect_task_photos": 8,
+    "localize.formats": ["gpkg"],
+}
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The simulated flight and the outputs of one single-process run of it."""
+    root = tmp_path_factory.mktemp("cluster")
+    sim = root / "sim"
+    simulate_flight(sim, FlightSpec(**{**SMALL_FLIGHT, "images": 16, "sorties": 2}))  # type: ignore[arg-type]
+    paths = {
+        "images": sim / "images",
+        "reference": sim / "truth" / "flood.geojson",
+        "boundary": sim / "truth" / "boundary.geojson",
+    }
+    out = root / "single"
+    results = pipeline.run_all(
+        WorkDir(out),
+        paths["images"],
+        Settings.load(overrides=OVERRIDES),
+        reference=paths["reference"],
+        boundary=paths["boundary"],
+    )
+    geo = next(r for r in results if r.stage == "georeference").summary
+    assert geo["tiles"] == 2, geo  # the flight really is cut into two SfM units
+    return {**paths, "root": root, "snapshot": snapshot(out)}
+
+
+def _features(path: Path) -> list[str]:
+    doc = json.loads(path.read_text(encoding="utf-8"))
+    return sorted(json.dumps(f, sort_keys=True) for f in doc["features"])
+
+
+def snapshot(out: Path) -> dict[str, Any]:
+    """What must not differ between a single-process and a cluster run."""
+    evaluation = json.loads((out / "evaluation.json").read_text(encoding="utf-8"))
+    detections = json.loads((out / "detections.json").read_text(encoding="utf-8"))
+    return {
+        "footprints": _features(out / "footprints.geojson"),
+        "damage": _features(out / "damage.geojson"),
+        "damage_footprints": _features(out / "damage_footprints.geojson"),
+        "damage_points": _features(out / "damage_points.geojson"),
+        "detections": detections,
+        "masks": {p.name: p.read_bytes() for p in sorted((out / "masks").glob("*.png"))},
+        "evaluation": {k: evaluation[k] for k in ("gps", "footprints", "cam", "grid")},
+    }
+
+
+def assert_same(out: Path, reference: dict[str, Any]) -> None:
+    got = snapshot(out)
+    for key, value in reference.items():
+        assert got[key] == value, f"{key} differs from the single-process run"
+    # Not vacuous: the run georeferenced photos and found damage.
+    assert len(reference["footprints"]) >= 12 and reference["damage"]
+
+
+def _cluster(n: int = 2) -> Any:
+    return distributed.LocalCluster(
+        n_workers=n,
+        threads_per_worker=1,
+        processes=True,
+        memory_limit="4GiB",
+        dashboard_address=":0",
+    )
+
+
+def _run(client: Any, flight: dict[str, Any], out: Path) -> list[pipeline.StageResult]:
+    return run_on_cluster(
+        WorkDir(out),
+        client,
+        flight["images"],
+        Settings.load(overrides=OVERRIDES),
+        reference=flight["reference"],
+        boundary=flight["boundary"],
+    )
+
+
+@pytest.mark.slow
+def test_two_workers_give_the_single_process_files_and_resume(
+    flight: dict[str, Any], tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    with _cluster() as cluster, distributed.Client(cluster) as client:
+        results = _run(client, flight, out)
+        assert_same(out, flight["snapshot"])
+        tasks = json.loads((out / "cluster.json").read_text(encoding="utf-8"))["tasks"]
+        sfm = [t for t in tasks if t["kind"] == "sfm"]
+        det = [t for t in tasks if t["kind"] == "detect"]
+        assert sorted(t["tile"] for t in sfm) == [0, 1]
+        assert len(det) == 2 and sum(t["photos"] for t in det) == 16
+        # Both workers worked, each task's cost and peak memory is recorded.
+        assert len({t["pid"] for t in tasks}) == 2
+        assert all(t["peak_rss_mib"] > 50 and t["wall_s"] > 0 for t in tasks)
+        # The model is loaded once per worker process, not per task.
+        loads: dict[int, int] = {}
+        for t in det:
+            loads[t["pid"]] = loads.get(t["pid"], 0) + int(t["model_loaded"])
+        assert set(loads.values()) == {1}
+        summary = results[-1].summary
+        assert results[-1].stage == "cluster" and summary["tasks"] == 4
+        assert not any(r.skipped for r in results)
+        # Rerun: every stage up to date, no task submitted, the files unchanged.
+        again = _run(client, flight, out)
+        assert all(r.skipped for r in again if r.stage != "cluster")
+        assert again[-1].summary["tasks"] == 0
+        assert_same(out, flight["snapshot"])
+
+
+@pytest.mark.slow
+def test_a_worker_killed_mid_tile_still_gives_the_same_files(
+    flight: dict[str, Any], tmp_path: Path
+) -> None:
+    out = tmp_path / "out"
+    with _cluster() as cluster, distributed.Client(cluster) as client:
+        pids = client.run(os.getpid)
+        errors: list[BaseException] = []
+
+        def drive() -> None:
+            try:
+                _run(client, flight, out)
+            except BaseException as exc:  # re-raised in the test thread below
+                errors.append(exc)
+
+        driver = threading.Thread(target=drive)
+        driver.start()
+        victim = None
+        deadline = time.monotonic() + 120
+        while victim is None and time.monotonic() < deadline and driver.is_alive():
+            for address, keys in client.processing().items():
+                if any(str(k).startswith("sfm_task") for k in keys):
+                    victim = address
+            time.sleep(0.2)
+        assert victim is not None, "no SfM task started"
+        time.sleep(1.0)  # into the tile's feature extraction
+        os.kill(pids[victim], signal.SIGKILL)
+        driver.join(timeout=600)
+        assert not driver.is_alive()
+        if errors:
+            raise errors[0]
+    assert_same(out, flight["snapshot"])
+    tasks = json.loads((out / "cluster.json").read_text(encoding="utf-8"))["tasks"]
+    # The killed worker's tile was finished by a live (or restarted) worker.
+    assert len([t for t in tasks if t["kind"] == "sfm"]) == 2
+    assert all(t["pid"] != pids[victim] for t in tasks if t["kind"] == "sfm")
+
+
+@pytest.mark.slow
+def test_cli_run_on_a_local_cluster(tmp_path: Path) -> None:
+    photos = tmp_path / "photos"
+    for i, (lat, lon, alt) in enumerate(BATON_ROUGE):
+        make_photo(photos / f"IMG_{i:04d}.jpg", lat, lon, alt, seed=i, size=(128, 96))
+    out = tmp_path / "out"
+    args = ["--set", "cluster.dashboard_address=:0", "--set", "detect.num_threads=1"]
+    result = invoke(*args, "run", photos, "--out", out, "--cluster", "local:1")
+    assert result.exit_code == 0, result.output
+    assert "cluster:" in result.output and "dashboard:" in result.output
+    doc = json.loads((out / "cluster.json").read_text(encoding="utf-8"))
+    assert doc["workers"] == 1
+    assert sorted(t["kind"] for t in doc["tasks"]) == ["detect", "sfm"]
+    detections = json.loads((out / "detections.json").read_text(encoding="utf-8"))
+    assert [e["image"] for e in detections["images"]] == [f"IMG_{i:04d}.jpg" for i in range(3)]
+    assert (out / "report.json").is_file() and (out / "map.html").is_file()
+    # A rerun on one process finds every stage up to date (the same keys).
+    again = invoke(*args, "run", photos, "--out", out)
+    assert again.exit_code == 0, again.output
+    assert "detect (cached)" in again.output and "georeference (cached)" in again.output
+
+
+def test_parse_cluster() -> None:
+    assert parse_cluster("local:3") == 3
+    assert parse_cluster("local") >= 1
+    for bad in ("local:0", "local:x", "slurm:4", "tcp://host:8786"):
+        with pytest.raises(ConfigError):
+            parse_cluster(bad)
+
+
+def test_cli_refuses_bad_cluster_options(tmp_path: Path) -> None:
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    both = invoke(
+        "run", photos, "--out", tmp_path / "o1", "--cluster", "local:1", "--scheduler", "x"
+    )
+    assert both.exit_code == 2 and "not both" in both.output
+    bad = invoke("run", photos, "--out", tmp_path / "o2", "--cluster", "slurm")
+    assert bad.exit_code == 2 and "local or local:N" in bad.output
+
+
+def test_detect_parts_cut_only_between_inference_batches(tmp_path: Path) -> None:
+    from damagemap.detect import detect_long_side, inference_groups
+    from damagemap.geo import feature, write_geojson
+
+    work = WorkDir(tmp_path / "out")
+    sizes = [(600, 400)] * 5 + [(400, 600)] * 3 + [(1200, 800)] * 6
+    write_geojson(
+        work.images_geojson,
+        [
+            feature(None, {"image": f"P{i:02d}.jpg", "status": "ok", "width": w, "height": h})
+            for i, (w, h) in enumerate(sizes)
+        ],
+    )
+    settings = Settings.load(overrides={"detect.batch_size": 4, "cluster.detect_task_photos": 5})
+    parts = detect_parts(work, settings)
+    # One process's batches (600x400 and 1200x800 share an inference size): 4, 1, 3, 4, 2.
+    from damagemap.classify.modelfile import load_meta
+    from damagemap.detect import resolve_model_path
+
+    meta = load_meta(resolve_model_path("default"))
+    groups = inference_groups(sizes, detect_long_side(settings.detect, meta), 4)
+    assert sum(groups) == 14 and len(groups) >= 4
+    bounds = {sum(groups[:k]) for k in range(len(groups) + 1)}
+    edges = [sum(len(p) for p in parts[:k]) for k in range(len(parts) + 1)]
+    assert set(edges) <= bounds and edges[-1] == 14
+    assert [n for p in parts for n in p] == [f"P{i:02d}.jpg" for i in range(14)]
+    assert all(len(p) >= 5 for p in parts[:-1])
+
+
+def test_project_plan_bounds() -> None:
+    costs = UnitCosts(
+        detect_s_per_photo=0.5,
+        sfm_s_per_photo=2.0,
+        driver_s_per_photo=0.05,
+        task_bytes_per_photo=900,
+        photo_bytes=4e6,
+        detect_out_bytes_per_photo=2e5,
+        sfm_out_bytes_per_photo=3e6,
+        sfm_mib_base=400,
+        sfm_mib_per_photo=6,
+    )
+    plan = project_plan(100_000, 64, costs)
+    assert plan["projection"] is True
+    assert plan["tasks"]["sfm_tiles"] == 556 and plan["tasks"]["detect_parts"] == 1563
+    assert plan["parallel_s"] >= plan["lower_bound_s"] >= plan["sfm_tile"]["seconds"]
+    assert plan["critical_path_s"] == pytest.approx(plan["parallel_s"] + 5000, abs=0.2)
+    assert 0.9 < plan["utilisation"] <= 1.0
+    one = project_plan(100_000, 1, costs)
+    assert one["parallel_s"] == pytest.approx(one["work_s"], rel=1e-6)
