@@ -149,6 +149,7 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
 
     # 4. Publish: GeoJSON in WGS84, the GeoPackage (and FileGDB) in the output CRS.
     out_crs = output_crs(settings, frame)
+    dissolved_m2: dict[tuple[str, int], float] = {}
     write_estimates_geojson(work, frame, settings, cam, footprints, points)
     layers, vote_areas = gis_layers(
         photos,
@@ -158,6 +159,7 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
         (cam, footprints, points),
         {id(p): g for p, g in zip(used_damage, cam_geoms, strict=True)},
         settings.votes_levels,
+        dissolved_m2,
     )
     write_layers(work.gpkg, layers, out_crs, "gpkg", atomic_path=work.atomic_path)
     if "gdb" in settings.formats:
@@ -172,6 +174,7 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
         context,
         len(points.photos),
         vote_areas,
+        dissolved_m2,
     )
     if inputs.unknown_images:
         log.warning(

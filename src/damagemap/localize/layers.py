@@ -199,8 +199,12 @@ def gis_layers(
     estimates: tuple[RegionEstimate, RegionEstimate, PointEstimate],
     cam_by_photo: dict[int, BaseGeometry],
     levels: Sequence[int],
+    dissolved_m2: dict[tuple[str, int], float] | None = None,
 ) -> tuple[list[Layer], dict[str, dict[str, float]]]:
-    """Every GPKG layer, reprojected to ``out_crs``, and the area of each votes level (km2)."""
+    """Every GPKG layer, reprojected to ``out_crs``, and the area of each votes level (km2).
+
+    ``dissolved_m2``, when given, receives the unrounded area (m2) of each dissolved level
+    by ``(estimate, k)`` (so the summary need not dissolve the regions again)."""
     cam, footprints, points = estimates
     layers = [
         photos_layer(photos, frame, cam_by_photo),
@@ -214,7 +218,9 @@ def gis_layers(
             {k: [pr[k] for pr in points.properties] for k in POINT_COLUMNS},
         ),
     ]
-    vote_layers, vote_areas = votes_layers(cam.regions, footprints.regions, levels, descriptions)
+    vote_layers, vote_areas = votes_layers(
+        cam.regions, footprints.regions, levels, descriptions, dissolved_m2
+    )
     layers += vote_layers
     to_out = reprojector(frame, out_crs)
     for layer in layers:
@@ -228,6 +234,7 @@ def votes_layers(
     fp_regions: Sequence[Region],
     levels: Sequence[int],
     descriptions: dict[str, str],
+    dissolved_m2: dict[tuple[str, int], float] | None = None,
 ) -> tuple[list[Layer], dict[str, dict[str, float]]]:
     """``damage_votes_ge_K`` and ``damage_footprints_votes_ge_K``: each level dissolved."""
     layers: list[Layer] = []
@@ -238,6 +245,8 @@ def votes_layers(
             ("footprints", fp_regions, "damage_footprints"),
         ):
             dissolved = dissolve_votes(regions, k)
+            if dissolved_m2 is not None:
+                dissolved_m2[(est, k)] = float(dissolved.area)
             vote_areas[est][str(k)] = round(dissolved.area / 1e6, 6)
             present = not dissolved.is_empty
             areas = area_fields(float(dissolved.area))

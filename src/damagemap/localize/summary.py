@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import contextlib
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import shapely
@@ -39,14 +39,24 @@ def localize_summary(
     context: Sequence[BaseGeometry],
     gps_points: int,
     vote_areas: dict[str, dict[str, float]],
+    dissolved_m2: Mapping[tuple[str, int], float] | None = None,
 ) -> dict[str, Any]:
-    """The localize stage's summary: photo counts, areas of the estimates, settings."""
+    """The localize stage's summary: photo counts, areas of the estimates, settings.
+
+    ``dissolved_m2``: the areas (m2) of the dissolved votes levels already computed by
+    :func:`damagemap.localize.layers.gis_layers`, by ``(estimate, k)``; level 1 of each
+    estimate is dissolved here when it is not there."""
     photos = inputs.photos
     used = [p for p in photos if p.used]
     cam_regions, fp_regions = regions
+    known = dissolved_m2 or {}
     areas = {
-        "cam": dissolve_votes(cam_regions, 1).area,
-        "footprints": dissolve_votes(fp_regions, 1).area,
+        "cam": known[("cam", 1)] if ("cam", 1) in known else dissolve_votes(cam_regions, 1).area,
+        "footprints": (
+            known[("footprints", 1)]
+            if ("footprints", 1) in known
+            else dissolve_votes(fp_regions, 1).area
+        ),
         "seen": (shapely.union_all(context) if context else EMPTY).area,
     }
     summary: dict[str, Any] = {

@@ -107,15 +107,17 @@ def _face_keys(
 ) -> list[Key | None]:
     """Each face's covering sources and seen count (None: no source covers it)."""
     probes = shapely.point_on_surface(np.array(faces, dtype=object))
-    src_tree = shapely.STRtree([srcs[i] for i in live])
-    pairs = src_tree.query(probes, predicate="within")
+    # The tree holds the probe points and the sources are the (prepared) query geometries:
+    # "source contains probe" is "probe within source", tested with each source's indexed
+    # point-in-polygon instead of a full scan of its rings per candidate probe.
+    probe_tree = shapely.STRtree(probes)
+    src_j, face_i = probe_tree.query([srcs[i] for i in live], predicate="contains")
     covering: dict[int, list[int]] = {}
-    for face_i, src_j in zip(pairs[0].tolist(), pairs[1].tolist(), strict=True):
-        covering.setdefault(face_i, []).append(live[src_j])
+    for face, src in zip(face_i.tolist(), src_j.tolist(), strict=True):
+        covering.setdefault(face, []).append(live[src])
     seen_count: Counter[int] = Counter()
     if ctx:
-        ctx_pairs = shapely.STRtree(ctx).query(probes, predicate="within")
-        seen_count.update(ctx_pairs[0].tolist())
+        seen_count.update(probe_tree.query(ctx, predicate="contains")[1].tolist())
     return [
         (tuple(sorted(covering[i])), seen_count.get(i, 0)) if i in covering else None
         for i in range(len(faces))
