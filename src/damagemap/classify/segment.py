@@ -666,10 +666,13 @@ def train_segmenter(
         TrainResult,
         checkpoint_path,
         choose_threads,
+        finish_checkpoint,
+        load_checkpoint,
         resolve_device,
+        save_checkpoint,
         split_path,
     )
-    from damagemap.workdir import atomic_path, write_json_atomic
+    from damagemap.workdir import write_json_atomic
 
     if photo_rule not in PHOTO_RULES:
         raise InputError(f"photo_rule must be one of {', '.join(PHOTO_RULES)}, got {photo_rule!r}")
@@ -755,19 +758,12 @@ def train_segmenter(
         ckpt = checkpoint_path(out_model_path)
         ckpt_key = {"settings": settings.key(), "split": split, "lr_schedule": lr_schedule}
         if settings.resume and ckpt.is_file():
-            state: Any = torch.load(ckpt, map_location=device, weights_only=True)
-            if state.get("key") != ckpt_key:
-                raise InputError(
-                    f"{ckpt} was written with other settings or data; remove it or drop --resume"
-                )
-            model.load_state_dict(state["model"])
-            opt.load_state_dict(state["optimizer"])
+            state = load_checkpoint(ckpt, {"key": ckpt_key}, model, opt, device)
             best_state = state["best_state"]
             best_loss, best_epoch = float(state["best_loss"]), int(state["best_epoch"])
             history = list(state["history"])
             start_epoch = int(state["epoch"]) + 1
             rng.setstate(_as_rng_state(state["rng"]))
-            log.info("resuming from %s after epoch %d", ckpt, start_epoch)
         epoch = start_epoch - 1
         epoch_started = time.perf_counter()
         for epoch in range(start_epoch, settings.epochs):
@@ -838,21 +834,18 @@ def train_segmenter(
             if val_loss < best_loss:
                 best_loss, best_epoch = val_loss, epoch
                 best_state = copy.deepcopy(model.state_dict())
-            with atomic_path(ckpt) as tmp:
-                torch.save(
-                    {
-                        "model": model.state_dict(),
-                        "optimizer": opt.state_dict(),
-                        "best_state": best_state,
-                        "best_loss": best_loss,
-                        "best_epoch": best_epoch,
-                        "epoch": epoch,
-                        "history": history,
-                        "rng": rng.getstate(),
-                        "key": ckpt_key,
-                    },
-                    tmp,
-                )
+            save_checkpoint(
+                ckpt,
+                model,
+                opt,
+                best_state,
+                best_loss,
+                best_epoch,
+                epoch,
+                history,
+                rng=rng.getstate(),
+                key=ckpt_key,
+            )
             if out_of_time:
                 stopped_by = "time_budget"
                 break
@@ -916,10 +909,7 @@ def train_segmenter(
             metrics=metrics,
         )
         save_model(model, meta, out_model_path, half=settings.half)
-        if stopped_by == "time_budget":
-            log.info("time budget reached after epoch %d; %s kept for --resume", epoch + 1, ckpt)
-        else:
-            ckpt.unlink(missing_ok=True)
+        finish_checkpoint(ckpt, stopped_by, epoch)
     finally:
         torch.use_deterministic_algorithms(was_det)
     return TrainResult(

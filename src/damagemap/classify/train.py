@@ -394,6 +394,64 @@ def checkpoint_path(model_path: Path) -> Path:
     return Path(model_path).with_suffix(".ckpt.pt")
 
 
+def save_checkpoint(
+    ckpt: Path,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    best_state: dict[str, torch.Tensor],
+    best_loss: float,
+    best_epoch: int,
+    epoch: int,
+    history: list[dict[str, float]],
+    **extra: Any,
+) -> None:
+    """The end-of-epoch checkpoint of both trainers; ``extra`` holds the fields that
+    :func:`load_checkpoint` must match (settings, split) and trainer-specific state."""
+    with atomic_path(ckpt) as tmp:
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optimizer": optimizer.state_dict(),
+                "best_state": best_state,
+                "best_loss": best_loss,
+                "best_epoch": best_epoch,
+                "epoch": epoch,
+                "history": history,
+                **extra,
+            },
+            tmp,
+        )
+
+
+def load_checkpoint(
+    ckpt: Path,
+    match: dict[str, Any],
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    device: torch.device,
+) -> dict[str, Any]:
+    """Restore ``model`` and ``optimizer`` from a :func:`save_checkpoint` file whose fields
+    equal ``match`` (else one InputError line); returns the whole saved state."""
+    state: Any = torch.load(ckpt, map_location=device, weights_only=True)
+    if any(state.get(k) != v for k, v in match.items()):
+        raise InputError(
+            f"{ckpt} was written with other settings or data; remove it or drop --resume"
+        )
+    model.load_state_dict(state["model"])
+    optimizer.load_state_dict(state["optimizer"])
+    log.info("resuming from %s after epoch %d", ckpt, int(state["epoch"]) + 1)
+    return dict(state)
+
+
+def finish_checkpoint(ckpt: Path, stopped_by: str, epoch: int) -> None:
+    """Keep the checkpoint when the time budget cut training short (``resume`` continues
+    from it), remove it otherwise."""
+    if stopped_by == "time_budget":
+        log.info("time budget reached after epoch %d; %s kept for --resume", epoch + 1, ckpt)
+    else:
+        ckpt.unlink(missing_ok=True)
+
+
 def split_path(model_path: Path) -> Path:
     return Path(model_path).with_suffix(".split.json")
 
@@ -477,19 +535,13 @@ def _train_classifier(
     best_state: dict[str, torch.Tensor] = copy.deepcopy(model.state_dict())
     history: list[dict[str, float]] = []
     ckpt = checkpoint_path(out_model_path)
+    ckpt_match = {"settings_key": settings.key(), "split": split}
     if settings.resume and ckpt.is_file():
-        state: Any = torch.load(ckpt, map_location=device, weights_only=True)
-        if state.get("settings_key") != settings.key() or state.get("split") != split:
-            raise InputError(
-                f"{ckpt} was written with other settings or data; remove it or drop --resume"
-            )
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
+        state = load_checkpoint(ckpt, ckpt_match, model, optimizer, device)
         best_state = state["best_state"]
         best_loss, best_epoch = float(state["best_loss"]), int(state["best_epoch"])
         history = list(state["history"])
         start_epoch = int(state["epoch"]) + 1
-        log.info("resuming from %s after epoch %d", ckpt, start_epoch)
 
     stopped_by = "epochs"
     epoch = start_epoch - 1
@@ -550,21 +602,9 @@ def _train_classifier(
         if val_loss < best_loss:
             best_loss, best_epoch = val_loss, epoch
             best_state = copy.deepcopy(model.state_dict())
-        with atomic_path(ckpt) as tmp:
-            torch.save(
-                {
-                    "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "best_state": best_state,
-                    "best_loss": best_loss,
-                    "best_epoch": best_epoch,
-                    "epoch": epoch,
-                    "history": history,
-                    "settings_key": settings.key(),
-                    "split": split,
-                },
-                tmp,
-            )
+        save_checkpoint(
+            ckpt, model, optimizer, best_state, best_loss, best_epoch, epoch, history, **ckpt_match
+        )
         if out_of_time:
             stopped_by = "time_budget"
             break
@@ -613,11 +653,7 @@ def _train_classifier(
         metrics=metrics,
     )
     save_model(model, meta, out_model_path, half=settings.half)
-    if stopped_by == "time_budget":
-        # Keep the checkpoint: ``resume`` continues where the budget cut training short.
-        log.info("time budget reached after epoch %d; %s kept for --resume", epoch + 1, ckpt)
-    else:
-        ckpt.unlink(missing_ok=True)
+    finish_checkpoint(ckpt, stopped_by, epoch)
     return TrainResult(
         model_path=out_model_path,
         metrics=metrics,
