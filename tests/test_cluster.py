@@ -227,6 +227,9 @@ def test_cli_refuses_bad_cluster_options(tmp_path: Path) -> None:
     assert both.exit_code == 2 and "not both" in both.output
     bad = invoke("run", photos, "--out", tmp_path / "o2", "--cluster", "slurm")
     assert bad.exit_code == 2 and "local or local:N" in bad.output
+    address = invoke("run", photos, "--out", tmp_path / "o3", "--scheduler", "notaurl")
+    assert address.exit_code == 2 and "not a Dask scheduler address" in address.output
+    assert "Traceback" not in address.output
 
 
 def test_detect_parts_cut_only_between_inference_batches(tmp_path: Path) -> None:

@@ -93,6 +93,11 @@ def connect(
     assert scheduler is not None
     try:
         client = Client(scheduler, timeout="30s")
+    except ValueError as exc:  # distributed's address parser: no port, unknown protocol
+        raise InputError(
+            f"--scheduler {scheduler!r} is not a Dask scheduler address ({exc}); "
+            "expected e.g. tcp://HOST:8786"
+        ) from None
     except (OSError, TimeoutError) as exc:
         raise InputError(f"cannot reach the Dask scheduler {scheduler}: {exc}") from None
     with client:
