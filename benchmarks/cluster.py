@@ -11,9 +11,10 @@ path with the same settings (1 thread).
 
 CPU seconds: this process + its reaped children (the LocalCluster's worker processes), from
 ``resource.getrusage``. Per task: wall, CPU seconds and the worker's peak resident memory while
-it ran (``OUT/cluster.json``). Phases: ``tasks`` (the cluster's detect parts and SfM tiles,
-from the first submission to the last result) and ``driver`` (the rest of the run in the
-driver: ingest, georegistration of the tiles, localize, evaluate, report).
+it ran (``OUT/cluster.json``). Phases: ``tasks`` (the cluster's detect parts, SfM tiles and
+the tiles' registrations, from the first submission to the last result) and ``driver`` (the
+rest of the run in the driver: ingest, the merge of the tiles' registrations, localize,
+evaluate, report).
 
 Usage::
 
@@ -25,7 +26,10 @@ The projection (``--project-photos 100000 --project-workers 64``) scales the 1-w
 per-photo costs, in dedicated-core seconds (the tasks' CPU seconds; the driver phase's wall
 times the CPU share the run got), to tiles of the default size (180 + 25 % overlap) and the
 default detect task size; SfM cost per photo grows with the tile size and localize with the flight (superlinear
-unions), so it is a lower bound on the critical path, printed as such.
+unions), so it is a lower bound on the critical path, printed as such. It is printed twice,
+side by side from the same measured costs: with each tile's registration a task on the
+workers (this code) and, as the baseline, with the registrations serial in the driver (the
+layout before), next to the figures the README recorded for that layout.
 """
 
 from __future__ import annotations
@@ -149,7 +153,13 @@ def sizes(out: Path, sim: Path) -> dict[str, float]:
 def wire_bytes(out: Path, sim: Path, settings: Settings, row: dict[str, Any]) -> float:
     """Bytes per photo of the tasks' arguments (pickled) and results, from the run's plan."""
     frame, plans = plan_flight(WorkDir(out, create=False), sim / "images", settings.georeference)
-    args = sum(len(pickle.dumps((str(out), str(sim), settings.georeference, 0, p))) for p in plans)
+    geo = settings.georeference
+    # Each tile's SfM task and its registration task (their results are a few hundred bytes).
+    args = sum(
+        len(pickle.dumps((str(out), str(sim), geo, 0, p)))
+        + len(pickle.dumps((str(out), str(sim), geo, 0, p, None, None)))
+        for p in plans
+    )
     members = sum(len(p.photos) for p in plans) or 1
     det = [t for t in row["tasks"] if t["kind"] == "detect"]
     doc = (out / "detections.json").stat().st_size
@@ -218,6 +228,7 @@ def main() -> None:
         return
     out = a.work / one["name"]
     sfm = [t for t in one["tasks"] if t["kind"] == "sfm"]
+    reg = [t for t in one["tasks"] if t["kind"] == "register"]
     det = [t for t in one["tasks"] if t["kind"] == "detect"]
     sfm_photos = sum(t["photos"] for t in sfm) or 1
     # A worker's memory before its first task (imports done, no model) and the growth of
@@ -236,9 +247,16 @@ def main() -> None:
         sfm_mib_per_photo=max(
             ((t["peak_rss_mib"] - t["rss_start_mib"]) / t["photos"] for t in sfm), default=0.0
         ),
+        register_s_per_photo=sum(t["cpu_s"] for t in reg) / max(1, sum(t["photos"] for t in reg)),
         **sizes(out, sim),
     )
+    print("\nregistration of each tile (measured, 1-worker run; CPU s per tile, s per photo):")
+    for t in sorted(reg, key=lambda t: t["tile"] if t["tile"] is not None else -1):
+        print(f"  tile {t['tile']}: {t['photos']} photos, {t['wall_s']:.2f} s wall, "
+              f"{t['cpu_s']:.2f} CPU-s ({t['cpu_s'] / t['photos']:.4f} CPU-s/photo), "
+              f"peak {t['peak_rss_mib']:.0f} MiB")  # fmt: skip
     plan = project_plan(a.project_photos, a.project_workers, costs)
+    before = project_plan(a.project_photos, a.project_workers, costs, register_on_workers=False)
     tile250 = costs.sfm_mib_base + 250 * costs.sfm_mib_per_photo
     print(f"\nPROJECTION: peak of a 250-photo SfM tile on a worker that also holds the detect "
           f"model: {tile250:.0f} MiB (cluster.worker_memory 4 GiB = 4096 MiB)")  # fmt: skip
@@ -246,9 +264,31 @@ def main() -> None:
           a.project_workers, "one-thread workers, from the 1-worker run's unit costs in "
           f"dedicated-core seconds (tasks: their CPU-s; driver: wall x CPU share {share:.2f})")  # fmt: skip
     print("  unit costs:", json.dumps({k: round(v, 4) for k, v in vars(costs).items()}))
+    # The previous session's projection (README): registrations in the driver, older costs.
+    print(f"\n  {'hours':<38} {'README':>8} {'before':>8} {'now':>8}")
+    print(f"  {'':<38} {'(prev.)':>8} {'(driver)':>8} {'(tasks)':>8}")
+    table = [
+        ("parallel phase (tasks)", 0.3, before["parallel_s"], plan["parallel_s"]),
+        ("driver (serial)", 7.5, before["driver_s"], plan["driver_s"]),
+        ("  of which the tiles' registrations", None, before["register_total_s"], 0.0),
+        ("critical path", 7.8, before["critical_path_s"], plan["critical_path_s"]),
+    ]
+    for label, old, b, n in table:
+        print(f"  {label:<38} {'-' if old is None else f'~{old:.1f}':>8} "
+              f"{b / 3600:>8.2f} {n / 3600:>8.2f}")  # fmt: skip
+    print("  (before: the same measured costs with the registrations serial in the driver)")
     print(json.dumps(plan, indent=1))
     (a.work / "cluster_bench.json").write_text(
-        json.dumps({"rows": rows, "costs": vars(costs), "projection": plan}, indent=1)
+        json.dumps(
+            {
+                "rows": rows,
+                "costs": vars(costs),
+                "projection": plan,
+                "before": before,
+                "table": table,
+            },
+            indent=1,
+        )
     )
 
 

@@ -17,10 +17,17 @@ as training, views of the split's photos only):
 - photos per second: decode + resize + network + polygons, as ``detect`` does (no disk
   writes), on this machine under its current load (shown), one thread unless --threads.
 
+``--photo-rules f1,recall,...`` instead cross-validates the segment model's photo rules
+(:func:`damagemap.classify.segment.cross_validate`, leave one source photo out) on the
+split's photos and their ``--views`` renders at the model's own size, as calibration sees
+them, and prints the out-of-fold photo and pixel scores of each rule (no polygons, no CAM).
+
 Usage::
 
     .venv/bin/python benchmarks/damage_pixels.py [--splits val,test] [--views 2]
         [--cam-model default] [--segment-model PATH] [--json out.json]
+    .venv/bin/python benchmarks/damage_pixels.py --splits val --views 6 \
+        --photo-rules recall,fixed,floor,area --segment-model PATH
 """
 
 from __future__ import annotations
@@ -177,7 +184,9 @@ def segment_runner(
         run.extra_s += own - photo.decode_s  # type: ignore[attr-defined]
         probs, heads = model.predict(image[None])
         pm = probs[0].numpy()
-        prob = photo_probability(pm, float(heads[0]), meta.photo_score, meta.photo_quantile)
+        prob = photo_probability(
+            pm, float(heads[0]), meta.photo_score, meta.photo_quantile, meta.photo_area
+        )
         prob = decide(photo, prob)
         if prob < (meta.threshold if cam_gate is None else 0.5):
             return prob, np.zeros((h, w), bool)
@@ -277,6 +286,72 @@ def detect_speed(model: Path, samples: list[Sample], threads: int) -> dict[str, 
     }
 
 
+def cross_validate_rules(
+    args: Any, seg_paths: list[Path], by_key: dict[str, Sample], split: Any, by_part: Any
+) -> int:
+    """Out-of-fold (leave one source photo out) scores of each photo rule per segment model."""
+    import resource
+
+    import torch
+
+    from damagemap.classify.segment import (
+        cross_validate,
+        nadir_item,
+        predict_items,
+        render_item,
+    )
+
+    rules = args.photo_rules.split(",")
+    results: dict[str, Any] = {"settings": vars(args) | {"data": str(args.data)}, "models": {}}
+    for sp in seg_paths:
+        model, meta = load_model(resolve_model_path(str(sp)))
+        for part in args.splits.split(","):
+            items = [nadir_item(by_key[k], meta.input_size) for k in split[part]]
+            items += [
+                render_item(r, by_key[r.source], meta.input_size)
+                for r in by_part[part]
+                if r.index < args.views
+            ]
+            cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+            t0 = time.perf_counter()
+            with torch.no_grad():
+                preds = predict_items(model, items)
+            n_obl = sum(it.oblique for it in items)
+            print(
+                f"\n== {sp.name} on {part}: {len(items) - n_obl} photos + {n_obl} renders "
+                f"({sum(it.label for it in items)} flooded items), leave one source photo out; "
+                f"load average {os.getloadavg()[0]:.1f}"
+            )
+            print(
+                f"{'rule':<8} {'set':<8} {'photo prec':>10} {'rec':>6} (tp/fp/fn) | "
+                f"{'px prec':>7} {'px rec':>6} {'IoU':>6}"
+            )
+            rows = {}
+            for rule in rules:
+                cv = cross_validate(items, preds, rule)
+                rows[rule] = cv
+                for k in ("nadir", "oblique", "all"):
+                    r = cv[k]
+                    print(
+                        f"{rule:<8} {k:<8} {pct(r['photo_precision']):>10} "
+                        f"{pct(r['photo_recall']):>6} ({r['tp']}/{r['fp']}/{r['fn']}) | "
+                        f"{pct(r['pixel_precision']):>7} {pct(r['pixel_recall']):>6} "
+                        f"{pct(r['pixel_iou']):>6}"
+                    )
+                mean_iou = ((cv["nadir"]["pixel_iou"] or 0) + (cv["oblique"]["pixel_iou"] or 0)) / 2
+                cv["mean_iou_nadir_oblique"] = mean_iou
+                print(f"{rule:<8} mean of nadir and oblique IoU: {pct(mean_iou)}")
+                sys.stdout.flush()
+            cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+            cpu = cpu1.ru_utime - cpu0.ru_utime + cpu1.ru_stime - cpu0.ru_stime
+            print(f"({time.perf_counter() - t0:.0f} s wall, {cpu:.0f} CPU s)")
+            results["models"][f"{sp} {part}"] = rows
+    if args.json:
+        args.json.write_text(json.dumps(results, indent=1, default=str))
+        print(f"\nwritten: {args.json}")
+    return 0
+
+
 def pct(v: float | None) -> str:
     return "    -" if v is None else f"{100 * v:5.1f}"
 
@@ -310,6 +385,11 @@ def main() -> int:
         action="store_true",
         help="also score the combined methods: segment pixels gated by the CAM classifier "
         "(CAM gate) or by either model (CAM or segment gate)",
+    )
+    ap.add_argument(
+        "--photo-rules",
+        help="comma-separated segment photo rules to cross-validate instead (leave one source "
+        "photo out, on the split's photos + --views renders at the model's size)",
     )
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
@@ -368,6 +448,8 @@ def main() -> int:
     rs = RenderSettings(views_per_photo=args.render_views, seed=0)
     renders = render_set(ds.samples, args.render_cache, rs)
     by_part = split_renders(renders, {k: split[k] for k in ("train", "val", "test")})
+    if args.photo_rules:
+        return cross_validate_rules(args, seg_paths, by_key, split, by_part)
     load = os.getloadavg()[0]
     print(
         f"damage_pixels: CAM model {cam_path.name}, segment {[p.name for p in seg_paths]}, "

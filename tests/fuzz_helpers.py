@@ -16,8 +16,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import resource
-import signal
 import subprocess
 import sys
 import textwrap
@@ -38,6 +36,9 @@ CLI_TIMEOUT_S = 240.0
 #: Environment variables of the kill hook (read by :data:`BOOT` in the subprocess).
 KILL_ENV = "DAMAGEMAP_TEST_KILL"  # "STAGE:INDEX": SIGKILL at the INDEX-th write event of STAGE
 CENSUS_ENV = "DAMAGEMAP_TEST_CENSUS"  # path: write {stage: number of write events} there
+#: Resource caps of the subprocess (bytes), applied by :data:`BOOT` before anything else runs.
+AS_LIMIT_ENV = "DAMAGEMAP_TEST_RLIMIT_AS"
+FSIZE_LIMIT_ENV = "DAMAGEMAP_TEST_RLIMIT_FSIZE"
 HOLD_ENV = (
     "DAMAGEMAP_TEST_HOLD"  # "STAGE:READY:RELEASE": pause at STAGE's start until RELEASE exists
 )
@@ -45,8 +46,17 @@ HOLD_ENV = (
 #: The subprocess' entry point: the production CLI, with optional test doubles installed.
 BOOT = textwrap.dedent(
     """
-    import json, os, signal, sys, time
+    import json, os, resource, signal, sys, time
     from pathlib import Path
+    # Resource caps are set here, in the child, not by a preexec_fn: a preexec_fn runs Python
+    # between fork and exec and can deadlock when another test thread holds a lock at the fork.
+    memory, fsize = os.environ.pop({as_env!r}, ""), os.environ.pop({fsize_env!r}, "")
+    if memory:
+        resource.setrlimit(resource.RLIMIT_AS, (int(memory), int(memory)))
+    if fsize:
+        # A full disk as the kernel reports it (EFBIG), not as a signal that kills.
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (int(fsize), int(fsize)))
     sys.path[:0] = [{src!r}, {tests!r}]
     nadir = sys.argv[1] == "nadir"
     args = sys.argv[2:]
@@ -107,19 +117,25 @@ BOOT = textwrap.dedent(
     sys.argv = ["damagemap", *args]
     main()
     """
-).format(src=str(SRC), tests=str(TESTS), kill=KILL_ENV, census=CENSUS_ENV, hold=HOLD_ENV)
+).format(
+    src=str(SRC),
+    tests=str(TESTS),
+    kill=KILL_ENV,
+    census=CENSUS_ENV,
+    hold=HOLD_ENV,
+    as_env=AS_LIMIT_ENV,
+    fsize_env=FSIZE_LIMIT_ENV,
+)
 
 
-def _limits(memory: int | None, fsize: int | None) -> Any:
-    def apply() -> None:
-        if memory is not None:
-            resource.setrlimit(resource.RLIMIT_AS, (memory, memory))
-        if fsize is not None:
-            # A full disk as the kernel reports it (EFBIG), not as a signal that kills.
-            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-            resource.setrlimit(resource.RLIMIT_FSIZE, (fsize, fsize))
-
-    return apply
+def _limits(memory: int | None, fsize: int | None) -> dict[str, str]:
+    """The environment entries that make :data:`BOOT` cap the child's memory and file size."""
+    caps = {}
+    if memory is not None:
+        caps[AS_LIMIT_ENV] = str(memory)
+    if fsize is not None:
+        caps[FSIZE_LIMIT_ENV] = str(fsize)
+    return caps
 
 
 def cli_argv(args: Sequence[str | os.PathLike[str]], nadir: bool = False) -> list[str]:
@@ -137,7 +153,7 @@ def run_cli(
     cwd: Path | None = None,
 ) -> subprocess.CompletedProcess[str]:
     """``damagemap ARGS`` in a subprocess under a memory cap; a hang fails the calling test."""
-    full_env = {**os.environ, "PYTHONHASHSEED": "0", **(env or {})}
+    full_env = {**os.environ, "PYTHONHASHSEED": "0", **(env or {}), **_limits(memory, fsize)}
     try:
         return subprocess.run(
             cli_argv(args, nadir),
@@ -146,7 +162,6 @@ def run_cli(
             errors="replace",
             env=full_env,
             timeout=timeout,
-            preexec_fn=_limits(memory, fsize),
             cwd=cwd,
         )
     except subprocess.TimeoutExpired as exc:
@@ -161,7 +176,7 @@ def popen_cli(
     nadir: bool = False,
     env: dict[str, str] | None = None,
 ) -> subprocess.Popen[str]:
-    full_env = {**os.environ, "PYTHONHASHSEED": "0", **(env or {})}
+    full_env = {**os.environ, "PYTHONHASHSEED": "0", **(env or {}), **_limits(MEMORY_CAP, None)}
     return subprocess.Popen(
         cli_argv(args, nadir),
         stdout=subprocess.PIPE,
@@ -169,7 +184,6 @@ def popen_cli(
         text=True,
         errors="replace",
         env=full_env,
-        preexec_fn=_limits(MEMORY_CAP, None),
     )
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import click
@@ -155,6 +156,93 @@ def test_help_defaults_come_from_the_settings(monkeypatch) -> None:
         cli_module.with_default("x", "detect.long_side")
         == "x [setting detect.long_side, default: 512]"
     )
+
+
+def _options() -> list[tuple[tuple[str, ...], click.Option]]:
+    out = []
+    for path in _all_commands(cli):
+        command: click.Command = cli
+        for name in path:
+            assert isinstance(command, click.Group)
+            command = command.commands[name]
+        out.extend((path, p) for p in command.params if isinstance(p, click.Option))
+    return out
+
+
+def _documented_default(path: tuple[str, ...], option: click.Option) -> list[float]:
+    """The numbers an option's help may quote as its default: click's own default, or for
+    ``simulate`` (whose options leave unset values to FlightSpec) the FlightSpec field's."""
+    value = option.default
+    if value is None or not isinstance(value, int | float | tuple | list):
+        value = None
+    if value is None and path == ("simulate",):
+        from damagemap.simulate.flight import FlightSpec
+
+        spec = FlightSpec()
+        name = option.name or ""
+        if name == "tilt":
+            value = (spec.tilt_min_deg, spec.tilt_max_deg)
+        elif hasattr(spec, name):
+            value = getattr(spec, name)
+    values = value if isinstance(value, tuple | list) else [value]
+    return [float(v) for v in values if isinstance(v, int | float)]
+
+
+def test_no_option_help_repeats_a_default_that_differs_from_the_config() -> None:
+    """An option that sets a setting shows the config's default (generated, never typed);
+    any other option's help that quotes a number as its default quotes its own default."""
+    from damagemap.cli import SettingOption, setting_default, setting_help, shown_default
+
+    quoted = re.compile(r"default:?\s+(-?\d+(?:\.\d+)?)(?=[\s\]),;]|$)")
+    setting_options = 0
+    for path, option in _options():
+        text = " ".join((option.help or "").split())
+        where = f"{' '.join(path)} {option.opts[0]}"
+        if isinstance(option, SettingOption):
+            setting_options += 1
+            tail = f"[setting {option.setting}, default: {shown_default(setting_default(option.setting))}]"
+            assert text.endswith(tail), (where, text)
+            body = text[: -len(tail)]
+            assert body.strip() not in ("", "."), where
+            assert not quoted.search(body), (where, body)
+        else:
+            own = _documented_default(path, option)
+            for number in quoted.findall(text):
+                assert own, f"{where}: a hand-written default in its help: {text}"
+                assert float(number) in own, (where, text)
+    assert setting_options >= 15
+    # The help is the field's documentation in config.py (its first sentence).
+    assert setting_help("georeference.min_inlier_ratio") == (
+        "Keep a photo when at least this share of its 2D-3D correspondences are homography inliers."
+    )
+    assert setting_help("localize.crs").startswith(
+        'CRS of the GIS outputs (GeoPackage, FileGDB), e.g. "EPSG:3452"'
+    )
+
+
+def test_setting_options_set_their_setting_only_when_given(tmp_path: Path) -> None:
+    from damagemap.cli import setting_flags, setting_option
+
+    @click.command()
+    @setting_option("--gps-sigma", setting="georeference.gps_sigma_horizontal_m")
+    @setting_option("--horizon", setting="georeference.horizon")
+    @setting_option("--crs", setting="localize.crs", to_setting=str.upper)
+    @click.pass_context
+    def probe(ctx: click.Context, **_: object) -> None:
+        click.echo(json.dumps(setting_flags(ctx), sort_keys=True))
+
+    given = _runner().invoke(probe, ["--gps-sigma", "6", "--horizon", "clip", "--crs", "epsg:3452"])
+    assert given.exit_code == 0, given.output
+    assert json.loads(given.output) == {
+        "georeference.gps_sigma_horizontal_m": 6.0,
+        "georeference.horizon": "clip",
+        "localize.crs": "EPSG:3452",
+    }
+    assert json.loads(_runner().invoke(probe, []).output) == {}
+    # The type comes from the field: a Literal's choices, a float.
+    bad = _runner().invoke(probe, ["--horizon", "keep"])
+    assert bad.exit_code == 2 and "drop" in bad.output and "clip" in bad.output
+    assert _runner().invoke(probe, ["--gps-sigma", "four"]).exit_code == 2
 
 
 def test_config_prints_the_effective_settings(tmp_path: Path) -> None:

@@ -2,9 +2,10 @@
 
 A simulated two-sortie flight of 16 photos is cut into two GPS tiles (tile thresholds lowered
 through the settings), then run three ways: in one process (the reference), on a
-``LocalCluster`` of 2 worker processes, and on one whose worker is SIGKILLed in the middle of
-an SfM tile. Footprints, the damage GeoJSON (features sorted), detections, masks and the
-evaluation numbers must be identical. COLMAP and torch run with 1 thread (deterministic).
+``LocalCluster`` of 2 worker processes (each tile's SfM, then its georegistration, on the
+workers), and on one whose worker is SIGKILLed in the middle of an SfM tile. Footprints, the
+damage GeoJSON (features sorted), detections, masks and the evaluation numbers must be
+identical. COLMAP and torch run with 1 thread (deterministic).
 """
 
 from __future__ import annotations
@@ -108,7 +109,9 @@ def _cluster(n: int = 2) -> Any:
     )
 
 
-def _run(client: Any, flight: dict[str, Any], out: Path) -> list[pipeline.StageResult]:
+def _run(
+    client: Any, flight: dict[str, Any], out: Path, force: set[str] | None = None
+) -> list[pipeline.StageResult]:
     return run_on_cluster(
         WorkDir(out),
         client,
@@ -116,7 +119,15 @@ def _run(client: Any, flight: dict[str, Any], out: Path) -> list[pipeline.StageR
         Settings.load(overrides=OVERRIDES),
         reference=flight["reference"],
         boundary=flight["boundary"],
+        force=force,
     )
+
+
+def _registrations(out: Path) -> dict[str, int]:
+    """Each tile's stored registration (``sfm/register-KEY/result.json``) and its mtime."""
+    return {
+        p.parent.name: p.stat().st_mtime_ns for p in (out / "sfm").glob("register-*/result.json")
+    }
 
 
 @pytest.mark.slow
@@ -129,8 +140,14 @@ def test_two_workers_give_the_single_process_files_and_resume(
         assert_same(out, flight["snapshot"])
         tasks = json.loads((out / "cluster.json").read_text(encoding="utf-8"))["tasks"]
         sfm = [t for t in tasks if t["kind"] == "sfm"]
+        reg = [t for t in tasks if t["kind"] == "register"]
         det = [t for t in tasks if t["kind"] == "detect"]
         assert sorted(t["tile"] for t in sfm) == [0, 1]
+        # Each tile's georegistration ran on a worker (after its SfM), stored under its key.
+        assert sorted(t["tile"] for t in reg) == [0, 1]
+        assert all(not t["cached"] and t["registered"] >= 6 for t in reg)
+        stored = _registrations(out)
+        assert sorted(stored) == sorted(f"register-{t['key']}" for t in reg)
         assert len(det) == 2 and sum(t["photos"] for t in det) == 16
         # Both workers worked, each task's cost and peak memory is recorded.
         assert len({t["pid"] for t in tasks}) == 2
@@ -141,12 +158,24 @@ def test_two_workers_give_the_single_process_files_and_resume(
             loads[t["pid"]] = loads.get(t["pid"], 0) + int(t["model_loaded"])
         assert set(loads.values()) == {1}
         summary = results[-1].summary
-        assert results[-1].stage == "cluster" and summary["tasks"] == 4
+        assert results[-1].stage == "cluster" and summary["tasks"] == 6
+        assert summary["register_tiles"] == 2
         assert not any(r.skipped for r in results)
+        # The driver's stage only merged the workers' registrations.
+        geo = json.loads((out / "georeference.json").read_text(encoding="utf-8"))
+        assert geo["timings"]["register"]["cached"] is True
         # Rerun: every stage up to date, no task submitted, the files unchanged.
         again = _run(client, flight, out)
         assert all(r.skipped for r in again if r.stage != "cluster")
         assert again[-1].summary["tasks"] == 0
+        assert_same(out, flight["snapshot"])
+        # The georeference stage forced: it reruns, but every tile's registration is reused
+        # (nothing submitted, nothing rewritten) and its outputs are the same.
+        forced = _run(client, flight, out, force={"georeference"})
+        stages = {r.stage: r for r in forced}
+        assert not stages["georeference"].skipped
+        assert forced[-1].summary["tasks"] == 0
+        assert _registrations(out) == stored
         assert_same(out, flight["snapshot"])
 
 
@@ -183,8 +212,10 @@ def test_a_worker_killed_mid_tile_still_gives_the_same_files(
             raise errors[0]
     assert_same(out, flight["snapshot"])
     tasks = json.loads((out / "cluster.json").read_text(encoding="utf-8"))["tasks"]
-    # The killed worker's tile was finished by a live (or restarted) worker.
+    # The killed worker's tile was finished by a live (or restarted) worker, and both tiles
+    # were georegistered after it.
     assert len([t for t in tasks if t["kind"] == "sfm"]) == 2
+    assert sorted(t["tile"] for t in tasks if t["kind"] == "register") == [0, 1]
     assert all(t["pid"] != pids[victim] for t in tasks if t["kind"] == "sfm")
 
 
@@ -200,7 +231,7 @@ def test_cli_run_on_a_local_cluster(tmp_path: Path) -> None:
     assert "cluster:" in result.output and "dashboard:" in result.output
     doc = json.loads((out / "cluster.json").read_text(encoding="utf-8"))
     assert doc["workers"] == 1
-    assert sorted(t["kind"] for t in doc["tasks"]) == ["detect", "sfm"]
+    assert sorted(t["kind"] for t in doc["tasks"]) == ["detect", "register", "sfm"]
     detections = json.loads((out / "detections.json").read_text(encoding="utf-8"))
     assert [e["image"] for e in detections["images"]] == [f"IMG_{i:04d}.jpg" for i in range(3)]
     assert (out / "report.json").is_file() and (out / "map.html").is_file()
@@ -281,3 +312,13 @@ def test_project_plan_bounds() -> None:
     assert 0.9 < plan["utilisation"] <= 1.0
     one = project_plan(100_000, 1, costs)
     assert one["parallel_s"] == pytest.approx(one["work_s"], rel=1e-6)
+    # The tiles' registrations: serial in the driver before, tasks on the workers now.
+    costs.register_s_per_photo = 0.02
+    before = project_plan(100_000, 64, costs, register_on_workers=False)
+    now = project_plan(100_000, 64, costs)
+    register_s = 556 * round(100_000 / 556 * 1.25) * 0.02
+    assert before["driver_s"] == pytest.approx(5000 + register_s, abs=0.2)
+    assert before["tasks"]["register_tiles"] == 0 and now["tasks"]["register_tiles"] == 556
+    assert now["driver_s"] == pytest.approx(5000, abs=0.2)
+    assert now["work_s"] == pytest.approx(plan["work_s"] + register_s, abs=0.5)
+    assert now["critical_path_s"] < before["critical_path_s"]

@@ -4,6 +4,8 @@ simulated flight (each tile its own cache keys, each photo from its most central
 from __future__ import annotations
 
 import json
+import os
+import shutil
 
 import numpy as np
 import pytest
@@ -13,7 +15,9 @@ from damagemap.config import GeoreferenceSettings, Settings
 from damagemap.errors import ConfigError
 from damagemap.geo import LocalFrame, read_geojson
 from damagemap.georeference import georeference
-from damagemap.georeference.tiles import centrality, partition
+from damagemap.georeference.stage import UnitPlan, dem_digest, registration_key
+from damagemap.georeference.tiles import Tile, centrality, partition
+from damagemap.ingest import PhotoRecord
 from damagemap.pipeline import stage_ingest
 from damagemap.simulate import FlightSpec, load_truth, simulate_flight
 from damagemap.workdir import WorkDir
@@ -132,10 +136,53 @@ def test_tiled_sfm_on_a_simulated_flight(tmp_path):
         ours = frame.geometry_to_local(shape(f["geometry"]))
         ious.append(ours.intersection(ref).area / ours.union(ref).area)
     assert ious and float(np.median(ious)) > 0.8
-    # A rerun reuses every tile's SfM.
+    # Each tile's georegistration is stored under its own key (sfm/register-KEY).
+    stored = {p: p.stat().st_mtime_ns for p in sfm.glob("register-*/result.json")}
+    assert len(stored) == 2
+    first = work.footprints_geojson.read_bytes()
+    # A rerun reuses every tile's SfM and registration (nothing recomputed or rewritten).
     again = georeference(work, sim / "images", base.georeference)
     assert again["sfm_cached"] and again["timings"]["map"]["cached"]
+    assert again["timings"]["register"]["cached"]
     assert again["registered"] == summary["registered"]
+    assert {p: p.stat().st_mtime_ns for p in stored} == stored
+    assert work.footprints_geojson.read_bytes() == first
+    # A tile whose registration is gone is registered again, alone, to the same result: a
+    # tile's registration depends on nothing outside it.
+    victim, kept = sorted(stored)
+    shutil.rmtree(victim.parent)
+    third = georeference(work, sim / "images", base.georeference)
+    assert not third["timings"]["register"]["cached"]
+    assert victim.is_file() and kept.stat().st_mtime_ns == stored[kept]
+    assert work.footprints_geojson.read_bytes() == first
+
+
+def _photo(name: str, lat: float, **kw: object) -> PhotoRecord:
+    return PhotoRecord(name, "ok", lat=lat, lon=-91.1, alt=300.0, width=600, height=400, **kw)  # type: ignore[arg-type]
+
+
+def test_registration_key_follows_inputs_not_the_dem_path(tmp_path):
+    photos = [_photo(f"P{i}.jpg", 30.4 + 0.001 * i, sha256=f"{i:064x}") for i in range(4)]
+    plan = UnitPlan(photos)
+    geo = GeoreferenceSettings()
+    key = registration_key(plan, geo)
+    assert registration_key(UnitPlan(list(photos)), GeoreferenceSettings()) == key
+    # The photos' GPS, any georeference setting and the tile index change it.
+    moved = [_photo("P0.jpg", 30.5, sha256=f"{0:064x}"), *photos[1:]]
+    assert registration_key(UnitPlan(moved), geo) != key
+    assert registration_key(plan, GeoreferenceSettings(homography_ransac_px=9.0)) != key
+    tile = Tile(index=1, members=[0, 1, 2, 3], core=[0, 1], centre=(0.0, 0.0), radius=1.0)
+    assert registration_key(UnitPlan(photos, tile), geo) != key
+    # A DEM: its content keys the result, not the path it is given by (the driver and the
+    # workers may name it differently, relative or absolute).
+    dem = tmp_path / "dem.tif"
+    dem.write_bytes(b"one")
+    rel = os.path.relpath(dem)
+    a = registration_key(plan, GeoreferenceSettings(dem=str(dem)), dem_digest(str(dem)))
+    b = registration_key(plan, GeoreferenceSettings(dem=rel), dem_digest(rel))
+    assert a == b != key
+    dem.write_bytes(b"two!")
+    assert registration_key(plan, GeoreferenceSettings(dem=str(dem)), dem_digest(str(dem))) != a
 
 
 def test_simulated_sorties_fly_one_area_hours_apart_and_share_tiles():

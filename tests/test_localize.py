@@ -217,7 +217,7 @@ def test_horizon_crossing_photo_is_cut_at_the_horizon() -> None:
     photo = PhotoInput(image="h.jpg", ingest_status="ok", width=1000, height=750, homography=h)
     photo.footprint_status = "used"
     photo.pixel_polygons = [box(0, 0, 1000, 750)]
-    ground = project_cam_damage(photo, clip_to_footprint=False)
+    ground = project_cam_damage(photo, LocalizeSettings(clip_to_footprint=False))
     assert not ground.is_empty and ground.is_valid
     # Only the pixels on the ground side (y > 600 where w = y/600 - 1 > 0) are kept.
     visible = project_homography(h, box(0, 601, 1000, 750))

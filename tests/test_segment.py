@@ -69,6 +69,13 @@ def test_segment_model_file_round_trip(seg_model: Path) -> None:
     assert meta.method == "segment" and meta.decoder == "lraspp" and meta.pixel_threshold == 0.5
     data = json.loads(seg_model.with_suffix(".json").read_text())
     assert data["method"] == "segment" and "cam" not in data and data["photo_score"] == "head"
+    assert data["photo_area"] == 0.1
+    for bad in (0.0, 1.5, "wide"):
+        dst = seg_model.with_name("bad.safetensors")
+        dst.write_bytes(seg_model.read_bytes())
+        dst.with_suffix(".json").write_text(json.dumps({**data, "photo_area": bad}))
+        with pytest.raises(InputError, match="photo_area"):
+            load_model(dst)
     x = torch.randint(0, 255, (1, 3, 64, 64), dtype=torch.uint8)
     again, _ = load_model(seg_model)
     torch.testing.assert_close(model.predict(x)[0], again.predict(x)[0])
@@ -83,6 +90,13 @@ def test_photo_probability_definitions() -> None:
     # max: head OR enough flood pixels
     assert segment.photo_probability(m, 0.3, "max", 0.99) == pytest.approx(0.9)
     assert segment.photo_probability(m, 0.3, "max", 0.9) == pytest.approx(0.3)
+    # area: min(head, share of pixels >= 0.5 / scale): head AND enough of the photo is water
+    assert segment.photo_probability(m, 0.9, "area", 0.99, 0.1) == pytest.approx(0.5)
+    assert segment.photo_probability(m, 0.3, "area", 0.99, 0.1) == pytest.approx(0.3)
+    assert segment.photo_probability(m, 0.9, "area", 0.99, 0.02) == pytest.approx(0.9)
+    assert segment.photo_probability(np.zeros_like(m), 1.0, "area", 0.99) == 0.0
+    cal = segment.Calibration("area", 0.99, 0.5, 0.5, {}, 0.05)
+    assert cal.probability(m, 0.9) == pytest.approx(0.9)
 
 
 def _item(label: int, truth: np.ndarray) -> segment.SegItem:
@@ -142,6 +156,73 @@ def test_recall_rule_keeps_photo_recall_and_adds_flood_pixels_to_the_head() -> N
     assert segment.score_items(items, preds, low)["photo"]["recall"] == 1.0
     with pytest.raises(InputError, match="photo_rule"):
         segment.calibrate(items, preds, photo_rule="auc")
+
+
+def _dry_false_alarm_case() -> tuple[list[segment.SegItem], list[tuple[np.ndarray, float]]]:
+    """6 flooded photos (40 % water) and 6 not: two of those the head calls flooded, one
+    with a pond (20 % of its pixels look like water), one with none."""
+    items, preds = [], []
+    for i, (label, head, water) in enumerate(
+        [(1, 0.9, 0.4)] * 5
+        + [(1, 0.55, 0.4), (0, 0.8, 0.0), (0, 0.7, 0.2)]
+        + [(0, 0.1, 0.0)] * 3
+        + [(0, 0.3, 0.2)]
+    ):
+        m = np.full((10, 10), 0.1, np.float32)
+        m.flat[: int(water * 100)] = 0.8
+        truth = (m > 0.5) & bool(label)
+        t = torch.from_numpy(truth.astype(np.uint8))
+        items.append(
+            segment.SegItem(str(i), torch.zeros(3, 10, 10), t, label, True, t, source=str(i))
+        )
+        preds.append((m, head))
+    return items, preds
+
+
+def test_fixed_and_floor_rules_tune_nothing_and_floor_needs_water() -> None:
+    items, preds = _dry_false_alarm_case()
+    fixed = segment.calibrate(items, preds, photo_rule="fixed")
+    assert (fixed.photo_score, fixed.threshold) == ("head", 0.5)
+    floor = segment.calibrate(items, preds, photo_rule="floor")
+    assert (floor.photo_score, floor.photo_area, floor.threshold) == ("area", 0.1, 0.5)
+    assert "5%" in floor.scores["photo_rule"]
+    # The head's dry false alarm (no water pixel) is dropped by the floor, the pond is not.
+    f, g = (segment.score_items(items, preds, c)["photo"] for c in (fixed, floor))
+    assert (f["tp"], f["fp"], g["tp"], g["fp"]) == (6, 2, 6, 1)
+    # The area rule is tuned like the recall rule over the head and the area scores.
+    area = segment.calibrate(items, preds, photo_rule="area")
+    assert area.photo_score in ("head", "area")
+    assert set(area.scores["photo_by_score"]) == {"head"} | {
+        f"area@{a}" for a in segment.AREA_SCALES
+    }
+
+
+def test_cross_validation_chooses_thresholds_without_the_held_out_photo() -> None:
+    labels = [1] * 10 + [0] * 10
+    heads = [0.9] * 9 + [0.3] + [0.5] + [0.2] * 9
+    items, preds = [], []
+    for i, (label, head) in enumerate(zip(labels, heads, strict=True)):
+        water = np.zeros((4, 4), bool)
+        water[:2] = True  # every photo shows water (ponds too): only the head can tell
+        truth = water & bool(label)
+        t = torch.from_numpy(truth.astype(np.uint8))
+        items.append(
+            segment.SegItem(str(i), torch.zeros(3, 4, 4), t, label, True, t, source=str(i))
+        )
+        preds.append((np.where(water, 0.8, 0.1).astype(np.float32), head))
+    inside = segment.score_items(items, preds, segment.calibrate(items, preds, "recall"))
+    assert (inside["photo"]["tp"], inside["photo"]["fp"]) == (9, 0)
+    cv = segment.cross_validate(items, preds, "recall")
+    # Without the 0.3 flooded photo the threshold sits above it (missed); without the 0.5
+    # not-flooded one, a threshold of 0.25 finds everything, so that photo becomes a false
+    # alarm: out of fold, the rule is worse than on the photos it was chosen on.
+    allr = cv["all"]
+    assert (allr["tp"], allr["fp"], allr["fn"], allr["tn"]) == (9, 1, 1, 9)
+    assert len(cv["folds"]) == 20 and cv["nadir"]["tp"] == 9 and cv["oblique"]["tp"] == 0
+    assert allr["pixel_recall"] == pytest.approx(0.9)
+    assert allr["pixel_precision"] == pytest.approx(0.9)  # the false alarm's pond
+    with pytest.raises(InputError, match="every fold"):
+        segment.cross_validate(items[:10], preds[:10], "recall")
 
 
 def test_recall_rule_prefers_precision_then_the_lowest_threshold() -> None:
@@ -217,6 +298,18 @@ def test_train_segmenter_writes_a_calibrated_model_and_keeps_renders_split(
         assert items[part] == 3 * len(split[part])
     assert meta.training["oblique_renders"]["count"] == 2 * len(ds.samples)
     assert len(result.history) == result.epochs_run
+    # Re-thresholding with another rule keeps the weights, rewrites the decision and its
+    # definition, and (score_test=False) drops the test metrics.
+    weights = result.model_path.read_bytes()
+    metrics = segment.recalibrate(
+        result.model_path, ds, tmp_path / "renders", rs, photo_rule="floor", score_test=False
+    )
+    assert set(metrics) == {"calibration", "val_nadir", "val_oblique"}
+    _, again = load_model(result.model_path)
+    assert (again.photo_score, again.photo_area, again.threshold) == ("area", 0.1, 0.5)
+    assert again.training["photo_rule"] == "floor" and result.model_path.read_bytes() == weights
+    data = json.loads(result.model_path.with_suffix(".json").read_text())
+    assert "photo_area" in data["segment"] and "test_nadir" not in data["metrics"]
 
 
 def test_segment_training_resumes_from_its_checkpoint_and_starts_from_a_segmenter(

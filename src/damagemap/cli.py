@@ -6,16 +6,21 @@ User errors (:class:`damagemap.errors.DamagemapError`) become one line on stderr
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import json
+import re
 import sys
+import types
+import typing
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import click
 
 from damagemap import __version__
-from damagemap.config import Settings, parse_override
+from damagemap.config import Settings, field_docs, parse_override
 from damagemap.errors import DamagemapError, describe_os_error
 from damagemap.progress import configure, is_quiet
 from damagemap.workdir import STAGES, WorkDir
@@ -87,11 +92,90 @@ def setting_default(dotted: str) -> Any:
     return getattr(getattr(Settings(), section), key)
 
 
+def shown_default(value: Any) -> str:
+    """A setting's default as --help shows it (4.0 -> 4, None -> none, [a, b] -> a, b)."""
+    if value is None:
+        return "none"
+    if isinstance(value, list):
+        return ", ".join(shown_default(v) for v in value)
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
 def with_default(text: str, dotted: str) -> str:
     """Help text that ends with the setting's name and its default, generated from config.py."""
-    value = setting_default(dotted)
-    shown = "none" if value is None else (f"{value:g}" if isinstance(value, float) else value)
-    return f"{text} [setting {dotted}, default: {shown}]"
+    return f"{text} [setting {dotted}, default: {shown_default(setting_default(dotted))}]"
+
+
+def _setting_field(dotted: str) -> tuple[type, str]:
+    section, _, key = dotted.partition(".")
+    cls = type(getattr(Settings(), section))
+    if key not in {f.name for f in dataclasses.fields(cls)}:
+        raise KeyError(f"no setting {dotted}")
+    return cls, key
+
+
+def setting_help(dotted: str) -> str:
+    """The first sentence of a setting's documentation (its ``#:`` comment in config.py)."""
+    cls, key = _setting_field(dotted)
+    doc = field_docs(cls).get(key, "").replace("``", "")
+    # A sentence ends at ". " before a capital letter, a digit, a quote or a bracket, not at
+    # "e.g. ".
+    first = re.split(r"(?<!e\.g)(?<!i\.e)\.\s+(?=[A-Z0-9\"(])", doc, maxsplit=1)[0]
+    return first if first.endswith(".") else f"{first}."
+
+
+def _setting_type(dotted: str) -> Any:
+    """The click type of a setting: its field's type without None; a Literal is a choice."""
+    cls, key = _setting_field(dotted)
+    hint = typing.get_type_hints(cls)[key]
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        hint = next(a for a in typing.get_args(hint) if a is not type(None))
+    if typing.get_origin(hint) is list:
+        hint = typing.get_args(hint)[0]
+    if typing.get_origin(hint) is Literal:
+        return click.Choice([str(a) for a in typing.get_args(hint)])
+    return hint
+
+
+class SettingOption(click.Option):
+    """A command option that sets one setting (``section.key``): its type (a Literal's
+    choices), its help (the field's documentation, unless ``help`` is given) and the default
+    its help shows all come from the field in config.py. Not given, it leaves the setting to
+    ``--config`` / ``--set`` (click's own default stays None); ``to_setting`` converts a value."""
+
+    def __init__(
+        self,
+        param_decls: list[str],
+        *,
+        setting: str,
+        help: str | None = None,
+        to_setting: Callable[[Any], Any] | None = None,
+        **attrs: Any,
+    ) -> None:
+        self.setting = setting
+        self.to_setting = to_setting
+        attrs.setdefault("type", _setting_type(setting))
+        text = with_default(help or setting_help(setting), setting)
+        super().__init__(param_decls, help=text, **attrs)
+
+
+def setting_option(
+    *param_decls: str, setting: str, **attrs: Any
+) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """``@setting_option("--gps-sigma", setting="georeference.gps_sigma_horizontal_m")``."""
+    return click.option(*param_decls, cls=SettingOption, setting=setting, **attrs)
+
+
+def setting_flags(ctx: click.Context) -> dict[str, Any]:
+    """``{setting: value}`` of the command's setting options the user gave (None: not given)."""
+    flags: dict[str, Any] = {}
+    for param in ctx.command.params:
+        if isinstance(param, SettingOption) and param.name is not None:
+            value = ctx.params.get(param.name)
+            if value is None or value == ():
+                continue
+            flags[param.setting] = param.to_setting(value) if param.to_setting else value
+    return flags
 
 
 def _one_line(text: str) -> str:
@@ -137,7 +221,9 @@ class _Group(click.Group):
     "--config",
     "config_path",
     type=click.Path(dir_okay=False, path_type=Path),
-    help="TOML settings file (sections ingest, georeference, detect, localize, evaluate, run).",
+    help="TOML settings file (sections "
+    + ", ".join(f.name for f in dataclasses.fields(Settings))
+    + "; damagemap config prints one).",
 )
 @click.option(
     "--set",
@@ -191,15 +277,14 @@ def run_one_stage(
     images_dir: Path,
     out: Path,
     force: tuple[str, ...],
-    flags: dict[str, Any],
     ladi_metadata: Path | None = None,
 ) -> None:
-    """The body of ``ingest``, ``georeference`` and ``detect``: settings (``flags``: setting ->
-    the command's option, None when not given), the locked OUT, ingest (every stage's input),
+    """The body of ``ingest``, ``georeference`` and ``detect``: settings (with the command's
+    setting options, :func:`setting_flags`), the locked OUT, ingest (every stage's input),
     then ``stage``, and its summary."""
     from damagemap import pipeline
 
-    settings = load_settings(ctx, **flags)
+    settings = load_settings(ctx, **setting_flags(ctx))
     work = open_work(ctx, out, images_dir)
     # Classifying needs no position: photos without GPS are detected too.
     result = pipeline.stage_ingest(
@@ -249,160 +334,51 @@ def ingest(
     force: tuple[str, ...],
 ) -> None:
     """Read GPS, time and optics of every photo in IMAGES_DIR into OUT/images.geojson."""
-    run_one_stage(ctx, "ingest", images_dir, out, force, {}, ladi_metadata=ladi_metadata)
+    run_one_stage(ctx, "ingest", images_dir, out, force, ladi_metadata=ladi_metadata)
 
 
 @cli.command()
 @images_argument
 @out_option
-@click.option(
-    "--mapper",
-    type=click.Choice(["incremental", "global"]),
-    help=with_default("COLMAP mapper.", "georeference.mapper"),
-)
-@click.option(
-    "--gps-sigma",
-    type=float,
-    help=with_default(
-        "Horizontal GPS error, 1 sigma in metres.", "georeference.gps_sigma_horizontal_m"
-    ),
-)
-@click.option(
-    "--min-inlier-ratio",
-    type=float,
-    help=with_default(
-        "Keep photos with at least this homography inlier share.", "georeference.min_inlier_ratio"
-    ),
-)
-@click.option(
-    "--max-area",
-    type=float,
-    help=with_default(
-        "gamma_area: drop footprints larger than this many km2.",
-        "georeference.max_footprint_area_km2",
-    ),
-)
-@click.option(
-    "--max-aspect",
-    type=float,
-    help=with_default(
-        "gamma_aspect: drop footprints more elongated than this.",
-        "georeference.max_footprint_aspect",
-    ),
-)
-@click.option(
-    "--horizon",
-    type=click.Choice(["drop", "clip"]),
-    help="Drop photos that see the horizon, or clip them.",
-)
-@click.option(
-    "--dem",
-    type=click.Path(exists=True, dir_okay=False),
-    help="DEM GeoTIFF (any CRS, heights in metres): footprints and damage polygons are ray-cast onto it.",
-)
-@click.option(
-    "--sift-size",
-    type=int,
-    help=with_default(
-        "SIFT on photos downscaled to this long side in pixels.",
-        "georeference.sift_max_image_size",
-    ),
-)
-@click.option(
-    "--registration",
-    type=click.Choice(["upright", "plain"]),
-    help="upright: ground plane + up-vector (default); plain: GPS similarity only (baseline).",
-)
+@setting_option("--mapper", setting="georeference.mapper")
+@setting_option("--gps-sigma", setting="georeference.gps_sigma_horizontal_m")
+@setting_option("--min-inlier-ratio", setting="georeference.min_inlier_ratio")
+@setting_option("--max-area", setting="georeference.max_footprint_area_km2")
+@setting_option("--max-aspect", setting="georeference.max_footprint_aspect")
+@setting_option("--horizon", setting="georeference.horizon")
+@setting_option("--dem", setting="georeference.dem", type=click.Path(exists=True, dir_okay=False))
+@setting_option("--sift-size", setting="georeference.sift_max_image_size")
+@setting_option("--registration", setting="georeference.registration")
 @force_option
 @click.pass_context
 def georeference(
-    ctx: click.Context,
-    images_dir: Path,
-    out: Path,
-    mapper: str | None,
-    gps_sigma: float | None,
-    min_inlier_ratio: float | None,
-    max_area: float | None,
-    max_aspect: float | None,
-    horizon: str | None,
-    dem: str | None,
-    sift_size: int | None,
-    registration: str | None,
-    force: tuple[str, ...],
+    ctx: click.Context, images_dir: Path, out: Path, force: tuple[str, ...], **_: Any
 ) -> None:
     """Structure from motion with GPS priors -> footprints.geojson and per-photo homographies."""
-    run_one_stage(
-        ctx,
-        "georeference",
-        images_dir,
-        out,
-        force,
-        {
-            "georeference.mapper": mapper,
-            "georeference.gps_sigma_horizontal_m": gps_sigma,
-            "georeference.min_inlier_ratio": min_inlier_ratio,
-            "georeference.max_footprint_area_km2": max_area,
-            "georeference.max_footprint_aspect": max_aspect,
-            "georeference.horizon": horizon,
-            "georeference.dem": dem,
-            "georeference.sift_max_image_size": sift_size,
-            "georeference.registration": registration,
-        },
-    )
+    run_one_stage(ctx, "georeference", images_dir, out, force)
 
 
 @cli.command()
 @images_argument
 @out_option
-@click.option(
-    "--model", help="Model file (.safetensors + .json); default: the shipped FloodNet model."
-)
-@click.option(
-    "--threshold",
-    type=float,
-    help="Decision threshold on the flood probability (default: the model's).",
-)
-@click.option(
-    "--long-side",
-    type=int,
-    help=with_default("Inference size: long side in pixels.", "detect.long_side"),
-)
-@click.option(
-    "--device", type=click.Choice(["auto", "cpu", "cuda"]), help="Where to run the network."
-)
-@click.option(
-    "--method",
-    type=click.Choice(["cam", "segment"]),
-    help="cam (classifier + CAM, the paper's) or segment (pixel head); default: the model's.",
-)
+@setting_option("--model", setting="detect.model")
+@setting_option("--threshold", setting="detect.threshold")
+@setting_option("--long-side", setting="detect.long_side")
+@setting_option("--device", setting="detect.device", type=click.Choice(["auto", "cpu", "cuda"]))
+@setting_option("--method", setting="detect.method", type=click.Choice(["cam", "segment"]))
 @force_option
 @click.pass_context
 def detect(
-    ctx: click.Context,
-    images_dir: Path,
-    out: Path,
-    model: str | None,
-    threshold: float | None,
-    long_side: int | None,
-    device: str | None,
-    method: str | None,
-    force: tuple[str, ...],
+    ctx: click.Context, images_dir: Path, out: Path, force: tuple[str, ...], **_: Any
 ) -> None:
     """Flood probability and CAM damage polygons per photo -> OUT/detections.json + masks/."""
-    flags = {
-        "detect.model": model,
-        "detect.threshold": threshold,
-        "detect.long_side": long_side,
-        "detect.device": device,
-        "detect.method": method,
-    }
-    run_one_stage(ctx, "detect", images_dir, out, force, flags)
+    run_one_stage(ctx, "detect", images_dir, out, force)
 
 
 @cli.command()
 @images_argument
 @out_option
-@click.option("--model", help="Model file for detection (default: the shipped FloodNet model).")
+@setting_option("--model", setting="detect.model")
 @click.option(
     "--detections",
     type=click.Path(exists=True, dir_okay=False, path_type=Path),
@@ -423,30 +399,22 @@ def detect(
     type=click.Path(exists=True, path_type=Path),
     help="Evaluation boundary (area of interest).",
 )
-@click.option(
+@setting_option(
     "--format",
     "formats",
+    setting="localize.formats",
     multiple=True,
     type=click.Choice(["gpkg", "gdb"]),
-    help="GIS output besides GeoJSON: gpkg (always written) and gdb (Esri FileGDB, OUT/damagemap.gdb). Repeatable.",
+    help="GIS output besides GeoJSON: gpkg (always written) and gdb (Esri FileGDB,"
+    " OUT/damagemap.gdb). Repeatable.",
+    to_setting=lambda formats: sorted({"gpkg", *formats}),
 )
-@click.option(
-    "--crs",
-    metavar="EPSG:XXXX",
-    help=with_default(
-        "CRS of the GeoPackage / FileGDB layers, e.g. EPSG:3452 (none = the local UTM zone;"
-        " GeoJSON stays WGS84).",
-        "localize.crs",
-    ),
-)
-@click.option(
+@setting_option("--crs", setting="localize.crs", metavar="EPSG:XXXX")
+@setting_option(
     "--basemap",
+    setting="localize.basemap",
     type=click.Path(exists=True, path_type=Path),
-    help=with_default(
-        "Offline basemap for map.html: an XYZ tile folder (Z/X/Y.png) or an .mbtiles file;"
-        " the tiles over the run are embedded in the page.",
-        "localize.basemap",
-    ),
+    to_setting=lambda path: str(path.resolve()),
 )
 @force_option
 @click.option(
@@ -471,12 +439,10 @@ def run(
     ladi_metadata: Path | None,
     reference: Path | None,
     boundary: Path | None,
-    formats: tuple[str, ...],
-    crs: str | None,
-    basemap: Path | None,
     force: tuple[str, ...],
     cluster: str | None,
     scheduler: str | None,
+    **_: Any,
 ) -> None:
     """The whole pipeline: ingest -> detect + georeference -> localize -> GIS outputs, map.html
     and report.pdf."""
@@ -486,16 +452,7 @@ def run(
         raise click.UsageError("give --model or --detections, not both")
     if cluster and scheduler:
         raise click.UsageError("give --cluster or --scheduler, not both")
-    fmt = sorted({"gpkg", *formats}) if formats else None
-    settings = load_settings(
-        ctx,
-        **{
-            "detect.model": model,
-            "localize.formats": fmt,
-            "localize.crs": crs,
-            "localize.basemap": str(basemap.resolve()) if basemap else None,
-        },
-    )
+    settings = load_settings(ctx, **setting_flags(ctx))
     work = open_work(ctx, out, images_dir)
     if cluster or scheduler:
         from damagemap.cluster.run import connect, run_on_cluster
@@ -541,7 +498,7 @@ def evaluate(ctx: click.Context, out: Path, reference: Path, boundary: Path | No
 @cli.command("config")
 @click.option(
     "--section",
-    type=click.Choice(["ingest", "georeference", "detect", "localize", "evaluate", "run"]),
+    type=click.Choice([f.name for f in dataclasses.fields(Settings)]),
     help="Print only this section.",
 )
 @click.pass_context
@@ -557,7 +514,6 @@ def config_command(ctx: click.Context, section: str | None) -> None:
 
 def settings_toml(settings: Settings, section: str | None = None) -> str:
     """``settings`` as TOML, one table per section, unset (None) values as comments."""
-    import dataclasses
 
     import tomli_w
 

@@ -13,6 +13,7 @@ bad TOML value is reported with its name instead of failing deep inside a stage.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -29,6 +30,32 @@ from damagemap.errors import ConfigError
 def _check(cond: bool, message: str) -> None:
     if not cond:
         raise ConfigError(message)
+
+
+# -- field metadata -------------------------------------------------------------------------
+#: The three SfM cache levels (``OUT/sfm/features-KEY/``, ``matches-KEY/``, ``cache-KEY/``), in
+#: order: a field marked with one is part of that level's key (and so of every level below).
+SFM_LEVELS = ("features", "matches", "mapping")
+#: Metadata key: the SfM cache level a georeference field changes (one of SFM_LEVELS).
+SFM_LEVEL = "sfm_level"
+#: Metadata key: an earlier level the field changes too, whose key holds it only when it
+#: differs from its default (the default keys predate the finding).
+SFM_ALSO_LEVEL = "sfm_also_level"
+#: Metadata key: the field came after the keys it belongs to were fixed, so it enters a key
+#: (an SfM cache key, a stage's settings hash) only when it differs from its default: the
+#: keys of the default settings stay those of older versions (their caches are reused).
+KEYED_WHEN_CHANGED = "keyed_when_changed"
+
+
+def sfm(level: str, *, added: bool = False, also: str | None = None) -> dict[str, Any]:
+    """Field metadata: the field changes the SfM cache level ``level`` (``added``: see
+    :data:`KEYED_WHEN_CHANGED`; ``also``: see :data:`SFM_ALSO_LEVEL`)."""
+    assert level in SFM_LEVELS and also in (None, *SFM_LEVELS), (level, also)
+    return {SFM_LEVEL: level, KEYED_WHEN_CHANGED: added, SFM_ALSO_LEVEL: also}
+
+
+#: Field metadata of a setting added after its section's stage key was fixed (not SfM).
+ADDED = {KEYED_WHEN_CHANGED: True}
 
 
 @dataclass
@@ -75,50 +102,73 @@ class IngestSettings:
 class GeoreferenceSettings:
     """Structure from motion with GPS priors, the upright ground plane and homographies."""
 
-    #: Photos are downscaled so their long side is at most this many pixels for SIFT
-    #: (1600 before issue 12: 8x the extraction time for the same registrations).
-    sift_max_image_size: int = 1024
+    #: SIFT runs on the photos downscaled to at most this long side (pixels). 1600 before
+    #: issue 12 took 8x the extraction time for the same registrations.
+    sift_max_image_size: int = field(default=1024, metadata=sfm("features"))
     #: Maximum SIFT features per photo.
-    sift_max_num_features: int = 4096
+    sift_max_num_features: int = field(default=4096, metadata=sfm("features"))
     #: SIFT's first octave: -1 upsamples the photo 2x first (COLMAP's default, ~4x slower),
     #: 0 starts at the photo's own resolution.
-    sift_first_octave: int = 0
+    sift_first_octave: int = field(default=0, metadata=sfm("features"))
     #: SIFT peak (contrast) threshold; below COLMAP's 0.0067 so low-texture photos (fields,
     #: water) keep enough keypoints at octave 0 (a seneca photo went 891 -> 3727).
-    sift_peak_threshold: float = 0.003
+    sift_peak_threshold: float = field(default=0.003, metadata=sfm("features"))
     #: Pair each photo with this many following photos in capture order (these pairs also
     #: measure how far each photo sees, which sets the GPS pairing radius).
-    sequential_overlap: int = 3
+    sequential_overlap: int = field(default=3, metadata=sfm("matches"))
     #: GPS pairing radius = factor x (view range of one photo + of the other), where a view
     #: range is the 90th-percentile distance to the ground it sees, measured on the
     #: capture-order pairs (no ground elevation needed): farther apart, they cannot overlap.
-    gps_radius_factor: float = 1.0
+    gps_radius_factor: float = field(default=1.0, metadata=sfm("matches"))
     #: Never pair photos farther apart than this (metres), whatever the view range.
-    gps_radius_max_m: float = 3000.0
+    gps_radius_max_m: float = field(default=3000.0, metadata=sfm("matches"))
     #: GPS neighbours per photo, best estimated view overlap first (besides capture order).
-    gps_max_neighbors: int = 5
+    gps_max_neighbors: int = field(default=5, metadata=sfm("matches"))
     #: A photo with fewer verified pairs than this after the first two rounds gets ...
-    pair_min_verified: int = 3
+    pair_min_verified: int = field(default=3, metadata=sfm("matches"))
     #: ... this many more candidate pairs (the next best by view overlap).
-    pair_extra_neighbors: int = 6
-    #: Assumed horizontal / vertical GPS error (1 sigma, metres) for the position priors.
-    gps_sigma_horizontal_m: float = 4.0
-    gps_sigma_vertical_m: float = 8.0
+    pair_extra_neighbors: int = field(default=6, metadata=sfm("matches"))
+    #: A pair counts as verified (an edge of the view graph; a capture-order pair that may
+    #: measure view ranges) with at least this many geometrically verified inlier matches.
+    pair_min_inliers: int = field(default=15, metadata=sfm("matches", added=True))
+    #: A photo's view range is this percentile of the distances to the points a verified
+    #: capture-order pair triangulates (the median over its pairs) ...
+    view_range_percentile: float = field(default=90.0, metadata=sfm("matches", added=True))
+    #: ... from pairs whose GPS baseline is at least this many ``gps_sigma_horizontal_m``
+    #: (a shorter one cannot scale the pair's relative pose).
+    view_range_min_baseline_sigmas: float = field(default=2.0, metadata=sfm("matches", added=True))
+    #: A photo's measured view range is kept within this factor of the flight's median (one
+    #: bad pair should not make a photo see 10x farther than its flight).
+    view_range_max_factor: float = field(default=3.0, metadata=sfm("matches", added=True))
+    #: When no pair measured the view ranges: the camera height (metres) above the ground
+    #: assumed without ``ground_elevation_m``, and the least height taken either way.
+    assumed_height_m: float = field(default=150.0, metadata=sfm("matches", added=True))
+    min_height_m: float = field(default=30.0, metadata=sfm("matches", added=True))
+    #: Assumed horizontal GPS error (1 sigma, metres) of the position priors. It is also the
+    #: unit of ``view_range_min_baseline_sigmas`` and ``gps_outlier_sigmas``.
+    gps_sigma_horizontal_m: float = field(default=4.0, metadata=sfm("mapping", also="matches"))
+    #: Assumed vertical GPS error (1 sigma, metres) of the position priors.
+    gps_sigma_vertical_m: float = field(default=8.0, metadata=sfm("mapping"))
     #: Ground height (metres, same datum as the EXIF altitude) when neither SfM nor a DEM gives it;
     #: None = estimate from the reconstruction. Pairing uses it only when no capture-order
     #: pair could measure the view range (else it assumes 150 m above the ground).
-    ground_elevation_m: float | None = None
+    ground_elevation_m: float | None = field(default=None, metadata=sfm("matches"))
     #: "incremental" (COLMAP's default, robust) or "global" (GLOMAP-style, faster on long flights).
-    mapper: Literal["incremental", "global"] = "incremental"
+    mapper: Literal["incremental", "global"] = field(default="incremental", metadata=sfm("mapping"))
     #: Incremental mapper: a global bundle adjustment runs when the model grew by this ratio
     #: in photos or points since the last one (COLMAP's default 1.1: many more global BAs).
-    mapper_ba_ratio: float = 1.4
+    mapper_ba_ratio: float = field(default=1.4, metadata=sfm("mapping"))
     #: Iterations of each global bundle adjustment (-1 = until converged, COLMAP's default).
-    mapper_ba_max_iterations: int = 30
+    mapper_ba_max_iterations: int = field(default=30, metadata=sfm("mapping"))
     #: Retriangulate-and-adjust rounds of each global bundle adjustment (COLMAP: 5).
-    mapper_ba_max_refinements: int = 2
+    mapper_ba_max_refinements: int = field(default=2, metadata=sfm("mapping"))
     #: Global BA skips 3D points that add no coverage (COLMAP's option; off by default there).
-    mapper_ignore_redundant_points: bool = True
+    mapper_ignore_redundant_points: bool = field(default=True, metadata=sfm("mapping"))
+    #: Incremental mapper: its initial pair needs this many verified inliers (COLMAP: 100) ...
+    mapper_init_min_inliers: int = field(default=100, metadata=sfm("mapping", added=True))
+    #: ... or this many in a flight (or tile) of fewer than ``mapper_few_photos`` photos.
+    mapper_init_min_inliers_few: int = field(default=50, metadata=sfm("mapping", added=True))
+    mapper_few_photos: int = field(default=10, metadata=sfm("mapping", added=True))
     #: Flights with more usable photos than this are cut into tiles by GPS, each its own SfM
     #: with GPS priors (georegistered on its own, no merge), each photo kept from the tile
     #: where it is most central. 0 = never tile.
@@ -132,8 +182,20 @@ class GeoreferenceSettings:
     collinearity_ratio: float = 0.1
     #: RANSAC inlier distance (metres) for the ground plane fit to the 3D points.
     plane_ransac_threshold_m: float = 2.0
+    #: RANSAC iterations (3-point samples) of the ground-plane fit.
+    plane_ransac_iterations: int = field(default=500, metadata=ADDED)
+    #: GPS blunders: a photo whose registered position lies farther from its GPS fix than
+    #: this many sigmas (``gps_sigma_horizontal_m``, or the residuals' robust spread when
+    #: larger) is left out of the similarity fit; also the "plain" registration's RANSAC
+    #: threshold in units of ``gps_sigma_horizontal_m``.
+    gps_outlier_sigmas: float = field(default=3.0, metadata=ADDED)
+    #: Most rounds of that rejection (each refits the similarity to the photos kept).
+    gps_outlier_rounds: int = field(default=3, metadata=ADDED)
     #: RANSAC reprojection threshold (pixels, full resolution) for the per-photo homography.
     homography_ransac_px: float = 8.0
+    #: Most RANSAC iterations, and the confidence, of the per-photo homography (OpenCV's).
+    homography_ransac_iterations: int = field(default=5000, metadata=ADDED)
+    homography_ransac_confidence: float = field(default=0.999, metadata=ADDED)
     #: Keep a photo when at least this share of its 2D-3D correspondences are homography inliers.
     min_inlier_ratio: float = 0.2
     #: Minimum number of 2D-3D correspondences to fit a homography at all.
@@ -147,14 +209,15 @@ class GeoreferenceSettings:
     horizon: Literal["drop", "clip"] = "drop"
     clip_min_depression_deg: float = 10.0
     clip_max_range_m: float = 3000.0
-    #: Optional DEM GeoTIFF (any CRS) used instead of the fitted plane.
+    #: DEM GeoTIFF (any CRS, heights in metres) used instead of the fitted plane: footprints
+    #: and damage polygons are ray-cast onto it. None = the plane.
     dem: str | None = None
     #: Threads for COLMAP (-1 = all cores).
     num_threads: int = -1
-    #: Random seed for RANSAC and COLMAP.
-    seed: int = 0
+    #: Random seed for RANSAC and COLMAP (the mapper's and the pair verification's).
+    seed: int = field(default=0, metadata=sfm("mapping", also="matches"))
     #: Smallest connected model (registered photos) the mapper keeps; smaller ones are dropped.
-    min_model_size: int = 3
+    min_model_size: int = field(default=3, metadata=sfm("mapping"))
     #: Where "up" comes from. "plane" (the paper): always the normal of the ground plane fitted
     #: to the 3D points, then only yaw + scale + translation are fitted to GPS. "auto": the
     #: plane only for near-collinear tracks (see collinearity_ratio) or when the full 7-DOF GPS
@@ -167,6 +230,8 @@ class GeoreferenceSettings:
     #: re-impose the vertical up-vector. Off by default: it changed no benchmark number by
     #: more than 1 cm (the mapper's final BA already uses the same GPS priors).
     refine_bundle_adjustment: bool = False
+    #: Most solver (Ceres) iterations of that refinement.
+    refine_ba_max_iterations: int = field(default=50, metadata=ADDED)
     #: "upright" (ground plane + up-vector, the paper's method) or "plain" (only pycolmap's
     #: align_reconstruction_to_locations similarity to GPS; kept as the benchmark baseline).
     registration: Literal["upright", "plain"] = "upright"
@@ -218,6 +283,35 @@ class GeoreferenceSettings:
         _check(self.mapper in ("incremental", "global"), "georeference.mapper: incremental|global")
         _check(self.horizon in ("drop", "clip"), "georeference.horizon must be drop or clip")
         _check(0 < self.collinearity_ratio < 1, "georeference.collinearity_ratio must be in (0, 1)")
+        _check(self.pair_min_inliers >= 1, "georeference.pair_min_inliers must be >= 1")
+        _check(self.view_range_max_factor >= 1, "georeference.view_range_max_factor must be >= 1")
+        _check(
+            0 < self.view_range_percentile <= 100,
+            "georeference.view_range_percentile must be in (0, 100]",
+        )
+        _check(
+            self.view_range_min_baseline_sigmas >= 0,
+            "georeference.view_range_min_baseline_sigmas must be >= 0",
+        )
+        _check(self.gps_outlier_rounds >= 0, "georeference.gps_outlier_rounds must be >= 0")
+        _check(self.assumed_height_m > 0, "georeference.assumed_height_m must be > 0")
+        _check(self.min_height_m > 0, "georeference.min_height_m must be > 0")
+        _check(
+            self.mapper_init_min_inliers >= 1 and self.mapper_init_min_inliers_few >= 1,
+            "georeference.mapper_init_min_inliers(_few) must be >= 1",
+        )
+        _check(self.mapper_few_photos >= 0, "georeference.mapper_few_photos must be >= 0")
+        _check(self.plane_ransac_iterations >= 1, "georeference.plane_ransac_iterations >= 1")
+        _check(self.gps_outlier_sigmas > 0, "georeference.gps_outlier_sigmas must be > 0")
+        _check(
+            self.homography_ransac_iterations >= 1,
+            "georeference.homography_ransac_iterations must be >= 1",
+        )
+        _check(
+            0 < self.homography_ransac_confidence < 1,
+            "georeference.homography_ransac_confidence must be in (0, 1)",
+        )
+        _check(self.refine_ba_max_iterations >= 1, "georeference.refine_ba_max_iterations >= 1")
 
 
 @dataclass
@@ -228,6 +322,7 @@ class DetectSettings:
     model: str = "default"
     #: Photos are resized (keeping aspect ratio) so the long side is this many pixels.
     long_side: int = 448
+    #: Photos per inference batch.
     batch_size: int = 4
     #: Probability above which a photo counts as damaged; None = the model's own threshold.
     threshold: float | None = None
@@ -371,6 +466,15 @@ class LocalizeSettings:
     basemap: str | None = None
     #: Most basemap tiles embedded (the deepest zoom that fits is chosen per run).
     basemap_max_tiles: int = 300
+    #: A photo whose detections.json entry gives a probability but no ``is_damage`` is damage
+    #: at probability >= the detector's ``model.threshold``, or this when it records none.
+    default_probability_threshold: float = field(default=0.5, metadata=ADDED)
+    #: DEM runs: pixel polygons are densified to edges of at most this many pixels before ray
+    #: casting (between vertices the relief and the lens curve a straight edge's ground image).
+    dem_edge_px: float = field(default=4.0, metadata=ADDED)
+    #: DEM runs: how far (metres) rays that miss the terrain reach when the photo has no
+    #: footprint to bound them (they are sent past it; the footprint clip cuts them).
+    dem_miss_reach_m: float = field(default=3000.0, metadata=ADDED)
 
     def __post_init__(self) -> None:
         _check(all(k >= 1 for k in self.votes_levels), "localize.votes_levels must be >= 1")
@@ -381,6 +485,12 @@ class LocalizeSettings:
         _check(self.grid_size_m > 0, "localize.grid_size_m must be > 0")
         _check(self.min_region_area_m2 >= 0, "localize.min_region_area_m2 must be >= 0")
         _check(self.basemap_max_tiles >= 1, "localize.basemap_max_tiles must be >= 1")
+        _check(
+            0.0 <= self.default_probability_threshold <= 1.0,
+            "localize.default_probability_threshold must be in [0, 1]",
+        )
+        _check(self.dem_edge_px > 0, "localize.dem_edge_px must be > 0")
+        _check(self.dem_miss_reach_m > 0, "localize.dem_miss_reach_m must be > 0")
         if self.crs is not None:
             from pyproj import CRS
             from pyproj.exceptions import CRSError
@@ -517,13 +627,89 @@ class Settings:
         return tomli_w.dumps(_drop_none(self.to_dict()))
 
     def section_hash(self, section: str) -> str:
-        """Stable hash of one section, recorded in stage markers."""
-        return hash_jsonable(dataclasses.asdict(getattr(self, section)))
+        """Stable hash of one section, recorded in stage markers (:func:`keyed_values`)."""
+        obj = getattr(self, section)
+        return hash_jsonable(keyed_values(obj, [f.name for f in dataclasses.fields(obj)]))
 
 
 def hash_jsonable(value: Any) -> str:
     blob = json.dumps(value, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
+
+
+def _is_default(f: dataclasses.Field[Any], value: Any) -> bool:
+    if f.default is not dataclasses.MISSING:
+        return bool(value == f.default)
+    if f.default_factory is not dataclasses.MISSING:
+        return bool(value == f.default_factory())
+    return False
+
+
+def keyed_values(section: Any, names: list[str]) -> dict[str, Any]:
+    """``{name: value}`` of the fields ``names`` of a settings section, as keys hash them: a
+    field marked :data:`KEYED_WHEN_CHANGED` is left out while it has its default."""
+    fields = {f.name: f for f in dataclasses.fields(section)}
+    out: dict[str, Any] = {}
+    for name in names:
+        f, value = fields[name], getattr(section, name)
+        if f.metadata.get(KEYED_WHEN_CHANGED) and _is_default(f, value):
+            continue
+        out[name] = value
+    return out
+
+
+def sfm_fields(level: str) -> tuple[str, ...]:
+    """The georeference settings that the SfM cache level ``level`` holds in its key (marked
+    ``sfm(level)``), in the order of the fields."""
+    assert level in SFM_LEVELS, level
+    return tuple(
+        f.name
+        for f in dataclasses.fields(GeoreferenceSettings)
+        if f.metadata.get(SFM_LEVEL) == level
+    )
+
+
+def sfm_key_values(settings: GeoreferenceSettings, level: str) -> dict[str, Any]:
+    """What the key of SfM cache level ``level`` holds of ``settings``: its fields
+    (:func:`keyed_values`) and, when changed, the later levels' fields that change it too
+    (:data:`SFM_ALSO_LEVEL`)."""
+    out = keyed_values(settings, list(sfm_fields(level)))
+    for f in dataclasses.fields(settings):
+        value = getattr(settings, f.name)
+        if f.metadata.get(SFM_ALSO_LEVEL) == level and not _is_default(f, value):
+            out[f.name] = value
+    return out
+
+
+def field_docs(section: type) -> dict[str, str]:
+    """Each field's documentation: the ``#:`` comment lines just above it in this file
+    (joined; a field without one, e.g. the second of a pair, gets the previous one's)."""
+    return _field_docs().get(section.__name__, {})
+
+
+@functools.cache
+def _field_docs() -> dict[str, dict[str, str]]:
+    import ast
+
+    lines = Path(__file__).read_text(encoding="utf-8").splitlines()
+    out: dict[str, dict[str, str]] = {}
+    for node in ast.parse("\n".join(lines)).body:
+        if not isinstance(node, ast.ClassDef):
+            continue
+        docs: dict[str, str] = {}
+        previous = ""
+        for stmt in node.body:
+            if not (isinstance(stmt, ast.AnnAssign) and isinstance(stmt.target, ast.Name)):
+                continue
+            comment: list[str] = []
+            row = stmt.lineno - 2
+            while row >= 0 and lines[row].strip().startswith("#:"):
+                comment.insert(0, lines[row].strip()[2:].strip())
+                row -= 1
+            previous = " ".join(comment) or previous
+            docs[stmt.target.id] = previous
+        out[node.name] = docs
+    return out
 
 
 def _drop_none(d: dict[str, Any]) -> dict[str, Any]:

@@ -535,6 +535,7 @@ def detect(
                 "pixel_threshold": pixel_threshold,
                 "photo_score": meta.photo_score,
                 "photo_quantile": meta.photo_quantile,
+                "photo_area": meta.photo_area,
                 "decoder": meta.decoder,
             }
             if meta.method == "segment"
@@ -644,7 +645,9 @@ def _segment_batch(
     n = 0
     for i, (rec, _path, w, h) in enumerate(batch):
         prob_map = probs_np[i]
-        prob = photo_probability(prob_map, float(heads[i]), meta.photo_score, meta.photo_quantile)
+        prob = photo_probability(
+            prob_map, float(heads[i]), meta.photo_score, meta.photo_quantile, meta.photo_area
+        )
         if not math.isfinite(prob) or not np.isfinite(prob_map).all():
             raise InputError(f"{rec.image}: the model returned a non-finite probability")
         is_damage = prob >= threshold

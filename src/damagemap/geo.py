@@ -109,8 +109,81 @@ def geometry_to_geojson(geom: BaseGeometry | None) -> dict[str, Any] | None:
     if geom.is_empty:  # A sliver thinner than the 7-decimal grid collapses: publish null.
         return None
     geom = _orient_rfc7946(geom)
-    out = mapping(geom)
-    return _round_coords(out)
+    fast = _geojson_coordinates(geom)
+    if fast is not None:
+        return {"type": geom.geom_type, "coordinates": fast}
+    return _round_coords(mapping(geom))
+
+
+def geojson_is_null(geoms: Sequence[BaseGeometry | None]) -> np.ndarray:
+    """Per geometry, whether :func:`geometry_to_geojson` gives null (vectorised)."""
+    arr = np.array(list(geoms), dtype=object)
+    null = np.array([g is None for g in arr.tolist()], dtype=bool)
+    if null.all():
+        return null
+    present = arr[~null]
+    is_point = shapely.get_type_id(present) == 0
+    precise = np.where(is_point, present, shapely.set_precision(present, 10.0**-GEOJSON_DECIMALS))
+    null[~null] = shapely.is_empty(present) | shapely.is_empty(precise)
+    return null
+
+
+#: Geometry types whose GeoJSON coordinates :func:`_geojson_coordinates` builds from one
+#: vectorised rounding of every coordinate (the others go through ``mapping``).
+_FAST_TYPES = frozenset(
+    ("Point", "LineString", "Polygon", "MultiPoint", "MultiLineString", "MultiPolygon")
+)
+
+
+def _geojson_coordinates(geom: BaseGeometry) -> Any:
+    """The GeoJSON ``coordinates`` of ``geom`` (what ``mapping`` + :func:`_round_coords`
+    give, as lists), or None for a type (or an empty part) this does not handle."""
+    kind = geom.geom_type
+    if kind not in _FAST_TYPES:
+        return None
+    parts = shapely.get_parts(geom) if kind.startswith("Multi") else np.array([geom])
+    if shapely.is_empty(parts).any():
+        return None
+    flat = _round_array(shapely.get_coordinates(geom, include_z=bool(geom.has_z))).tolist()
+    if kind == "Point":
+        return flat[0]
+    if kind in ("LineString", "MultiPoint"):
+        return flat
+    if kind == "MultiLineString":
+        return _split(flat, shapely.get_num_coordinates(parts))
+    rings, ring_part = shapely.get_rings(parts, return_index=True)
+    ring_lists = _split(flat, shapely.get_num_coordinates(rings))
+    if kind == "Polygon":
+        return ring_lists
+    per_part = np.bincount(ring_part, minlength=len(parts))
+    return _split(ring_lists, per_part)
+
+
+def _split(items: list[Any], counts: np.ndarray) -> list[list[Any]]:
+    """``items`` cut into consecutive lists of ``counts`` items each."""
+    out, at = [], 0
+    for c in counts.tolist():
+        out.append(items[at : at + c])
+        at += c
+    return out
+
+
+def _round_array(values: np.ndarray) -> np.ndarray:
+    """``round(v, GEOJSON_DECIMALS)`` of every value, bit for bit as Python's ``round``.
+
+    ``n / 10**d`` with ``n`` the integer nearest ``v * 10**d`` is what ``round`` returns
+    (the double nearest the decimal ``n * 10**-d``: IEEE division is correctly rounded)
+    whenever ``v * 10**d`` is clearly not half-way between integers and ``n`` is exact;
+    the remaining values (near half-way, huge or not finite) are rounded one by one."""
+    scale = 10.0**GEOJSON_DECIMALS
+    scaled = values * scale
+    nearest = np.rint(scaled)
+    out = nearest / scale
+    with np.errstate(invalid="ignore"):
+        unsure = ~(np.abs(scaled - nearest) < 0.25) | ~(np.abs(values) < 1e8)
+    if unsure.any():
+        out[unsure] = [round(float(v), GEOJSON_DECIMALS) for v in values[unsure].tolist()]
+    return out
 
 
 def _round_coords(obj: Any) -> Any:

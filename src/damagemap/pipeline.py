@@ -12,7 +12,6 @@ from __future__ import annotations
 import atexit
 import contextlib
 import contextvars
-import glob
 import os
 import sys
 import time
@@ -22,7 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from damagemap.config import Settings, hash_jsonable
-from damagemap.digest import file_digest
+from damagemap.digest import file_digest, vector_digest
 from damagemap.errors import ConfigError, InputError
 from damagemap.progress import log
 from damagemap.workdir import WorkDir, check_output_folder
@@ -95,25 +94,6 @@ def _run_stage(
         record_stage(work, stage, summary, seconds)  # report.json has this one writer
     work.mark_done(stage, key, {**summary, "seconds": round(seconds, 3)})
     return StageResult(stage, False, summary, seconds)
-
-
-def vector_digest(path: Path) -> list[tuple[str, str]] | str:
-    """Digest of a dataset: every file of a folder (a .gdb, a folder of shapefiles) or a file
-    and its sidecars (``x.shp`` with ``x.prj``, ``x.dbf``; ``x.tif`` with ``x.tfw``,
-    ``x.tif.aux.xml``); the path when absent. Names are matched literally (``flood[2016].shp``
-    is no glob pattern), so an edit of any of these files changes the digest."""
-    path = Path(path)
-    if path.is_dir():
-        files = sorted(p for p in path.rglob("*") if p.is_file())
-    elif path.is_file():
-        siblings = path.parent.glob(f"{glob.escape(path.stem)}.*")
-        files = sorted({path, *(p for p in siblings if p.is_file())})
-    else:
-        return str(path)
-    return [
-        (p.relative_to(path if path.is_dir() else path.parent).as_posix(), file_digest(p))
-        for p in files
-    ]
 
 
 def folder_signature(

@@ -213,6 +213,11 @@ class WorkDir:
         """Cached verified matches (database + pairs + manifest) for one hash of their inputs."""
         return self.sfm_dir / f"matches-{key}"
 
+    def sfm_register_dir(self, key: str) -> Path:
+        """One SfM unit's georegistration (``result.json`` + ``models/``) for one hash of its
+        SfM, settings and DEM: what a cluster worker writes per tile, the stage merges."""
+        return self.sfm_dir / f"register-{key}"
+
     @property
     def sfm_model_dir(self) -> Path:
         """The georegistered COLMAP models of the last georeference run (one folder per model)."""

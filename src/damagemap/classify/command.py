@@ -205,11 +205,13 @@ def _fmt(v: Any) -> str:
 )
 @click.option(
     "--photo-rule",
-    type=click.Choice(["f1", "recall"]),
+    type=click.Choice(["f1", "recall", "area", "fixed", "floor"]),
     default="f1",
     show_default=True,
-    help="segment: how validation chooses the photo decision: best photo F1, or the most "
-    "precise rule (head, pixel quantile, or head OR enough flood pixels) at photo recall >= 90 %.",
+    help="segment: how validation chooses the photo decision: best photo F1; recall = the most "
+    "precise rule (head, pixel quantile, or head OR enough flood pixels) at photo recall >= 90 %; "
+    "area = the same over head AND enough water pixels; fixed = head >= 0.5; floor = head >= 0.5 "
+    "AND >= 5 % of pixels >= 0.5 (fixed and floor tune nothing).",
 )
 @click.option(
     "--lr-schedule",

@@ -54,9 +54,11 @@ class ModelMeta:
     #: segment: a pixel is flood when its probability is >= this.
     pixel_threshold: float = 0.5
     #: segment: the photo's probability: "head" (the photo head), "quantile" (the
-    #: ``photo_quantile`` quantile of its pixel probabilities) or "max" (the larger of both).
+    #: ``photo_quantile`` quantile of its pixel probabilities), "max" (the larger of both) or
+    #: "area" (min(head, share of pixels >= 0.5 / ``photo_area``)).
     photo_score: str = "head"
     photo_quantile: float = 0.99
+    photo_area: float = 0.1
     #: segment: decoder name (see :mod:`damagemap.classify.segment`).
     decoder: str = ""
 
@@ -84,11 +86,13 @@ class ModelMeta:
             out["pixel_threshold"] = self.pixel_threshold
             out["photo_score"] = self.photo_score
             out["photo_quantile"] = self.photo_quantile
+            out["photo_area"] = self.photo_area
             out["segment"] = (
                 "per-pixel flood/water probability (sigmoid of one logit); photo probability = "
                 "the photo head's sigmoid (photo_score head), the photo_quantile quantile of "
-                "the pixel probabilities (photo_score quantile) or the larger of the two "
-                "(photo_score max); mask = pixel probability >= "
+                "the pixel probabilities (photo_score quantile), the larger of the two "
+                "(photo_score max) or min(head, share of pixels >= 0.5 / photo_area) "
+                "(photo_score area); mask = pixel probability >= "
                 "pixel_threshold when the photo probability >= threshold, else empty"
             )
         out.update(
@@ -163,6 +167,7 @@ class ModelMeta:
         threshold = prob_field("threshold", 0.5)
         pixel_threshold = prob_field("pixel_threshold", 0.5)
         quantile = prob_field("photo_quantile", 0.99, lo_open=True)
+        area = prob_field("photo_area", 0.1, lo_open=True)
         for name in ("training", "metrics"):
             if not isinstance(data.get(name, {}), dict):
                 raise bad(name, "must be an object")
@@ -196,6 +201,7 @@ class ModelMeta:
             pixel_threshold=pixel_threshold,
             photo_score=str(photo_score),
             photo_quantile=quantile,
+            photo_area=area,
             decoder=str(decoder),
         )
 

@@ -16,9 +16,13 @@ and tapped at output strides 8, 16 and 32 without changing the backbone:
 A photo's probability (``detections.json`` ``probability``) is, per the model file's
 ``photo_score``: ``head`` = the photo head's sigmoid, ``quantile`` = the
 ``photo_quantile`` quantile of the pixel probabilities (``q = 0.99``: 1 % of the photo is at
-least that likely flood), or ``max`` = the larger of the two (head OR enough flood pixels). Which one, the decision ``threshold`` and the ``pixel_threshold``
-are chosen on the VALIDATION photos (nadir + oblique renders) by :func:`calibrate` and stored
-in the model file; the test split is scored once, after. A photo's mask is
+least that likely flood), ``max`` = the larger of the two (head OR enough flood pixels), or
+``area`` = ``min(head, share / photo_area)`` with ``share`` the fraction of the photo's
+pixels whose probability is >= 0.5 (a fuzzy AND: the head says flooded AND at least
+``threshold * photo_area`` of the photo is water). Which one, the decision ``threshold``
+and the ``pixel_threshold`` are chosen on the VALIDATION photos (nadir + oblique renders) by
+:func:`calibrate` (``photo_rule``) and stored in the model file; the test split is scored
+once, after. :func:`cross_validate` scores a rule leave-one-source-photo-out. A photo's mask is
 ``pixel probability >= pixel_threshold`` when ``probability >= threshold``, else empty:
 standing water in a photo judged not flooded is not damage.
 
@@ -50,17 +54,26 @@ from damagemap.errors import InputError
 from damagemap.progress import log, track
 
 DECODERS = ("lraspp",)
-PHOTO_SCORES = ("head", "quantile", "max")
+PHOTO_SCORES = ("head", "quantile", "max", "area")
 #: Candidate quantiles for ``photo_score = quantile`` (chosen on validation).
 QUANTILES = (0.9, 0.95, 0.98, 0.99, 0.995)
+#: ``photo_score = area``: a pixel counts as water for the photo's share at this probability.
+AREA_PIXEL_PROBABILITY = 0.5
+#: Candidate ``photo_area`` scales of the ``area`` rule (chosen on validation).
+AREA_SCALES = (0.02, 0.05, 0.1, 0.2)
+#: The ``floor`` rule: ``area`` score with this scale at threshold 0.5, i.e. head >= 0.5 AND
+#: at least 5 % of the photo's pixels >= 0.5 (nothing tuned).
+FLOOR_AREA = 0.1
 PIXEL_THRESHOLDS = tuple(round(0.05 + 0.05 * i, 2) for i in range(19))  # 0.05 .. 0.95
 #: The pixel threshold is the most precise one whose pooled validation recall is at least
 #: this (the targets ask for precision at a recall >= 60 %; 70 % leaves a margin).
 MIN_PIXEL_RECALL = 0.7
 #: Photo decision rules of :func:`calibrate`: ``f1`` (photo score and threshold by photo F1 on
-#: validation) or ``recall`` (the most precise photo score and threshold whose validation
-#: recall is at least :data:`MIN_PHOTO_RECALL`; ties -> the lowest threshold).
-PHOTO_RULES = ("f1", "recall")
+#: validation), ``recall`` (the most precise photo score and threshold whose validation
+#: recall is at least :data:`MIN_PHOTO_RECALL`; ties -> the lowest threshold), ``area``
+#: (``recall`` over the head and the ``area`` scores), ``fixed`` (head >= 0.5, nothing
+#: tuned) or ``floor`` (``area`` at :data:`FLOOR_AREA` and 0.5, nothing tuned).
+PHOTO_RULES = ("f1", "recall", "area", "fixed", "floor")
 MIN_PHOTO_RECALL = 0.9
 #: Learning-rate schedules of :func:`train_segmenter`: cosine decay over the epochs, or over
 #: whichever of the epochs and the time budget runs out first.
@@ -190,13 +203,20 @@ class FloodSegmenter(nn.Module):
         return torch.sigmoid(up[:, 0].float()), torch.sigmoid(photo.float())
 
 
-def photo_probability(prob_map: np.ndarray, head_prob: float, score: str, quantile: float) -> float:
+def photo_probability(
+    prob_map: np.ndarray, head_prob: float, score: str, quantile: float, area: float = FLOOR_AREA
+) -> float:
     """A photo's probability of flood damage (see the module docstring): the photo head's
     sigmoid (``head``), the ``quantile`` quantile of the pixel probabilities (``quantile``),
-    or the larger of the two (``max``: the photo is flooded when the head says so OR when at
-    least ``1 - quantile`` of its pixels are at least that likely flood)."""
+    the larger of the two (``max``: the photo is flooded when the head says so OR when at
+    least ``1 - quantile`` of its pixels are at least that likely flood), or
+    ``min(head, share / area)`` (``area``: the head says so AND enough of the photo is water;
+    ``share`` = fraction of pixels >= :data:`AREA_PIXEL_PROBABILITY`)."""
     if score == "head":
         return float(head_prob)
+    if score == "area":
+        share = float((prob_map >= AREA_PIXEL_PROBABILITY).mean())
+        return min(float(head_prob), min(1.0, share / area))
     q = float(np.quantile(prob_map, quantile))
     return max(float(head_prob), q) if score == "max" else q
 
@@ -408,6 +428,14 @@ class Calibration:
     pixel_threshold: float = 0.5
     #: What the choice scored on validation.
     scores: dict[str, Any] = field(default_factory=dict)
+    #: ``photo_score = area``: the water share at which the area score reaches 1.
+    photo_area: float = FLOOR_AREA
+
+    def probability(self, prob_map: np.ndarray, head_prob: float) -> float:
+        """The photo probability these settings define (:func:`photo_probability`)."""
+        return photo_probability(
+            prob_map, head_prob, self.photo_score, self.photo_quantile, self.photo_area
+        )
 
 
 def _f1(tp: int, fp: int, fn: int) -> float:
@@ -458,6 +486,54 @@ def _recall_threshold(
     return float(min(max(-neg_t, 1e-4), 0.9999)), prec, rec
 
 
+@dataclass
+class ItemStats:
+    """What calibration needs of one validation item, computed once: its label, photo-head
+    probability, pixel-probability quantiles (:data:`QUANTILES`), water share (pixels >=
+    :data:`AREA_PIXEL_PROBABILITY`) and, per pixel threshold, (tp, fp, fn) of its mask
+    against the flood truth when the photo is judged flooded (fn = truth when it is not)."""
+
+    label: int
+    head: float
+    quantiles: dict[float, float]
+    share: float
+    counts: dict[float, tuple[int, int, int]]
+    truth_pixels: int
+
+    def score(self, score: str, param: float) -> float:
+        if score == "head":
+            return self.head
+        if score == "area":
+            return min(self.head, min(1.0, self.share / param))
+        q = self.quantiles[param]
+        return max(self.head, q) if score == "max" else q
+
+
+def item_stats(items: list[SegItem], preds: list[tuple[np.ndarray, float]]) -> list[ItemStats]:
+    """:class:`ItemStats` of each (item, prediction)."""
+    out = []
+    for it, (m, h) in zip(items, preds, strict=True):
+        truth = it.truth.numpy().astype(bool)
+        qs = np.quantile(m, QUANTILES)
+        counts = {}
+        n_truth = int(truth.sum())
+        for pt in PIXEL_THRESHOLDS:
+            pred = m >= pt
+            tp = int((pred & truth).sum())
+            counts[pt] = (tp, int(pred.sum()) - tp, n_truth - tp)
+        out.append(
+            ItemStats(
+                int(it.label),
+                float(h),
+                {q: float(v) for q, v in zip(QUANTILES, qs, strict=True)},
+                float((m >= AREA_PIXEL_PROBABILITY).mean()),
+                counts,
+                n_truth,
+            )
+        )
+    return out
+
+
 def calibrate(
     items: list[SegItem],
     preds: list[tuple[np.ndarray, float]],
@@ -470,27 +546,50 @@ def calibrate(
     and threshold with the best photo F1; ``recall`` = among ``head``, ``quantile`` and
     ``max`` (head OR enough flood pixels) at every quantile, the most precise score and
     threshold whose photo recall is at least ``min_photo_recall`` (ties: higher recall, then
-    ``head``, then the lower threshold). Then the pixel threshold: the most precise one (pooled
-    pixels of the gated masks against the flood truth) whose recall is at least
+    ``head``, then the lower threshold); ``area`` = the same over ``head`` and ``area`` at
+    every :data:`AREA_SCALES`; ``fixed`` = head at 0.5; ``floor`` = ``area`` at
+    :data:`FLOOR_AREA` and 0.5 (nothing tuned). Then the pixel threshold: the most precise one
+    (pooled pixels of the gated masks against the flood truth) whose recall is at least
     :data:`MIN_PIXEL_RECALL`; the IoU-best one when none reaches that recall."""
+    return calibrate_stats(item_stats(items, preds), photo_rule, min_photo_recall)
+
+
+def calibrate_stats(
+    stats: list[ItemStats], photo_rule: str = "f1", min_photo_recall: float = MIN_PHOTO_RECALL
+) -> Calibration:
+    """:func:`calibrate` on precomputed :func:`item_stats`."""
     if photo_rule not in PHOTO_RULES:
         raise InputError(f"photo_rule must be one of {', '.join(PHOTO_RULES)}, got {photo_rule!r}")
-    labels = np.array([it.label for it in items])
-    options: list[tuple[str, float]] = [("head", 0.0)] + [("quantile", q) for q in QUANTILES]
-    if photo_rule == "recall":
-        options += [("max", q) for q in QUANTILES]
+    labels = np.array([st.label for st in stats])
+    if photo_rule in ("fixed", "floor"):
+        options: list[tuple[str, float]] = (
+            [("head", 0.0)] if photo_rule == "fixed" else [("area", FLOOR_AREA)]
+        )
+    elif photo_rule == "area":
+        options = [("head", 0.0)] + [("area", a) for a in AREA_SCALES]
+    else:
+        options = [("head", 0.0)] + [("quantile", q) for q in QUANTILES]
+        if photo_rule == "recall":
+            options += [("max", q) for q in QUANTILES]
     best: tuple[float, ...] = (-1.0,)
-    score, q, thr = "head", 0.99, 0.5
+    score, param, thr = "head", 0.0, 0.5
     table: dict[str, Any] = {}
     for rank, (sc, qq) in enumerate(options):
-        s = np.array([photo_probability(m, h, sc, qq) for m, h in preds])
+        s = np.array([st.score(sc, qq) for st in stats])
         name = f"{sc}{'' if sc == 'head' else f'@{qq}'}"
         if photo_rule == "f1":
             t, f1 = _best_threshold(labels, s)
             table[name] = round(f1, 4)
             key: tuple[float, ...] = (f1,)
         else:
-            t, prec, rec = _recall_threshold(labels, s, min_photo_recall)
+            if photo_rule in ("fixed", "floor"):
+                t = 0.5
+                pred = s >= t
+                tp = int((pred & (labels == 1)).sum())
+                prec = tp / max(1, int(pred.sum()))
+                rec = tp / max(1, int((labels == 1).sum()))
+            else:
+                t, prec, rec = _recall_threshold(labels, s, min_photo_recall)
             table[name] = {
                 "threshold": round(t, 4),
                 "precision": round(prec, 4),
@@ -499,19 +598,21 @@ def calibrate(
             key = (float(rec >= min_photo_recall), prec, rec, -rank)
         if key > best:
             best = key
-            score, q, thr = sc, (qq if sc != "head" else 0.99), t
-    gate = [photo_probability(m, h, score, q) >= thr for m, h in preds]
+            score, param, thr = sc, qq, t
+    quantile = param if score in ("quantile", "max") else 0.99
+    area = param if score == "area" else FLOOR_AREA
+    gate = [st.score(score, param) >= thr for st in stats]
     iou_by_t: dict[float, float] = {}
     prec_by_t: dict[float, float] = {}
     rec_by_t: dict[float, float] = {}
     for pt in PIXEL_THRESHOLDS:
         tp = fp = fn = 0
-        for it, (m, _), g in zip(items, preds, gate, strict=True):
-            truth = it.truth.numpy().astype(bool)
-            pred = (m >= pt) if g else np.zeros_like(truth)
-            tp += int((pred & truth).sum())
-            fp += int((pred & ~truth).sum())
-            fn += int((~pred & truth).sum())
+        for st, g in zip(stats, gate, strict=True):
+            if g:
+                a, b, c = st.counts[pt]
+                tp, fp, fn = tp + a, fp + b, fn + c
+            else:
+                fn += st.truth_pixels
         iou_by_t[pt] = tp / (tp + fp + fn) if tp + fp + fn else 0.0
         prec_by_t[pt] = tp / (tp + fp) if tp + fp else 0.0
         rec_by_t[pt] = tp / (tp + fn) if tp + fn else 0.0
@@ -520,18 +621,22 @@ def calibrate(
         pixel_t = max(ok, key=lambda k: (prec_by_t[k], iou_by_t[k], -k))
     else:
         pixel_t = max(iou_by_t, key=lambda k: (iou_by_t[k], k))
+    rule_text = {
+        "f1": "max photo F1",
+        "recall": f"max photo precision at recall >= {min_photo_recall}",
+        "area": f"max photo precision at recall >= {min_photo_recall} (head or area scores)",
+        "fixed": "photo head >= 0.5",
+        "floor": f"photo head >= 0.5 and >= {FLOOR_AREA / 2:.0%} of pixels >= "
+        f"{AREA_PIXEL_PROBABILITY}",
+    }[photo_rule]
     return Calibration(
         score,
-        q,
+        quantile,
         thr,
         pixel_t,
         {
             ("photo_f1_by_score" if photo_rule == "f1" else "photo_by_score"): table,
-            "photo_rule": (
-                "max photo F1"
-                if photo_rule == "f1"
-                else f"max photo precision at recall >= {min_photo_recall}"
-            ),
+            "photo_rule": rule_text,
             "rule": f"max pixel precision at recall >= {MIN_PIXEL_RECALL}",
             "gated_by_pixel_threshold": {
                 str(t): {
@@ -542,7 +647,75 @@ def calibrate(
                 for t in PIXEL_THRESHOLDS
             },
         },
+        area,
     )
+
+
+def cross_validate(
+    items: list[SegItem],
+    preds: list[tuple[np.ndarray, float]],
+    photo_rule: str,
+    min_photo_recall: float = MIN_PHOTO_RECALL,
+) -> dict[str, Any]:
+    """Leave-one-source-photo-out score of a photo rule: for each source photo, the rule's
+    thresholds are chosen (:func:`calibrate`) on the items of every OTHER source photo and
+    applied to this photo's items (the photo and its renders). Returns out-of-fold photo
+    precision / recall (tp, fp, fn, tn) and pooled pixel precision / recall / IoU for
+    ``nadir``, ``oblique`` and ``all`` items, and the thresholds chosen per fold."""
+    stats = item_stats(items, preds)
+    sources = sorted({it.source for it in items})
+    acc = {
+        k: dict.fromkeys(("tp", "fp", "fn", "tn", "ptp", "pfp", "pfn"), 0)
+        for k in ("nadir", "oblique", "all")
+    }
+    folds = []
+    for src in sources:
+        held = [i for i, it in enumerate(items) if it.source == src]
+        rest = [st for it, st in zip(items, stats, strict=True) if it.source != src]
+        if not any(st.label for st in rest) or all(st.label for st in rest):
+            raise InputError("cross-validation needs flooded and not-flooded photos in every fold")
+        cal = calibrate_stats(rest, photo_rule, min_photo_recall)
+        param = cal.photo_area if cal.photo_score == "area" else cal.photo_quantile
+        folds.append(
+            {
+                "source": src,
+                "score": cal.photo_score,
+                "param": param,
+                "threshold": cal.threshold,
+                "pixel_threshold": cal.pixel_threshold,
+            }
+        )
+        for i in held:
+            st = stats[i]
+            flooded = st.score(cal.photo_score, param) >= cal.threshold
+            a, b, c = st.counts[cal.pixel_threshold] if flooded else (0, 0, st.truth_pixels)
+            for k in ("oblique" if items[i].oblique else "nadir", "all"):
+                r = acc[k]
+                r[
+                    "tp"
+                    if st.label and flooded
+                    else "fp"
+                    if flooded
+                    else "fn"
+                    if st.label
+                    else "tn"
+                ] += 1
+                r["ptp"] += a
+                r["pfp"] += b
+                r["pfn"] += c
+    out: dict[str, Any] = {"rule": photo_rule, "folds": folds}
+    for k, r in acc.items():
+        tp, fp, fn = r["tp"], r["fp"], r["fn"]
+        ptp, pfp, pfn = r["ptp"], r["pfp"], r["pfn"]
+        out[k] = {
+            **r,
+            "photo_precision": tp / (tp + fp) if tp + fp else None,
+            "photo_recall": tp / (tp + fn) if tp + fn else None,
+            "pixel_precision": ptp / (ptp + pfp) if ptp + pfp else None,
+            "pixel_recall": ptp / (ptp + pfn) if ptp + pfn else None,
+            "pixel_iou": ptp / (ptp + pfp + pfn) if ptp + pfp + pfn else None,
+        }
+    return out
 
 
 def recalibrate(
@@ -551,13 +724,15 @@ def recalibrate(
     render_root: str | Path | None = None,
     render_settings: Any = None,
     photo_rule: str = "f1",
+    score_test: bool = True,
 ) -> dict[str, Any]:
     """Re-choose a segment model's thresholds on its validation photos (nadir + oblique
     renders of the validation photos) with :func:`calibrate` (``photo_rule``), rescore val
-    and test, and rewrite the model description; the weights are unchanged."""
+    (and test unless ``score_test`` is false: its metrics are then dropped) and rewrite the
+    model description; the weights are unchanged."""
     import json
 
-    from damagemap.classify.modelfile import load_model, meta_path
+    from damagemap.classify.modelfile import ModelMeta, load_model, meta_path
     from damagemap.classify.oblique import RenderSettings, render_set, split_renders
     from damagemap.classify.train import split_path
     from damagemap.workdir import write_json_atomic
@@ -568,7 +743,7 @@ def recalibrate(
     by_key = {s.key: s for s in dataset.samples}
     items: dict[str, list[SegItem]] = {
         part: [nadir_item(by_key[k], meta.input_size) for k in split[part]]
-        for part in ("val", "test")
+        for part in (("val", "test") if score_test else ("val",))
     }
     if render_root is not None:
         recorded = (meta.training.get("oblique_renders") or {}).get("settings")
@@ -581,12 +756,12 @@ def recalibrate(
             render_set(dataset.samples, render_root, rs),
             {k: split[k] for k in ("train", "val", "test")},
         )
-        for part in ("val", "test"):
+        for part in items:
             items[part] += [render_item(r, by_key[r.source], meta.input_size) for r in parts[part]]
     preds = {part: predict_items(model, items[part]) for part in items}
     cal = calibrate(items["val"], preds["val"], photo_rule=photo_rule)
     metrics: dict[str, Any] = {"calibration": cal.scores}
-    for part in ("val", "test"):
+    for part in items:
         for kind, sel in (("nadir", False), ("oblique", True)):
             chosen = [i for i, it in enumerate(items[part]) if it.oblique == sel]
             if chosen:
@@ -601,9 +776,13 @@ def recalibrate(
             "pixel_threshold": cal.pixel_threshold,
             "photo_score": cal.photo_score,
             "photo_quantile": cal.photo_quantile,
+            "photo_area": cal.photo_area,
             "metrics": metrics,
         }
     )
+    data["training"] = {**data.get("training", {}), "photo_rule": photo_rule}
+    data["training"]["recalibrated"] = True
+    data["segment"] = ModelMeta.from_json(data, str(mp)).to_json()["segment"]  # the definition
     write_json_atomic(mp, data)
     return metrics
 
@@ -615,7 +794,7 @@ def score_items(
     masks against the flood truth, beside marking the whole photo of every flooded photo."""
     from damagemap.classify.train import binary_metrics
 
-    probs = [photo_probability(m, h, cal.photo_score, cal.photo_quantile) for m, h in preds]
+    probs = [cal.probability(m, h) for m, h in preds]
     photo = binary_metrics([it.label for it in items], probs, cal.threshold)
     tp = fp = fn = 0
     truth_total = 0
@@ -881,6 +1060,7 @@ def train_segmenter(
             pixel_threshold=cal.pixel_threshold,
             photo_score=cal.photo_score,
             photo_quantile=cal.photo_quantile,
+            photo_area=cal.photo_area,
             decoder="lraspp",
             training={
                 "data": dataset.source,

@@ -11,11 +11,15 @@ rename), exactly where the single-process stage puts them:
   (:func:`worker_model`), not per task.
 - **SfM tile** (:func:`sfm_task`): features, matches and mapping of one GPS tile
   (:func:`damagemap.georeference.stage.plan_flight`) under its own cache keys in
-  ``OUT/sfm/``; the driver's georeference stage then reads every tile's models from the cache
-  (:func:`damagemap.georeference.stage.run_unit`, the function a single process runs too).
+  ``OUT/sfm/``.
+- **registration of a tile** (:func:`register_task`, a Dask dependency of the tile's SfM
+  task): upright + GPS fit of the tile's models, per-photo homographies and footprint
+  filters (and the DEM) into ``OUT/sfm/register-KEY/``
+  (:func:`damagemap.georeference.stage.georegister_unit`, the function a single process runs
+  for every unit too); the driver's georeference stage only merges the tiles' results.
 
 A task returns only small JSON-able results (the detect document of its photos, the tile's
-cache key) and its cost: wall and CPU seconds and the worker process's peak resident memory
+cache or registration key) and its cost: wall and CPU seconds and the worker process's peak resident memory
 while it ran (:func:`measured`). :func:`project_plan` turns measured per-unit costs into a plan
 for a larger flight (a projection, not a measurement).
 """
@@ -180,6 +184,15 @@ def detect_task(
 # -- SfM tiles ---------------------------------------------------------------------------------
 
 
+def _unit_row(kind: str, plan: UnitPlan) -> dict[str, Any]:
+    """The start of a tile task's row in ``cluster.json``: its kind, tile and photos."""
+    return {
+        "kind": kind,
+        "tile": plan.tile.index if plan.tile is not None else None,
+        "photos": len(plan.photos),
+    }
+
+
 def sfm_task(
     root: str, images_dir: str, settings: GeoreferenceSettings, epsg: int, plan: UnitPlan
 ) -> dict[str, Any]:
@@ -191,11 +204,7 @@ def sfm_task(
     from damagemap.georeference.sfm import MapperError, run_sfm
 
     _worker_console()
-    result: dict[str, Any] = {
-        "kind": "sfm",
-        "tile": plan.tile.index if plan.tile is not None else None,
-        "photos": len(plan.photos),
-    }
+    result = _unit_row("sfm", plan)
     with measured() as stats:
         try:
             sfm = run_sfm(
@@ -231,6 +240,62 @@ def sfm_is_cached(work: WorkDir, plan: UnitPlan, settings: GeoreferenceSettings)
         return False
 
 
+def register_task(
+    root: str,
+    images_dir: str,
+    settings: GeoreferenceSettings,
+    epsg: int,
+    plan: UnitPlan,
+    dem_id: str | None,
+    sfm: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The georegistration of one SfM unit on a worker, after its SfM (``sfm``: the result of
+    the unit's :func:`sfm_task`, which makes it a Dask dependency; None when the SfM was
+    cached before the run). Written to ``OUT/sfm/register-KEY/``; a failing mapper is
+    reported, not raised (the driver's stage retries the unit and records the error)."""
+    from damagemap.geo import LocalFrame
+    from damagemap.georeference.sfm import MapperError
+    from damagemap.georeference.stage import georegister_unit
+
+    _worker_console()
+    result = _unit_row("register", plan)
+    with measured() as stats:
+        if sfm is not None and sfm.get("mapper_error"):
+            result["mapper_error"] = sfm["mapper_error"]  # nothing to register
+        else:
+            try:
+                reg = georegister_unit(
+                    WorkDir(root, create=False),
+                    Path(images_dir),
+                    plan,
+                    LocalFrame(epsg),
+                    settings,
+                    dem_id=dem_id,
+                )
+            except MapperError as exc:
+                result["mapper_error"] = str(exc)
+            else:
+                result.update(
+                    key=reg.key,
+                    cached=reg.cached,
+                    models=len(reg.doc["models"]),
+                    registered=sum(1 for p in reg.doc["photos"].values() if p["model"] is not None),
+                )
+    return {**result, **stats}
+
+
+def register_is_cached(
+    work: WorkDir, plan: UnitPlan, settings: GeoreferenceSettings, dem_id: str | None
+) -> bool:
+    """Whether the unit's registration is already stored (its tasks can be skipped). Its
+    folder is renamed into place whole, so the file's presence is enough here (a damaged one
+    is recomputed by the driver's stage, which reads it)."""
+    from damagemap.georeference.stage import REGISTRATION_JSON, registration_key
+
+    key = registration_key(plan, settings, dem_id)
+    return (work.sfm_register_dir(key) / REGISTRATION_JSON).is_file()
+
+
 # -- projection --------------------------------------------------------------------------------
 
 
@@ -242,7 +307,8 @@ class UnitCosts:
     detect_s_per_photo: float
     #: SfM task wall seconds per photo of a tile (members, overlap included).
     sfm_s_per_photo: float
-    #: Driver seconds per photo after the tasks (georegistration, localize, report).
+    #: Driver seconds per photo outside the tasks (ingest, the merge of the tiles'
+    #: registrations, localize, evaluate, report).
     driver_s_per_photo: float
     #: Bytes a task's arguments and result take on the wire, per photo.
     task_bytes_per_photo: float
@@ -255,6 +321,9 @@ class UnitCosts:
     #: cached detect model) and the growth per photo of the tile.
     sfm_mib_base: float
     sfm_mib_per_photo: float
+    #: Registration task (upright + GPS fit, homographies, footprints of one tile) CPU
+    #: seconds per photo of a tile (members, overlap included).
+    register_s_per_photo: float = 0.0
 
 
 def project_plan(
@@ -264,34 +333,49 @@ def project_plan(
     tile_size: int = 180,
     tile_overlap: float = 0.25,
     detect_task_photos: int = 64,
+    register_on_workers: bool = True,
 ) -> dict[str, Any]:
     """A projected plan (not a measurement) for ``photos`` on ``workers`` one-thread workers:
     tasks, data moved per task, and the critical path, from measured per-unit costs.
 
     Tiles: ``ceil(photos / tile_size)`` cores of equal size, each + ``tile_overlap`` members.
-    Workers take the longest tasks first (SfM tiles, then detect parts); the makespan is at
-    least the longest task and at least the total work over the workers; the driver's serial
-    part (georegistration, localize, report) follows it.
+    Workers take the longest tasks first (each tile's SfM with its registration right after
+    it, then detect parts); the makespan is at least the longest task and at least the total
+    work over the workers; the driver's serial part (ingest, merge, localize, evaluate,
+    report) follows it. ``register_on_workers=False`` is the layout before the registration
+    became a task: the tiles' registrations run one after the other in the driver.
     """
     tiles = math.ceil(photos / tile_size)
     tile_photos = round(photos / tiles * (1 + tile_overlap))
     parts = math.ceil(photos / detect_task_photos)
     part_photos = photos / parts
     sfm_task_s = tile_photos * costs.sfm_s_per_photo
+    register_task_s = tile_photos * costs.register_s_per_photo
     detect_task_s = part_photos * costs.detect_s_per_photo
-    work_s = tiles * sfm_task_s + parts * detect_task_s
+    tile_s = sfm_task_s + (register_task_s if register_on_workers else 0.0)
+    work_s = tiles * tile_s + parts * detect_task_s
     # Longest-processing-time-first list scheduling: tiles dealt round-robin first.
     loads = [0.0] * workers
-    for t in [sfm_task_s] * tiles + [detect_task_s] * parts:
+    for t in [tile_s] * tiles + [detect_task_s] * parts:
         k = loads.index(min(loads))
         loads[k] += t
     parallel_s = max(loads)
-    driver_s = photos * costs.driver_s_per_photo
+    register_s = tiles * register_task_s
+    driver_s = photos * costs.driver_s_per_photo + (0.0 if register_on_workers else register_s)
+    registers = tiles if register_on_workers else 0
     return {
         "projection": True,
         "photos": photos,
         "workers": workers,
-        "tasks": {"sfm_tiles": tiles, "detect_parts": parts, "total": tiles + parts},
+        "register_on_workers": register_on_workers,
+        "tasks": {
+            "sfm_tiles": tiles,
+            "register_tiles": registers,
+            "detect_parts": parts,
+            "total": tiles + registers + parts,
+        },
+        "register_tile": {"photos": tile_photos, "seconds": round(register_task_s, 1)},
+        "register_total_s": round(register_s, 1),
         "sfm_tile": {
             "photos": tile_photos,
             "seconds": round(sfm_task_s, 1),
@@ -308,7 +392,7 @@ def project_plan(
             "written_bytes": round(part_photos * costs.detect_out_bytes_per_photo),
         },
         "work_s": round(work_s, 1),
-        "lower_bound_s": round(max(work_s / workers, sfm_task_s), 1),
+        "lower_bound_s": round(max(work_s / workers, tile_s), 1),
         "parallel_s": round(parallel_s, 1),
         "driver_s": round(driver_s, 1),
         "critical_path_s": round(parallel_s + driver_s, 1),

@@ -5,16 +5,17 @@ does and runs the stages with the same keys (:mod:`damagemap.pipeline`); only th
 go to the workers:
 
 1. ingest (driver; one pass over the folder, it writes one ``images.geojson``);
-2. the SfM of every GPS tile not yet cached and the detect parts, all submitted at once
-   (tiles first: the longest tasks) so detect and SfM overlap on the workers; the detect
-   stage's function gathers the parts and writes ``detections.json`` (same key as today);
+2. the SfM of every GPS tile not yet cached, each followed by the tile's georegistration
+   (a task that depends on it in Dask), and the detect parts, all submitted at once (tiles
+   first: the longest tasks) so detect and SfM overlap on the workers; the detect stage's
+   function gathers the parts and writes ``detections.json`` (same key as today);
 3. :func:`damagemap.pipeline.run_all` as today: ingest and detect are then up to date, the
-   georeference stage reads every tile's models from the cache and georegisters them (in the
-   driver: its RANSAC generator runs through the tiles in order), then localize (one merge),
+   georeference stage finds every tile's registration stored under its key and only merges
+   them (:func:`damagemap.georeference.stage.georeference`), then localize (one merge),
    evaluate and report.
 
-Resume: finished stages are skipped by their keys, finished tiles by their SfM cache keys; a
-killed worker's tasks are rescheduled by Dask (each unit writes atomically, so a half-written
+Resume: finished stages are skipped by their keys, finished tiles by their registration and
+SfM cache keys; a killed worker's tasks are rescheduled by Dask (each unit writes atomically, so a half-written
 unit leaves only a temporary, swept by the next stage). Workers must see ``OUT`` and the photo
 folder at the same paths (a shared filesystem): checked before any task is submitted.
 """
@@ -209,12 +210,16 @@ class _Tasks:
 
 def for_workers(settings: Settings) -> Settings:
     """The settings the tasks get: a model path made absolute (a worker's working folder is
-    not the driver's; the file must be on the shared storage). Stage keys use ``settings``."""
-    model = settings.detect.model
-    if model == "default":
-        return settings
-    detect = dataclasses.replace(settings.detect, model=str(Path(model).expanduser().resolve()))
-    return dataclasses.replace(settings, detect=detect)
+    not the driver's; the file must be on the shared storage), and so a DEM path. Stage keys
+    use ``settings`` (a registration's key uses the DEM's content, not its path)."""
+    model, dem = settings.detect.model, settings.georeference.dem
+    if model != "default":
+        detect = dataclasses.replace(settings.detect, model=str(Path(model).expanduser().resolve()))
+        settings = dataclasses.replace(settings, detect=detect)
+    if dem:
+        geo = dataclasses.replace(settings.georeference, dem=str(Path(dem).expanduser().resolve()))
+        settings = dataclasses.replace(settings, georeference=geo)
+    return settings
 
 
 def _merge_parts(parts: list[dict[str, Any]]) -> dict[str, Any]:
@@ -256,9 +261,16 @@ def _run(
     force: set[str],
 ) -> list[StageResult]:
     from damagemap import pipeline
-    from damagemap.cluster.plan import detect_parts, detect_task, sfm_is_cached, sfm_task
+    from damagemap.cluster.plan import (
+        detect_parts,
+        detect_task,
+        register_is_cached,
+        register_task,
+        sfm_is_cached,
+        sfm_task,
+    )
     from damagemap.detect import write_detections
-    from damagemap.georeference.stage import plan_flight
+    from damagemap.georeference.stage import dem_digest, plan_flight
 
     start = time.perf_counter()
     if reference is not None:
@@ -284,11 +296,22 @@ def _run(
         nonlocal submitted
         submitted = True
         frame, plans = plan_flight(work, images_dir, geo)
+        if frame is None:
+            return
+        dem_id = dem_digest(geo.dem)  # once here, not on every worker
         for plan in plans:
-            if frame is None or sfm_is_cached(work, plan, geo):
-                continue
-            label = "sfm " + ("flight" if plan.tile is None else f"tile {plan.tile.index}")
-            tiles.append(tasks.submit(label, sfm_task, root, photos_dir, geo, frame.epsg, plan))
+            if register_is_cached(work, plan, geo, dem_id):
+                continue  # registered under its key: nothing to submit for this tile
+            name = "flight" if plan.tile is None else f"tile {plan.tile.index}"
+            sfm = None
+            if not sfm_is_cached(work, plan, geo):
+                sfm = tasks.submit(f"sfm {name}", sfm_task, root, photos_dir, geo, frame.epsg, plan)
+                tiles.append(sfm)
+            # The SfM future as an argument: Dask runs the registration after it, on a worker.
+            tiles.append(
+                tasks.submit(f"register {name}", register_task, root, photos_dir,
+                             remote.georeference, frame.epsg, plan, dem_id, sfm)
+            )  # fmt: skip
 
     def cluster_detect() -> dict[str, Any]:
         submit_tiles()
@@ -358,6 +381,7 @@ def _record(
         "workers": workers,
         "tasks": len(rows),
         "sfm_tiles": sum(r["kind"] == "sfm" for r in rows),
+        "register_tiles": sum(r["kind"] == "register" for r in rows),
         "detect_parts": sum(r["kind"] == "detect" for r in rows),
         "task_peak_rss_mib_max": max(peaks) if peaks else None,
         "task_wall_s_max": max((r["wall_s"] for r in rows), default=None),

@@ -7,13 +7,15 @@ used / too_large / too_elongated and its area and aspect are within the cell's l
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from shapely.geometry.base import BaseGeometry
 
-from damagemap.config import EvaluateSettings
+from damagemap.config import EvaluateSettings, LocalizeSettings
 from damagemap.evaluate.metrics import area_metrics
 from damagemap.localize import GRID_STATUSES, LocalizeInputs, PhotoInput, project_cam_damage
+from damagemap.localize.inputs import recorded_settings
 from damagemap.polygons import union
 from damagemap.progress import track
 from damagemap.workdir import WorkDir
@@ -36,9 +38,9 @@ def sensitivity_grid(
         and p.area_km2 is not None
         and p.aspect_ratio is not None
     ]
-    clip = _recorded_clip(work)
+    projection = _recorded_localize(work)
     cam_by_photo = {
-        p.image: project_cam_damage(p, clip)
+        p.image: project_cam_damage(p, projection)
         for p in track([p for p in candidates if p.damage], desc="evaluate grid")
     }
     areas = sorted(set(settings.grid_area_km2))
@@ -62,12 +64,17 @@ def sensitivity_grid(
     }
 
 
-def _recorded_clip(work: WorkDir) -> bool:
-    """Project as the run did (``localize.clip_to_footprint``, recorded in report.json)."""
-    if not work.report_json.exists():
-        return True
-    recorded = work.read_json(work.report_json).get("localize", {})
-    return bool(recorded.get("clip_to_footprint", True)) if isinstance(recorded, dict) else True
+def _recorded_localize(work: WorkDir) -> LocalizeSettings:
+    """Project as the run did: its recorded localize settings (``OUT/config.toml``), with
+    ``clip_to_footprint`` as the localize stage recorded it in report.json."""
+    settings = recorded_settings(work)
+    recorded = (
+        work.read_json(work.report_json).get("localize") if work.report_json.exists() else None
+    )
+    if isinstance(recorded, dict) and "clip_to_footprint" in recorded:
+        clip = bool(recorded["clip_to_footprint"])
+        settings = dataclasses.replace(settings, clip_to_footprint=clip)
+    return settings
 
 
 def _cell(

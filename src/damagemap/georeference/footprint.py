@@ -18,29 +18,47 @@ import shapely
 from shapely.geometry import Point, Polygon
 from shapely.geometry.base import BaseGeometry
 
+from damagemap.config import GeoreferenceSettings
 from damagemap.dem import CameraModel, Surface, project_pixels
 from damagemap.georeference.homography import apply_homography
-
-STATUS_USED = "used"
-STATUS_LOW_INLIERS = "low_inliers"
-STATUS_HORIZON = "horizon"
-STATUS_TOO_LARGE = "too_large"
-STATUS_TOO_ELONGATED = "too_elongated"
+from damagemap.polygons import clip_half_plane
+from damagemap.statuses import (
+    STATUS_HORIZON,
+    STATUS_LOW_INLIERS,
+    STATUS_TOO_ELONGATED,
+    STATUS_TOO_LARGE,
+    STATUS_USED,
+)
 
 #: Longest ray (m) cast for a DEM footprint border: effectively unlimited, like the homography.
 DEM_MAX_RANGE_M = 50_000.0
 
 
+_DEFAULTS = GeoreferenceSettings()
+
+
 @dataclass
 class FootprintFilters:
-    """Thresholds of the footprint filters (from GeoreferenceSettings)."""
+    """Thresholds of the footprint filters: the georeference settings of the same names
+    (:meth:`from_settings`; the defaults are theirs)."""
 
-    min_inlier_ratio: float = 0.2
-    max_area_km2: float = 5.0
-    max_aspect: float = 4.0
-    horizon: str = "drop"
-    clip_min_depression_deg: float = 10.0
-    clip_max_range_m: float = 3000.0
+    min_inlier_ratio: float = _DEFAULTS.min_inlier_ratio
+    max_area_km2: float = _DEFAULTS.max_footprint_area_km2
+    max_aspect: float = _DEFAULTS.max_footprint_aspect
+    horizon: str = _DEFAULTS.horizon
+    clip_min_depression_deg: float = _DEFAULTS.clip_min_depression_deg
+    clip_max_range_m: float = _DEFAULTS.clip_max_range_m
+
+    @classmethod
+    def from_settings(cls, settings: GeoreferenceSettings) -> FootprintFilters:
+        return cls(
+            min_inlier_ratio=settings.min_inlier_ratio,
+            max_area_km2=settings.max_footprint_area_km2,
+            max_aspect=settings.max_footprint_aspect,
+            horizon=settings.horizon,
+            clip_min_depression_deg=settings.clip_min_depression_deg,
+            clip_max_range_m=settings.clip_max_range_m,
+        )
 
 
 @dataclass
@@ -105,27 +123,17 @@ def footprint_polygon(h: np.ndarray, width: int, height: int) -> BaseGeometry | 
     return _polygon(pts)
 
 
-def _clip_rect_halfplane(h: np.ndarray, width: int, height: int, w_min: float) -> np.ndarray:
-    """Sutherland-Hodgman: the image rectangle where w(x, y) >= w_min (convex polygon)."""
+def _below_horizon_pixels(h: np.ndarray, width: int, height: int, w_min: float) -> np.ndarray:
+    """The image rectangle where w(x, y) >= w_min (a convex polygon, :func:`clip_half_plane`).
+
+    The ring starts at the crossing of the closing edge when there is one, as it always did
+    here (the densified footprint below keeps its vertex order, so its outputs are unchanged).
+    """
     rect = [(0.0, 0.0), (float(width), 0.0), (float(width), float(height)), (0.0, float(height))]
     a, b, c = float(h[2, 0]), float(h[2, 1]), float(h[2, 2])
-
-    def f(p: tuple[float, float]) -> float:
-        return a * p[0] + b * p[1] + c - w_min
-
-    out: list[tuple[float, float]] = []
-    for i, cur in enumerate(rect):
-        prev = rect[i - 1]
-        fc, fp = f(cur), f(prev)
-        if fc >= 0:
-            if fp < 0:
-                s = fp / (fp - fc)
-                out.append((prev[0] + s * (cur[0] - prev[0]), prev[1] + s * (cur[1] - prev[1])))
-            out.append(cur)
-        elif fp >= 0:
-            s = fp / (fp - fc)
-            out.append((prev[0] + s * (cur[0] - prev[0]), prev[1] + s * (cur[1] - prev[1])))
-    return np.asarray(out, float)
+    region = clip_half_plane(rect, a, b, c, w_min)
+    closing_crosses = (a * rect[-1][0] + b * rect[-1][1] + c - w_min >= 0) != (c - w_min >= 0)
+    return np.roll(region, 1, axis=0) if closing_crosses and len(region) else region
 
 
 def clip_below_horizon(
@@ -142,8 +150,7 @@ def clip_below_horizon(
     homography is convex too (lines map to lines). We cut it just short of the line at
     infinity, then intersect with the disk of radius min(clip_max_range, h / tan(depression)).
     """
-    depression = np.radians(filters.clip_min_depression_deg)
-    radius = min(filters.clip_max_range_m, max(camera_height_m, 1.0) / np.tan(depression))
+    radius = clip_radius(filters, camera_height_m)
     _, w_border = apply_homography(h, border_pixels(width, height, 4))
     w_max = float(np.max(w_border))
     if w_max <= 0:
@@ -151,7 +158,7 @@ def clip_below_horizon(
     # Close to the line at infinity ground distance grows like 1/w: stop where it is still
     # far beyond the clip radius but finite (w_min is tiny compared with the photo's w).
     w_min = 1e-4 * w_max
-    region = _clip_rect_halfplane(h, width, height, w_min)
+    region = _below_horizon_pixels(h, width, height, w_min)
     if len(region) < 3:
         return None
     # Densify so the polygon follows the region exactly after the disk intersection.

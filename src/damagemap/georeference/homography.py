@@ -17,6 +17,11 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from damagemap.config import GeoreferenceSettings
+
+#: The settings' defaults, for callers (tests, benchmarks) that give no value.
+_DEFAULTS = GeoreferenceSettings()
+
 
 @dataclass
 class HomographyFit:
@@ -41,9 +46,12 @@ def fit_homography(
     ground: np.ndarray,
     threshold_px: float,
     min_correspondences: int,
-    seed: int = 0,
+    seed: int = _DEFAULTS.seed,
+    max_iterations: int = _DEFAULTS.homography_ransac_iterations,
+    confidence: float = _DEFAULTS.homography_ransac_confidence,
 ) -> HomographyFit:
-    """RANSAC homography pixel -> ground from (N, 2) ``pixels`` and (N, 2) ``ground`` points."""
+    """RANSAC homography pixel -> ground from (N, 2) ``pixels`` and (N, 2) ``ground`` points
+    (OpenCV's, at most ``max_iterations`` with this ``confidence``)."""
     pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
     ground = np.asarray(ground, np.float64).reshape(-1, 2)
     n = len(pixels)
@@ -60,7 +68,7 @@ def fit_homography(
     g = ground - centre
     cv2.setRNGSeed(seed)
     h_g2p, mask = cv2.findHomography(
-        g, pixels, cv2.RANSAC, threshold_px, maxIters=5000, confidence=0.999
+        g, pixels, cv2.RANSAC, threshold_px, maxIters=max_iterations, confidence=confidence
     )
     if (
         h_g2p is None

@@ -55,7 +55,7 @@ import pycolmap
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from damagemap.config import GeoreferenceSettings, hash_jsonable
+from damagemap.config import GeoreferenceSettings, hash_jsonable, sfm_fields, sfm_key_values
 from damagemap.geo import LocalFrame
 from damagemap.ingest import FULL_FRAME_DIAGONAL_MM, PhotoRecord
 from damagemap.progress import is_quiet, log
@@ -64,42 +64,16 @@ from damagemap.workdir import SFM_DATABASE, SFM_MANIFEST, SFM_PAIRS, WorkDir, at
 #: Bump when the cache layout or the SfM recipe changes, so old caches are not reused.
 SFM_VERSION = 3
 
-#: Settings the features (level 1) depend on.
-FEATURE_FIELDS = (
-    "sift_max_image_size",
-    "sift_max_num_features",
-    "sift_first_octave",
-    "sift_peak_threshold",
-)
-#: Settings the pairs and matches (level 2) depend on, besides the features and GPS.
-PAIR_FIELDS = (
-    "sequential_overlap",
-    "gps_radius_factor",
-    "gps_radius_max_m",
-    "gps_max_neighbors",
-    "pair_min_verified",
-    "pair_extra_neighbors",
-    "ground_elevation_m",
-)
-#: Settings the mapping (level 3) depends on, besides the matches.
-MAPPER_FIELDS = (
-    "gps_sigma_horizontal_m",
-    "gps_sigma_vertical_m",
-    "mapper",
-    "min_model_size",
-    "mapper_ba_ratio",
-    "mapper_ba_max_iterations",
-    "mapper_ba_max_refinements",
-    "mapper_ignore_redundant_points",
-    "seed",
-)
-#: Every field of GeoreferenceSettings that changes the SfM result (everything else is cheap).
+#: Settings each level's key holds, from the fields' metadata in config.py (``sfm(level)``):
+#: the features (level 1), the pairs and matches (level 2, besides the features and GPS) and
+#: the mapping (level 3, besides the matches). Everything else is cheap to redo.
+FEATURE_FIELDS = sfm_fields("features")
+PAIR_FIELDS = sfm_fields("matches")
+MAPPER_FIELDS = sfm_fields("mapping")
 SFM_FIELDS = FEATURE_FIELDS + PAIR_FIELDS + MAPPER_FIELDS
 
 #: Focal length (pixels) = this x the long side when the EXIF gives none (COLMAP's default).
 DEFAULT_FOCAL_FACTOR = 1.2
-#: A pair counts as verified (an edge of the view graph) with at least this many inliers.
-MIN_VERIFIED_INLIERS = 15
 #: Photos per SIFT extraction call and pairs per matching call (the progress bars' steps).
 EXTRACT_BATCH = 8
 MATCH_BATCH = 48
@@ -216,7 +190,7 @@ def features_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> s
     return hash_jsonable(
         {
             "version": SFM_VERSION,
-            "settings": {name: getattr(settings, name) for name in FEATURE_FIELDS},
+            "settings": sfm_key_values(settings, "features"),
             "photos": [_optics_fingerprint(p) for p in photos],
             # The database holds aliases for unsafe names (older caches held the real ones);
             # absent for plain names, so their keys are unchanged.
@@ -231,7 +205,7 @@ def matching_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> s
         {
             "version": SFM_VERSION,
             "features": features_key(photos, settings),
-            "settings": {name: getattr(settings, name) for name in PAIR_FIELDS},
+            "settings": sfm_key_values(settings, "matches"),
             "gps": [[p.lat, p.lon, p.alt] for p in photos],
         }
     )
@@ -243,7 +217,7 @@ def sfm_key(photos: list[PhotoRecord], settings: GeoreferenceSettings) -> str:
         {
             "version": SFM_VERSION,
             "matches": matching_key(photos, settings),
-            "settings": {name: getattr(settings, name) for name in MAPPER_FIELDS},
+            "settings": sfm_key_values(settings, "mapping"),
         }
     )
 
@@ -724,12 +698,12 @@ def _match_pairs(
     batch_path.unlink(missing_ok=True)
 
 
-def _verified(db: pycolmap.Database) -> dict[tuple[int, int], int]:
-    """Verified pairs (image ids, sorted) -> inliers."""
+def _verified(db: pycolmap.Database, min_inliers: int) -> dict[tuple[int, int], int]:
+    """Verified pairs (image ids, sorted) with at least ``min_inliers`` inliers -> inliers."""
     pair_ids, inliers = db.read_two_view_geometry_num_inliers()
     out = {}
     for pid, count in zip(pair_ids, inliers, strict=True):
-        if count >= MIN_VERIFIED_INLIERS:
+        if count >= min_inliers:
             a, b = pycolmap.pair_id_to_image_pair(pid)
             out[(min(a, b), max(a, b))] = int(count)
     return out
@@ -746,7 +720,8 @@ def view_ranges(
     """Each photo's view range (metres): the 90th percentile distance to what it sees.
 
     Measured on the verified capture-order pairs (relative pose, triangulated, scaled by the
-    GPS baseline; pairs shorter than 2 GPS sigmas are skipped as unscaled); the median over
+    GPS baseline; pairs shorter than ``view_range_min_baseline_sigmas`` GPS sigmas are skipped
+    as unscaled; ``view_range_percentile``, ``view_range_max_factor``); the median over
     a photo's pairs, else the flight's median, else :func:`altitude_range` from the height
     above ``ground_elevation_m`` (or 150 m). This is the robust ground estimate: the GPS
     altitude is above sea level and says nothing about the ground.
@@ -769,10 +744,10 @@ def view_ranges(
         if a not in name_of or b not in name_of:
             continue
         ia, ib = index.get(name_of[a]), index.get(name_of[b])
-        if ia is None or ib is None or len(tvg.inlier_matches) < MIN_VERIFIED_INLIERS:
+        if ia is None or ib is None or len(tvg.inlier_matches) < settings.pair_min_inliers:
             continue
         baseline = float(np.linalg.norm(positions[ia, :2] - positions[ib, :2]))
-        if baseline < 2.0 * settings.gps_sigma_horizontal_m:
+        if baseline < settings.view_range_min_baseline_sigmas * settings.gps_sigma_horizontal_m:
             continue
         try:
             depths = pair_depths(
@@ -782,29 +757,33 @@ def view_ranges(
             continue
         if len(depths) < 8:
             continue
-        p90 = float(np.percentile(depths, 90))
+        far = float(np.percentile(depths, settings.view_range_percentile))
         # Both photos see about the same ground from about the same distance.
-        per_photo[ia].append(p90)
-        per_photo[ib].append(p90)
+        per_photo[ia].append(far)
+        per_photo[ib].append(far)
         used += 1
     measured = np.array([np.median(v) if v else np.nan for v in per_photo])
     source = "pairs"
     if np.isfinite(measured).any():
         flight = float(np.nanmedian(measured))
         # A single bad pair should not make a photo see 10x farther than its flight.
-        measured = np.clip(measured, flight / 3.0, flight * 3.0)
+        factor = settings.view_range_max_factor
+        measured = np.clip(measured, flight / factor, flight * factor)
         ranges = np.where(np.isfinite(measured), measured, flight)
     else:
         ground = settings.ground_elevation_m
-        heights = positions[:, 2] - ground if ground is not None else np.full(n, 150.0)
-        heights = np.clip(np.nan_to_num(heights, nan=150.0), 30.0, None)
+        assumed = settings.assumed_height_m
+        heights = positions[:, 2] - ground if ground is not None else np.full(n, assumed)
+        heights = np.clip(np.nan_to_num(heights, nan=assumed), settings.min_height_m, None)
         ranges = np.array(
             [
                 altitude_range(float(h), half_fov_rad(intrinsics[p.image]))
                 for h, p in zip(heights, photos, strict=True)
             ]
         )
-        source = "ground_elevation_m" if ground is not None else "assumed 150 m above ground"
+        source = (
+            "ground_elevation_m" if ground is not None else f"assumed {assumed:g} m above ground"
+        )
     info = {
         "range_source": source,
         "range_pairs": used,
@@ -860,7 +839,7 @@ def _match(
         matched.update(gps)
         rounds["view_overlap"] = len(gps)
         # Round 3: photos with too few verified pairs get the next candidates.
-        weak = _weak_photos(db_path, photos, ids, settings.pair_min_verified)
+        weak = _weak_photos(db_path, photos, ids, settings)
         extra: list[tuple[int, int]] = []
         if weak and settings.pair_extra_neighbors > 0:
             extra = select_pairs(
@@ -884,7 +863,7 @@ def _match(
 
     db = pycolmap.Database.open(db_path)
     try:
-        verified_pairs = _verified(db)
+        verified_pairs = _verified(db, settings.pair_min_inliers)
     finally:
         db.close()
     id_to_name = {v: k for k, v in ids.items()}
@@ -928,11 +907,13 @@ def _real_names(recs: list[pycolmap.Reconstruction], photos: list[PhotoRecord]) 
 
 
 def _weak_photos(
-    db_path: Path, photos: list[PhotoRecord], ids: dict[str, int], min_verified: int
+    db_path: Path, photos: list[PhotoRecord], ids: dict[str, int], settings: GeoreferenceSettings
 ) -> set[int]:
+    """Photos with fewer than ``pair_min_verified`` verified pairs."""
+    min_verified = settings.pair_min_verified
     db = pycolmap.Database.open(db_path)
     try:
-        verified = _verified(db)
+        verified = _verified(db, settings.pair_min_inliers)
     finally:
         db.close()
     degree: dict[int, int] = {}
@@ -1088,7 +1069,11 @@ def mapper_options(
     opts.num_threads = settings.num_threads
     opts.random_seed = settings.seed
     opts.extract_colors = False
-    opts.mapper.init_min_num_inliers = 50 if n_photos < 10 else 100
+    opts.mapper.init_min_num_inliers = (
+        settings.mapper_init_min_inliers_few
+        if n_photos < settings.mapper_few_photos
+        else settings.mapper_init_min_inliers
+    )
     # Global BA only when the model grew by this ratio (COLMAP: 1.1), capped iterations and
     # refinements; the GPS priors already hold the model, so fewer global BAs lose nothing.
     opts.ba_global_frames_ratio = settings.mapper_ba_ratio

@@ -1,14 +1,21 @@
 """The georeference stage: photos with GPS -> footprints.geojson + per-photo homographies.
 
-Steps (see the package docstring): cached SfM (:mod:`.sfm`) -> per model georegistration
-with the up-vector (:mod:`.upright`), optional pose-prior bundle adjustment -> ground plane ->
-per-photo RANSAC homography (:mod:`.homography`) -> footprint + filters (:mod:`.footprint`)
--> ``footprints.geojson``, ``georeference.json``, statuses in ``images.geojson``.
+Steps (see the package docstring), per SfM unit (the flight, or each GPS tile of a large one;
+:func:`georegister_unit`, what a cluster worker runs per tile): cached SfM (:mod:`.sfm`) ->
+per model georegistration with the up-vector (:mod:`.upright`), optional pose-prior bundle
+adjustment -> ground plane -> per-photo RANSAC homography (:mod:`.homography`) -> footprint +
+filters (:mod:`.footprint`), stored under the unit's key in ``OUT/sfm/register-KEY/``; then
+the merge of the units (:func:`georeference`) -> ``footprints.geojson``,
+``georeference.json``, statuses in ``images.geojson``.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import json
+import os
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,8 +24,9 @@ from typing import Any
 import numpy as np
 import pycolmap
 
-from damagemap.config import GeoreferenceSettings
+from damagemap.config import GeoreferenceSettings, hash_jsonable
 from damagemap.dem import CameraModel, Dem, DemTie, Surface, tie_to_dem
+from damagemap.digest import vector_digest
 from damagemap.errors import InputError
 from damagemap.geo import LocalFrame, feature, write_geojson
 from damagemap.georeference import upright
@@ -30,7 +38,7 @@ from damagemap.georeference.footprint import (
     assess_dem,
 )
 from damagemap.georeference.homography import HomographyFit, fit_homography
-from damagemap.georeference.sfm import MapperError, SfmResult, run_sfm, timed
+from damagemap.georeference.sfm import MapperError, SfmResult, run_sfm, sfm_key, timed
 from damagemap.georeference.tiles import Tile, centrality, partition
 from damagemap.ingest import PhotoRecord, load_photos
 from damagemap.progress import log, track
@@ -88,14 +96,7 @@ class ModelReport:
 
 
 def _filters(settings: GeoreferenceSettings) -> FootprintFilters:
-    return FootprintFilters(
-        min_inlier_ratio=settings.min_inlier_ratio,
-        max_area_km2=settings.max_footprint_area_km2,
-        max_aspect=settings.max_footprint_aspect,
-        horizon=settings.horizon,
-        clip_min_depression_deg=settings.clip_min_depression_deg,
-        clip_max_range_m=settings.clip_max_range_m,
-    )
+    return FootprintFilters.from_settings(settings)
 
 
 def _sim3d(sim: upright.Similarity) -> pycolmap.Sim3d:
@@ -139,7 +140,7 @@ def _refine_ba(
     options = pycolmap.BundleAdjustmentOptions()
     options.print_summary = False
     options.refine_principal_point = False
-    options.ceres.solver_options.max_num_iterations = 50
+    options.ceres.solver_options.max_num_iterations = settings.refine_ba_max_iterations
     options.ceres.solver_options.num_threads = settings.num_threads
     prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
     try:
@@ -167,13 +168,18 @@ def _register_model(
         "max_tilt_deg": settings.max_plane_tilt_deg,
         "gps_sigma_m": settings.gps_sigma_horizontal_m,
         "always_upright": settings.up_vector == "plane",
+        "plane_iterations": settings.plane_ransac_iterations,
+        "outlier_sigmas": settings.gps_outlier_sigmas,
+        "outlier_rounds": settings.gps_outlier_rounds,
     }
     if settings.registration == "plain":
         _register_plain(rec, names, gps, settings, report)
     else:
         _register_upright(rec, names, gps, settings, report, rng, kwargs)
     cams, _, pts = _model_arrays(rec, names, gps)
-    plane = upright.ground_plane(pts, cams, settings.plane_ransac_threshold_m, rng)
+    plane = upright.ground_plane(
+        pts, cams, settings.plane_ransac_threshold_m, rng, settings.plane_ransac_iterations
+    )
     if plane is None:
         raise upright.RegistrationError("no ground plane after registration")
     report.tilt_after_deg = round(upright.tilt_deg(plane.normal), 3)
@@ -192,7 +198,7 @@ def _register_plain(
 ) -> None:
     """Baseline: COLMAP's RANSAC similarity to the GPS positions, nothing else."""
     ransac = pycolmap.RANSACOptions()
-    ransac.max_error = 3.0 * settings.gps_sigma_horizontal_m
+    ransac.max_error = settings.gps_outlier_sigmas * settings.gps_sigma_horizontal_m
     ransac.random_seed = settings.seed
     locations = np.array([gps[n] for n in names])
     if len(names) < 3:
@@ -250,23 +256,26 @@ def _photo_correspondences(
 
 
 def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings) -> dict[str, Any]:
-    """Run the stage; writes footprints.geojson, georeference.json, statuses in images.geojson."""
+    """Run the stage; writes footprints.geojson, georeference.json, statuses in images.geojson.
+
+    Every SfM unit (the flight, or each GPS tile of a large one) is georegistered on its own
+    by :func:`georegister_unit`, the unit of work a cluster worker runs after the tile's SfM
+    (cached under its own key in ``OUT/sfm/register-KEY``); this function only merges the
+    units' results (each photo from the tile where it is most central) and writes the files.
+    """
     start = time.perf_counter()
     all_records = load_photos(work)
     candidates, photos = sfm_photos(all_records, images_dir)
-    results: dict[str, PhotoResult] = {p.image: PhotoResult(p, NOT_REGISTERED) for p in candidates}
+    results: dict[str, dict[str, Any]] = {p.image: _outcome(NOT_REGISTERED) for p in candidates}
     # A photo listed by ingest but gone from the folder (moved, renamed) is reported, not fatal.
     present = {p.image for p in photos}
     for p in candidates:
         if p.image not in present:
-            results[p.image].status = MISSING_FILE
-            results[p.image].reason = f"file not found in {images_dir}"
-    models: list[ModelReport] = []
-    units: list[SfmUnit] = []
-    timings: dict[str, dict[str, Any]] = {}
+            results[p.image] = _outcome(MISSING_FILE, f"file not found in {images_dir}")
+    models: list[dict[str, Any]] = []
+    regs: list[UnitRegistration] = []
     mapper_error: str | None = None
     frame = flight_frame(photos)
-    rng = np.random.default_rng(settings.seed)
     # Loaded up front so that a missing, unreadable or CRS-less DEM fails before the SfM.
     dem = Dem(settings.dem, frame.epsg) if (settings.dem and frame is not None) else None
     if dem is not None and dem.units_assumed_metres:
@@ -278,9 +287,9 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
 
     if frame is not None and len(photos) < 2:
         for r in results.values():
-            if r.status == MISSING_FILE:
+            if r["status"] == MISSING_FILE:
                 continue
-            r.status, r.reason = (
+            r["status"], r["reason"] = (
                 NOT_ENOUGH_PHOTOS,
                 "structure from motion needs at least 2 overlapping photos",
             )
@@ -288,31 +297,32 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
         baseline, spread = has_baseline(photos, frame, settings)
         if not baseline:
             for r in results.values():
-                if r.status == MISSING_FILE:
+                if r["status"] == MISSING_FILE:
                     continue
-                r.status = NO_GPS_BASELINE
-                r.reason = f"all photos within {spread:.1f} m of each other: GPS cannot fix scale and orientation"
+                r["status"] = NO_GPS_BASELINE
+                r["reason"] = (
+                    f"all photos within {spread:.1f} m of each other: GPS cannot fix scale and orientation"
+                )
         else:
             try:
-                units = _run_units(work, Path(images_dir), photos, frame, settings)
+                regs = _register_units(work, Path(images_dir), photos, frame, settings, dem)
             except MapperError as exc:
                 mapper_error = str(exc)
                 for r in results.values():
-                    if r.status == NOT_REGISTERED:
-                        r.reason = mapper_error
+                    if r["status"] == NOT_REGISTERED:
+                        r["reason"] = mapper_error
             else:
-                with timed(timings, "register"):
-                    _process_units(units, photos, results, models, settings, rng, dem)
+                models = _merge_units(regs, photos, results)
 
-    timings = {**_sum_timings(units), **timings}
+    # Each unit's SfM steps and registration (its task's cost on a cluster).
+    timings = _sum_timings(regs)
     _write_outputs(
         work,
         frame,
-        units,
+        regs,
         all_records,
         results,
         models,
-        settings,
         time.perf_counter() - start,
         dem,
         timings,
@@ -327,24 +337,35 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
         )
     counts: dict[str, int] = {}
     for r in results.values():
-        counts[r.status] = counts.get(r.status, 0) + 1
-    registered = sum(1 for r in results.values() if r.model is not None)
-    res = [float(r.gps_residual_m) for r in results.values() if r.gps_residual_m is not None]
+        counts[r["status"]] = counts.get(r["status"], 0) + 1
+    registered = sum(1 for r in results.values() if r["model"] is not None)
+    res = [float(r["gps_residual_m"]) for r in results.values() if r["gps_residual_m"] is not None]
     return {
         "photos": len(photos),
         "registered": registered,
-        "footprints": sum(
-            1 for r in results.values() if r.fit is not None and r.fit.homography is not None
-        ),
+        "footprints": sum(1 for r in results.values() if r["feature"] is not None),
         "used": counts.get(STATUS_USED, 0),
         "statuses": counts,
         "gps_residual_median_m": round(float(np.median(res)), 2) if res else None,
-        "sfm_cached": bool(units) and all(u.sfm.cached for u in units),
-        "tiles": len(units) if len(units) > 1 else 0,
+        "sfm_cached": bool(regs) and all(u.sfm_cached for u in regs),
+        "tiles": len(regs) if len(regs) > 1 else 0,
         "timings": {
             step: {"wall_s": t["wall_s"], "cpu_s": t["cpu_s"], "cached": t.get("cached", False)}
             for step, t in timings.items()
         },
+    }
+
+
+def _outcome(status: str, reason: str | None = None) -> dict[str, Any]:
+    """What the outputs say about one photo (a unit's result holds one per photo)."""
+    return {
+        "status": status,
+        "reason": reason,
+        "model": None,
+        "gps_residual_m": None,
+        "gps_residual_horizontal_m": None,
+        #: Its footprints.geojson feature (WGS84), None without a homography.
+        "feature": None,
     }
 
 
@@ -357,16 +378,19 @@ class SfmUnit:
     tile: Tile | None = None
 
 
-def _run_units(
+def _register_units(
     work: WorkDir,
     images_dir: Path,
     photos: list[PhotoRecord],
     frame: LocalFrame,
     settings: GeoreferenceSettings,
-) -> list[SfmUnit]:
-    """The SfM of the whole flight, or of each tile when the flight is large (tiles.py)."""
+    dem: Dem | None,
+) -> list[UnitRegistration]:
+    """SfM + georegistration of the whole flight, or of each tile when it is large (tiles.py);
+    a unit already registered under its key is read back (its SfM is not even loaded)."""
     plans = plan_units(photos, frame, settings)
-    units = []
+    dem_id = dem_digest(settings.dem)
+    regs = []
     for plan in plans:
         if plan.tile is not None:
             log.info(
@@ -375,8 +399,8 @@ def _run_units(
                 len(plans),
                 len(plan.photos),
             )
-        units.append(run_unit(work, images_dir, plan, frame, settings))
-    return units
+        regs.append(georegister_unit(work, images_dir, plan, frame, settings, dem, dem_id))
+    return regs
 
 
 @dataclass
@@ -417,7 +441,7 @@ def run_unit(
     frame: LocalFrame,
     settings: GeoreferenceSettings,
 ) -> SfmUnit:
-    """One SfM unit of work, the one a cluster worker runs per tile (:mod:`damagemap.cluster`):
+    """The SfM of one unit (a cluster worker's SfM task per tile, :mod:`damagemap.cluster`):
     features, matches and mapping under the unit's own cache keys, written atomically.
 
     The models are always those read back from the cache: COLMAP's in-memory models iterate
@@ -470,10 +494,10 @@ def has_baseline(
     return spread >= max(1.0, settings.gps_sigma_horizontal_m), spread
 
 
-def _sum_timings(units: list[SfmUnit]) -> dict[str, dict[str, Any]]:
+def _sum_timings(regs: list[UnitRegistration]) -> dict[str, dict[str, Any]]:
     out: dict[str, dict[str, Any]] = {}
-    for u in units:
-        for step, t in u.sfm.timings.items():
+    for u in regs:
+        for step, t in u.timings.items():
             e = out.setdefault(step, {"wall_s": 0.0, "cpu_s": 0.0, "cached": True})
             e["wall_s"] = round(e["wall_s"] + float(t.get("wall_s", 0.0)), 3)
             e["cpu_s"] = round(e["cpu_s"] + float(t.get("cpu_s", 0.0)), 3)
@@ -481,38 +505,292 @@ def _sum_timings(units: list[SfmUnit]) -> dict[str, dict[str, Any]]:
     return out
 
 
-def _process_units(
-    units: list[SfmUnit],
-    photos: list[PhotoRecord],
-    results: dict[str, PhotoResult],
-    models: list[ModelReport],
+# -- the georegistration of one unit (a cluster task) ------------------------------------------
+
+#: Version of the per-unit registration result (part of its key: bump it when the
+#: georegistration, the homographies or the footprint features change).
+REGISTRATION_VERSION = 1
+#: The result document inside a unit's ``sfm/register-KEY`` folder.
+REGISTRATION_JSON = "result.json"
+
+
+@dataclass
+class UnitRegistration:
+    """The georegistration of one SfM unit, as stored in ``OUT/sfm/register-KEY/``: a
+    ``result.json`` (every photo's outcome with its footprint feature, the model reports with
+    the unit's own model indices, the SfM's statistics) and ``models/I/`` (its georegistered
+    COLMAP models). What the driver merges; it never needs the unit's SfM models."""
+
+    key: str
+    folder: Path
+    tile: Tile | None
+    doc: dict[str, Any]
+    #: Reused from an earlier run (False: computed by this call).
+    cached: bool = True
+
+    @property
+    def photos(self) -> dict[str, dict[str, Any]]:
+        return dict(self.doc["photos"])
+
+    @property
+    def models(self) -> list[dict[str, Any]]:
+        return list(self.doc["models"])
+
+    @property
+    def epsg(self) -> int:
+        return int(self.doc["sfm"]["epsg"])
+
+    @property
+    def sfm_cached(self) -> bool:
+        return self.cached or bool(self.doc["sfm"]["cached"])
+
+    @property
+    def timings(self) -> dict[str, dict[str, Any]]:
+        """SfM steps and the registration; all "cached" when the result was reused."""
+        steps = {**self.doc["sfm"]["timings"], **self.doc["timings"]}
+        if self.cached:
+            return {k: {**v, "cached": True} for k, v in steps.items()}
+        return steps
+
+    def model_dir(self, index: int) -> Path:
+        """The georegistered COLMAP model of the unit's model ``index``."""
+        return self.folder / "models" / str(index)
+
+
+def dem_digest(dem: str | None) -> str | None:
+    """What keys a DEM into the registration results: its content and sidecars (as the stage
+    key), computed once per process and file version (the driver sends it to the workers)."""
+    if not dem:
+        return None
+    path = Path(dem).expanduser().resolve()
+    try:
+        st = path.stat()
+    except OSError:
+        return str(path)  # Missing: Dem() raises the user's error before anything uses this.
+    return _dem_digest(str(path), st.st_size, st.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=4)
+def _dem_digest(path: str, size: int, mtime_ns: int) -> str:
+    return hash_jsonable(vector_digest(Path(path)))
+
+
+def registration_key(
+    plan: UnitPlan, settings: GeoreferenceSettings, dem_id: str | None = None
+) -> str:
+    """Key of a unit's registration: its SfM key (photos, GPS, SfM settings), every
+    georeference setting but the DEM's path, the DEM's content and the unit's tile index."""
+    own = {k: v for k, v in dataclasses.asdict(settings).items() if k != "dem"}
+    return hash_jsonable(
+        {
+            "version": REGISTRATION_VERSION,
+            "sfm": sfm_key(plan.photos, settings),
+            "settings": own,
+            "dem": dem_id if settings.dem else None,
+            "tile": None if plan.tile is None else plan.tile.index,
+        }
+    )
+
+
+def load_registration(work: WorkDir, plan: UnitPlan, key: str) -> UnitRegistration | None:
+    """The unit's stored registration under ``key``; None when absent or damaged."""
+    folder = work.sfm_register_dir(key)
+    path = folder / REGISTRATION_JSON
+    if not path.is_file():
+        return None
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+        ok = doc["key"] == key and doc["version"] == REGISTRATION_VERSION
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        log.warning("georeference: ignoring damaged registration %s (%s)", folder, exc)
+        return None
+    return UnitRegistration(key, folder, plan.tile, doc) if ok else None
+
+
+def georegister_unit(
+    work: WorkDir,
+    images_dir: Path,
+    plan: UnitPlan,
+    frame: LocalFrame,
     settings: GeoreferenceSettings,
-    rng: np.random.Generator,
-    dem: Dem | None,
-) -> None:
-    """Georegister every unit's models; with tiles, keep each photo from its most central
-    tile among those that registered it in a model at least half the size of its largest
-    (else any that registered it; else the most central tile's status)."""
-    if len(units) == 1:
-        _process_models(units[0].sfm, units[0].photos, results, models, settings, rng, dem)
-        return
-    per_tile: list[dict[str, PhotoResult]] = []
-    for u in units:
-        own = {p.image: PhotoResult(p, NOT_REGISTERED) for p in u.photos}
-        _process_models(u.sfm, u.photos, own, models, settings, rng, dem, tile=u.tile)
-        per_tile.append(own)
-    frame = LocalFrame(units[0].sfm.epsg)
+    dem: Dem | None = None,
+    dem_id: str | None = None,
+) -> UnitRegistration:
+    """One unit's SfM (:func:`run_unit`, cached) and georegistration (:func:`register_unit`),
+    written atomically to ``OUT/sfm/register-KEY/``; a stored result under the same key is
+    returned without loading the SfM. What a single process runs for every unit and a
+    cluster worker per tile, so both give the same bytes. Raises :class:`MapperError`."""
+    if dem_id is None:
+        dem_id = dem_digest(settings.dem)
+    key = registration_key(plan, settings, dem_id)
+    stored = load_registration(work, plan, key)
+    if stored is not None:
+        return stored
+    unit = run_unit(work, images_dir, plan, frame, settings)
+    if dem is None and settings.dem:
+        dem = Dem(settings.dem, unit.sfm.epsg)
+    doc, recs = register_unit(unit, settings, dem)
+    doc = {"key": key, "version": REGISTRATION_VERSION, **doc}
+    with atomic_path(work.sfm_register_dir(key)) as tmp:
+        for index, rec in recs:
+            folder = tmp / "models" / str(index)
+            folder.mkdir(parents=True)
+            rec.write(str(folder))
+        tmp.mkdir(parents=True, exist_ok=True)
+        (tmp / REGISTRATION_JSON).write_text(
+            json.dumps(doc, separators=(",", ":"), allow_nan=False), encoding="utf-8"
+        )
+    # Read back: a fresh result and a reused one are the same numbers (JSON floats round-trip).
+    result = load_registration(work, plan, key)
+    if result is None:
+        raise OSError(f"registration {work.sfm_register_dir(key)} could not be read back")
+    result.cached = False
+    return result
+
+
+def register_unit(
+    unit: SfmUnit, settings: GeoreferenceSettings, dem: Dem | None = None
+) -> tuple[dict[str, Any], list[tuple[int, pycolmap.Reconstruction]]]:
+    """Georegister one unit's models (a pure function of its SfM result, its photos, the
+    settings and the DEM): upright + GPS fit, per-photo homographies, footprint filters.
+
+    Returns the unit's document (each photo's outcome and footprint feature, the model
+    reports, the SfM's statistics) and its georegistered models by the unit's own model
+    index. Every unit has its own RANSAC generator seeded with ``settings.seed`` (a single
+    unit is what the whole flight got before tiles existed), so a tile's result depends on
+    nothing outside it.
+    """
+    rng = np.random.default_rng(settings.seed)
+    results = {p.image: PhotoResult(p, NOT_REGISTERED) for p in unit.photos}
+    reports: list[ModelReport] = []
+    timings: dict[str, dict[str, Any]] = {}
+    sfm = unit.sfm
+    with timed(timings, "register"):
+        _process_models(sfm, unit.photos, results, reports, settings, rng, dem, tile=unit.tile)
+        frame = LocalFrame(sfm.epsg)
+        photos = {name: _photo_doc(r, frame) for name, r in results.items()}
+    doc = {
+        "tile": None if unit.tile is None else unit.tile.index,
+        "sfm": {
+            "key": sfm.key,
+            "cached": sfm.cached,
+            "folder": sfm.cache_dir.name,
+            "epsg": sfm.epsg,
+            "origin": [float(v) for v in sfm.origin],
+            "stats": sfm.stats,
+            "timings": sfm.timings,
+        },
+        "focal_source": {n: v.get("focal_source") for n, v in sfm.photo_info.items()},
+        "models": [m.to_json() for m in reports],
+        "photos": photos,
+        "timings": timings,
+    }
+    recs = [
+        (m.index, m.reconstruction)
+        for m in reports
+        if m.reconstruction is not None and m.error is None
+    ]
+    return doc, recs
+
+
+def _photo_doc(r: PhotoResult, frame: LocalFrame) -> dict[str, Any]:
+    """A photo's outcome in a unit's result: status, model, GPS residuals, its feature."""
+    out = _outcome(r.status, r.reason)
+    out["model"] = r.model
+    out["gps_residual_m"] = r.gps_residual_m
+    out["gps_residual_horizontal_m"] = r.gps_residual_horizontal_m
+    if r.fit is None or r.fit.homography is None or r.footprint is None:
+        return out
+    fp = r.footprint
+    geom = frame.geometry_to_wgs84(fp.geometry) if fp.geometry is not None else None
+    props = {
+        "image": r.photo.image,
+        "status": r.status,
+        "reason": r.reason,
+        "inlier_ratio": round(r.fit.inlier_ratio, 4),
+        "n_correspondences": r.fit.n_correspondences,
+        "n_inliers": r.fit.n_inliers,
+        "area_km2": None if fp.area_km2 is None else round(fp.area_km2, 6),
+        "aspect_ratio": None
+        if fp.aspect_ratio is None or not np.isfinite(fp.aspect_ratio)
+        else round(fp.aspect_ratio, 4),
+        "reprojection_error_px": None
+        if r.fit.reprojection_error_px is None
+        else round(r.fit.reprojection_error_px, 3),
+        "homography": _rounded(r.fit.homography),
+        "crs": frame.crs_name,
+        "width": r.photo.width,
+        "height": r.photo.height,
+        "crosses_horizon": fp.crosses_horizon,
+        "clipped": fp.clipped,
+        "model": r.model,
+        "camera_local": None
+        if r.camera_local is None
+        else [round(float(v), 3) for v in r.camera_local],
+        "gps_residual_m": None if r.gps_residual_m is None else round(r.gps_residual_m, 3),
+        "camera": None if r.camera is None else r.camera.to_json(),
+        "dem_offset_m": r.dem_offset_m,
+    }
+    out["feature"] = feature(geom, props)
+    return out
+
+
+# -- the driver's merge ------------------------------------------------------------------------
+
+
+def _model_offsets(regs: list[UnitRegistration]) -> list[int]:
+    """Index of each unit's first model in the flight's model list (units in order)."""
+    offsets, n = [], 0
+    for u in regs:
+        offsets.append(n)
+        n += len(u.doc["models"])
+    return offsets
+
+
+def _shifted(outcome: dict[str, Any], offset: int) -> dict[str, Any]:
+    """A unit's photo outcome with its model index made the flight's."""
+    if outcome["model"] is None or offset == 0:
+        return outcome
+    out = {**outcome, "model": outcome["model"] + offset}
+    if out["feature"] is not None:
+        f = out["feature"]
+        out["feature"] = {**f, "properties": {**f["properties"], "model": out["model"]}}
+    return out
+
+
+def _merge_units(
+    regs: list[UnitRegistration],
+    photos: list[PhotoRecord],
+    results: dict[str, dict[str, Any]],
+) -> list[dict[str, Any]]:
+    """The units' photo outcomes into ``results`` and their model reports renumbered across
+    units (returned). With tiles, each photo comes from its most central tile among those
+    that registered it in a model at least half the size of its largest (else any that
+    registered it; else the most central tile's status)."""
+    offsets = _model_offsets(regs)
+    models = [
+        {**m, "index": m["index"] + off} for u, off in zip(regs, offsets, strict=True)
+        for m in u.doc["models"]
+    ]  # fmt: skip
+    per_tile = [u.photos for u in regs]
+    if len(regs) == 1:
+        for name, outcome in per_tile[0].items():
+            results[name] = outcome
+        return models
+    frame = LocalFrame(regs[0].epsg)
     for p in photos:
         x, y = frame.to_local([p.lon], [p.lat])
         px, py = float(np.atleast_1d(x)[0]), float(np.atleast_1d(y)[0])
         options = [
             (centrality(u.tile, px, py), k)
-            for k, u in enumerate(units)
+            for k, u in enumerate(regs)
             if u.tile is not None and p.image in per_tile[k]
         ]
         # Registered size of the photo's model in each tile (0 = not registered there).
         size = {
-            k: models[m].registered if (m := per_tile[k][p.image].model) is not None else 0
+            k: regs[k].doc["models"][m]["registered"]
+            if (m := per_tile[k][p.image]["model"]) is not None
+            else 0
             for _, k in options
         }
         # A tile that cut the photo's line into a short piece registers it in a small model
@@ -522,7 +800,8 @@ def _process_units(
         registered = [k for _, k in options if size[k] > 0]
         best = registered[0] if registered else (options[0][1] if options else None)
         if best is not None:
-            results[p.image] = per_tile[best][p.image]
+            results[p.image] = _shifted(per_tile[best][p.image], offsets[best])
+    return models
 
 
 def _process_models(
@@ -588,6 +867,8 @@ def _process_models(
                 settings.homography_ransac_px,
                 settings.min_correspondences,
                 settings.seed,
+                settings.homography_ransac_iterations,
+                settings.homography_ransac_confidence,
             )
             r.fit = fit
             if fit.homography is None:
@@ -695,7 +976,14 @@ def _dem_surface(
         # The tilt moved the cameras sideways (they are far above the points' centre): fit
         # yaw, scale and horizontal translation to GPS again, keeping the new vertical.
         cams, g, _ = _model_arrays(rec, names, gps)
-        yaw, _ = upright.robust_fit(cams, g, 2, settings.gps_sigma_horizontal_m)
+        yaw, _ = upright.robust_fit(
+            cams,
+            g,
+            2,
+            settings.gps_sigma_horizontal_m,
+            settings.gps_outlier_rounds,
+            settings.gps_outlier_sigmas,
+        )
         rec.transform(_sim3d(yaw))
     assert tie is not None and first is not None
     report.extra["dem_tilt_corrected_deg"] = round(first.tilt_deg, 3)
@@ -724,35 +1012,36 @@ def _stats(values: list[float]) -> dict[str, float | None]:
 def _write_outputs(
     work: WorkDir,
     frame: LocalFrame | None,
-    units: list[SfmUnit],
+    regs: list[UnitRegistration],
     all_records: list[PhotoRecord],
-    results: dict[str, PhotoResult],
-    models: list[ModelReport],
-    settings: GeoreferenceSettings,
+    results: dict[str, dict[str, Any]],
+    models: list[dict[str, Any]],
     seconds: float,
     dem: Dem | None = None,
     timings: dict[str, dict[str, Any]] | None = None,
     mapper_error: str | None = None,
 ) -> None:
-    # 1. Georegistered COLMAP models (a new folder replaces the old one atomically).
-    if any(m.reconstruction is not None and m.error is None for m in models):
+    # 1. Georegistered COLMAP models (a new folder replaces the old one atomically), linked
+    #    from the units' registration folders (one inode: no copy of the models).
+    offsets = _model_offsets(regs)
+    written = [
+        (u, m["index"], off + m["index"])
+        for u, off in zip(regs, offsets, strict=True)
+        for m in u.doc["models"]
+        if m["error"] is None
+    ]
+    if written:
         origins: dict[str, list[float]] = {}
-        model_origin = {}
-        for u in units:
-            for rec in u.sfm.reconstructions:
-                model_origin[id(rec)] = u.sfm.origin.tolist()
         with atomic_path(work.sfm_model_dir) as tmp:
             tmp.mkdir(parents=True)
-            for m in models:
-                if m.reconstruction is not None and m.error is None:
-                    (tmp / str(m.index)).mkdir()
-                    m.reconstruction.write(str(tmp / str(m.index)))
-                    origins[str(m.index)] = model_origin.get(id(m.reconstruction), [0, 0, 0])
+            for u, index, flight_index in written:
+                _link_tree(u.model_dir(index), tmp / str(flight_index))
+                origins[str(flight_index)] = u.doc["sfm"]["origin"]
             first = next(iter(origins.values()))
             (tmp / work.sfm_frame_json.name).write_text(
                 json.dumps(
                     {
-                        "crs": f"EPSG:{units[0].sfm.epsg}",
+                        "crs": f"EPSG:{regs[0].epsg}",
                         "origin": first,
                         # Tiles each have their own origin (equal to "origin" without tiles).
                         "origins": origins,
@@ -762,57 +1051,23 @@ def _write_outputs(
                 encoding="utf-8",
             )
 
-    # 2. footprints.geojson: every photo with a homography.
-    features = []
+    # 2. footprints.geojson: every photo with a homography (features made by the units).
     crs = frame.crs_name if frame else None
-    for r in results.values():
-        if r.fit is None or r.fit.homography is None or r.footprint is None:
-            continue
-        fp = r.footprint
-        geom = frame.geometry_to_wgs84(fp.geometry) if (frame and fp.geometry is not None) else None
-        props = {
-            "image": r.photo.image,
-            "status": r.status,
-            "reason": r.reason,
-            "inlier_ratio": round(r.fit.inlier_ratio, 4),
-            "n_correspondences": r.fit.n_correspondences,
-            "n_inliers": r.fit.n_inliers,
-            "area_km2": None if fp.area_km2 is None else round(fp.area_km2, 6),
-            "aspect_ratio": None
-            if fp.aspect_ratio is None or not np.isfinite(fp.aspect_ratio)
-            else round(fp.aspect_ratio, 4),
-            "reprojection_error_px": None
-            if r.fit.reprojection_error_px is None
-            else round(r.fit.reprojection_error_px, 3),
-            "homography": _rounded(r.fit.homography),
-            "crs": crs,
-            "width": r.photo.width,
-            "height": r.photo.height,
-            "crosses_horizon": fp.crosses_horizon,
-            "clipped": fp.clipped,
-            "model": r.model,
-            "camera_local": None
-            if r.camera_local is None
-            else [round(float(v), 3) for v in r.camera_local],
-            "gps_residual_m": None if r.gps_residual_m is None else round(r.gps_residual_m, 3),
-            "camera": None if r.camera is None else r.camera.to_json(),
-            "dem_offset_m": r.dem_offset_m,
-        }
-        features.append(feature(geom, props))
+    features = [r["feature"] for r in results.values() if r["feature"] is not None]
     write_geojson(work.footprints_geojson, features, extra={"local_crs": crs})
 
     # 3. georeference.json
-    registered = [r for r in results.values() if r.model is not None]
-    tilts_b = [m.tilt_before_deg for m in models if m.tilt_before_deg is not None]
-    tilts_a = [m.tilt_after_deg for m in models if m.tilt_after_deg is not None]
+    registered = [r for r in results.values() if r["model"] is not None]
+    tilts_b = [m["tilt_before_deg"] for m in models if m["tilt_before_deg"] is not None]
+    tilts_a = [m["tilt_after_deg"] for m in models if m["tilt_after_deg"] is not None]
     status_counts: dict[str, int] = {}
     for r in results.values():
-        status_counts[r.status] = status_counts.get(r.status, 0) + 1
-    main = next((m for m in models if m.error is None), None)
-    info: dict[str, dict[str, Any]] = {}
-    for u in units:
-        for name, v in u.sfm.photo_info.items():
-            info.setdefault(name, v)
+        status_counts[r["status"]] = status_counts.get(r["status"], 0) + 1
+    main = next((m for m in models if m["error"] is None), None)
+    focal: dict[str, Any] = {}
+    for u in regs:
+        for name, v in u.doc["focal_source"].items():
+            focal.setdefault(name, v)
     doc = {
         "crs": crs,
         "total": len(results),
@@ -820,24 +1075,24 @@ def _write_outputs(
         "with_homography": len(features),
         "statuses": status_counts,
         "gps_residual_m": _stats(
-            [r.gps_residual_m for r in registered if r.gps_residual_m is not None]
+            [r["gps_residual_m"] for r in registered if r["gps_residual_m"] is not None]
         ),
         "gps_residual_horizontal_m": _stats(
             [
-                r.gps_residual_horizontal_m
+                r["gps_residual_horizontal_m"]
                 for r in registered
-                if r.gps_residual_horizontal_m is not None
+                if r["gps_residual_horizontal_m"] is not None
             ]
         ),
-        "collinearity": main.collinearity if main else None,
+        "collinearity": main["collinearity"] if main else None,
         "plane_tilt_before_deg": tilts_b[0] if tilts_b else None,
         "plane_tilt_after_deg": tilts_a[0] if tilts_a else None,
-        "models": [m.to_json() for m in models],
-        "sfm": _sfm_doc(units),
+        "models": models,
+        "sfm": _sfm_doc(regs),
         "tiles": [
-            {**u.tile.to_json(), "key": u.sfm.key, "cached": u.sfm.cached, **u.sfm.stats}
-            for u in units
-            if u.tile is not None
+            {**u.tile.to_json(), "key": s["key"], "cached": u.sfm_cached, **s["stats"]}
+            for u in regs
+            if u.tile is not None and (s := u.doc["sfm"])
         ],
         # Wall and CPU seconds per sub-step; "cached" steps were reused (their recorded cost).
         "timings": timings or {},
@@ -851,20 +1106,20 @@ def _write_outputs(
         else {
             **dem.describe(),
             "vertical_offset_m": {
-                str(m.index): m.extra.get("dem_offset_m")
+                str(m["index"]): m["extra"].get("dem_offset_m")
                 for m in models
-                if m.extra.get("dem_offset_m") is not None
+                if m["extra"].get("dem_offset_m") is not None
             },
         },
         "images": [
             {
-                "image": r.photo.image,
-                "status": r.status,
-                "reason": r.reason,
-                "model": r.model,
-                "focal_source": info.get(r.photo.image, {}).get("focal_source"),
+                "image": name,
+                "status": r["status"],
+                "reason": r["reason"],
+                "model": r["model"],
+                "focal_source": focal.get(name),
             }
-            for r in results.values()
+            for name, r in results.items()
         ],
     }
     work.write_json(work.georeference_json, doc)
@@ -873,16 +1128,35 @@ def _write_outputs(
     _update_images_geojson(work, all_records, results)
 
 
-def _sfm_doc(units: list[SfmUnit]) -> dict[str, Any] | None:
-    if not units:
+def _link_tree(src: Path, dst: Path) -> None:
+    """``dst`` as a copy of the files of ``src`` by hard links (copies where the filesystem
+    has none)."""
+    dst.mkdir(parents=True)
+    for f in sorted(src.iterdir()):
+        if f.is_dir():
+            _link_tree(f, dst / f.name)
+            continue
+        try:
+            os.link(f, dst / f.name)
+        except OSError:
+            shutil.copy2(f, dst / f.name)
+
+
+def _sfm_doc(regs: list[UnitRegistration]) -> dict[str, Any] | None:
+    if not regs:
         return None
-    if len(units) == 1:
-        sfm = units[0].sfm
-        return {"key": sfm.key, "cached": sfm.cached, "folder": sfm.cache_dir.name, **sfm.stats}
-    stats = [u.sfm.stats for u in units]
+    if len(regs) == 1:
+        sfm = regs[0].doc["sfm"]
+        return {
+            "key": sfm["key"],
+            "cached": regs[0].sfm_cached,
+            "folder": sfm["folder"],
+            **sfm["stats"],
+        }
+    stats = [u.doc["sfm"]["stats"] for u in regs]
     return {
-        "tiles": len(units),
-        "cached": all(u.sfm.cached for u in units),
+        "tiles": len(regs),
+        "cached": all(u.sfm_cached for u in regs),
         "pairs": sum(int(s.get("pairs", 0)) for s in stats),
         "verified_pairs": sum(int(s.get("verified_pairs", 0)) for s in stats),
         "models": [n for s in stats for n in s.get("models", [])],
@@ -893,7 +1167,7 @@ def _sfm_doc(units: list[SfmUnit]) -> dict[str, Any] | None:
 
 
 def _update_images_geojson(
-    work: WorkDir, all_records: list[PhotoRecord], results: dict[str, PhotoResult]
+    work: WorkDir, all_records: list[PhotoRecord], results: dict[str, dict[str, Any]]
 ) -> None:
     path = work.images_geojson
     try:
@@ -910,7 +1184,7 @@ def _update_images_geojson(
             props["georeference_status"] = NOT_USABLE
             props["georeference_reason"] = f"ingest status {props.get('status')}"
         else:
-            props["georeference_status"] = r.status
-            props["georeference_reason"] = r.reason
+            props["georeference_status"] = r["status"]
+            props["georeference_reason"] = r["reason"]
     extra = {k: v for k, v in data.items() if k not in ("type", "features")}
     write_geojson(path, data.get("features", []), extra=extra or None)

@@ -20,6 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from damagemap.config import GeoreferenceSettings
+
+#: The settings' defaults, for callers (tests, benchmarks) that give no value.
+_DEFAULTS = GeoreferenceSettings()
+
 
 @dataclass
 class Plane:
@@ -60,9 +65,10 @@ def fit_plane_ransac(
     points: np.ndarray,
     threshold: float,
     rng: np.random.Generator | None = None,
-    iterations: int = 500,
+    iterations: int = _DEFAULTS.plane_ransac_iterations,
 ) -> Plane | None:
-    """Dominant plane through ``points`` (RANSAC on 3 points, then least squares on inliers)."""
+    """Dominant plane through ``points`` (RANSAC on ``iterations`` 3-point samples, then least
+    squares on the inliers)."""
     pts = np.asarray(points, float)
     if len(pts) < 3:
         return None
@@ -193,15 +199,21 @@ def umeyama(src: np.ndarray, dst: np.ndarray, dims: int = 3) -> Similarity:
 
 
 def robust_fit(
-    src: np.ndarray, dst: np.ndarray, dims: int, sigma: float, rounds: int = 3
+    src: np.ndarray,
+    dst: np.ndarray,
+    dims: int,
+    sigma: float,
+    rounds: int = _DEFAULTS.gps_outlier_rounds,
+    cutoff: float = _DEFAULTS.gps_outlier_sigmas,
 ) -> tuple[Similarity, np.ndarray]:
-    """Similarity with iterative rejection of GPS blunders (> max(3 sigma, 3 x robust spread))."""
+    """Similarity with iterative rejection of GPS blunders: residuals above ``cutoff`` x the
+    larger of ``sigma`` and the residuals' robust spread (``georeference.gps_outlier_sigmas``)."""
     keep = np.ones(len(src), bool)
     sim = umeyama(src, dst, dims)
     for _ in range(rounds):
         res = np.linalg.norm(sim.apply(src) - dst, axis=1)
         mad = 1.4826 * float(np.median(res[keep])) if keep.any() else 0.0
-        new_keep = res <= max(3.0 * sigma, 3.0 * mad)
+        new_keep = res <= cutoff * max(sigma, mad)
         if new_keep.sum() < max(2, len(src) // 2) or np.array_equal(new_keep, keep):
             break
         keep = new_keep
@@ -238,6 +250,9 @@ def georegister(
     gps_sigma_m: float,
     always_upright: bool = False,
     rng: np.random.Generator | None = None,
+    plane_iterations: int = _DEFAULTS.plane_ransac_iterations,
+    outlier_sigmas: float = _DEFAULTS.gps_outlier_sigmas,
+    outlier_rounds: int = _DEFAULTS.gps_outlier_rounds,
 ) -> Registration:
     """Similarity taking a model (camera centres, 3D points) onto GPS positions, upright.
 
@@ -263,12 +278,12 @@ def georegister(
     if len(points) < 3:
         raise RegistrationError("too few 3D points to fit the ground plane")
     s0 = spread_gps / spread_cam  # Model units -> metres, for the plane threshold.
-    plane = fit_plane_ransac(points, plane_threshold_m / s0, rng)
+    plane = fit_plane_ransac(points, plane_threshold_m / s0, rng, plane_iterations)
     if plane is None:
         raise RegistrationError("no ground plane found among the 3D points")
     plane = orient_toward(plane, cameras)
 
-    plain, plain_keep = robust_fit(cameras, gps, 3, gps_sigma_m)
+    plain, plain_keep = robust_fit(cameras, gps, 3, gps_sigma_m, outlier_rounds, outlier_sigmas)
     tilt_before = tilt_deg(plain.rotation @ plane.normal)
 
     method = "similarity"
@@ -276,11 +291,13 @@ def georegister(
     if always_upright or ratio < collinearity_ratio or tilt_before > max_tilt_deg:
         method = "upright"
         up = Similarity(1.0, rotation_between(plane.normal, np.array([0.0, 0.0, 1.0])), np.zeros(3))
-        yaw, keep = robust_fit(up.apply(cameras), gps, 2, gps_sigma_m)
+        yaw, keep = robust_fit(
+            up.apply(cameras), gps, 2, gps_sigma_m, outlier_rounds, outlier_sigmas
+        )
         transform = yaw.compose(up)
 
     pts_after = transform.apply(points[plane.inliers])
-    refit = fit_plane_ransac(pts_after, plane_threshold_m, rng)
+    refit = fit_plane_ransac(pts_after, plane_threshold_m, rng, plane_iterations)
     tilt_after = tilt_deg(refit.normal) if refit is not None else None
     return Registration(
         transform=transform,
@@ -309,7 +326,8 @@ def ground_plane(
     cameras: np.ndarray,
     threshold_m: float,
     rng: np.random.Generator | None = None,
+    iterations: int = _DEFAULTS.plane_ransac_iterations,
 ) -> Plane | None:
     """The ground plane in the registered (metric, z-up) frame, normal pointing up."""
-    plane = fit_plane_ransac(points, threshold_m, rng)
+    plane = fit_plane_ransac(points, threshold_m, rng, iterations)
     return orient_toward(plane, cameras) if plane is not None else None

@@ -58,7 +58,6 @@ from damagemap.localize.layers import (
     write_estimates_geojson,
 )
 from damagemap.localize.project import (
-    DEM_EDGE_PX,
     project_cam_damage,
     project_dem,
     project_footprint_damage,
@@ -79,7 +78,6 @@ from damagemap.progress import log, track
 from damagemap.workdir import WorkDir
 
 __all__ = [
-    "DEM_EDGE_PX",
     "EMPTY",
     "ESTIMATE_C_LABELS",
     "GRID_SIZE_M",
@@ -116,7 +114,7 @@ __all__ = [
 def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
     """Build the three estimates and write every output; returns the stage summary."""
     # 1. One record per photo: ingest + georeference + detect, joined by image name.
-    inputs = load_inputs(work)
+    inputs = load_inputs(work, settings)
     frame, photos = inputs.frame, inputs.photos
     used = [p for p in photos if p.used]
     used_damage = [p for p in used if p.damage]
@@ -129,7 +127,7 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
 
     # 2. Each used damage photo on the ground: its damage polygons (c) and its footprint (b).
     cam_geoms = [
-        project_cam_damage(p, settings.clip_to_footprint)
+        project_cam_damage(p, settings)
         for p in track(used_damage, desc="localize", total=len(used_damage))
     ]
     fp_geoms = [project_footprint_damage(p) for p in used_damage]

@@ -19,18 +19,15 @@ from shapely.geometry import Polygon
 from shapely.geometry.base import BaseGeometry
 
 from damagemap.camera import CameraModel
+from damagemap.config import LocalizeSettings, Settings
 from damagemap.dem import Dem, Surface
-from damagemap.errors import InputError
+from damagemap.errors import ConfigError, InputError
 from damagemap.geo import LocalFrame, read_geojson
 from damagemap.ingest import STATUS_IGNORED, load_photos
 from damagemap.polygons import polygonal, repair
 from damagemap.progress import log
+from damagemap.statuses import GRID_STATUSES, STATUS_USED
 from damagemap.workdir import WorkDir
-
-#: Footprint statuses (georeference contract). Only "used" photos enter (b) and (c); the
-#: filtered ones keep their geometry so the evaluation's gamma grid can re-admit them.
-STATUS_USED = "used"
-GRID_STATUSES = ("used", "too_large", "too_elongated")
 
 #: Name of estimate (c) per detector method (``detections.json`` ``model.method``); a
 #: detections file without a known method was made by another detector.
@@ -103,12 +100,26 @@ class LocalizeInputs:
     ignored: list[str] = field(default_factory=list)
 
 
-def load_inputs(work: WorkDir) -> LocalizeInputs:
+def recorded_settings(work: WorkDir) -> LocalizeSettings:
+    """The localize settings the run in ``work`` recorded (``OUT/config.toml``), for the later
+    stages that read its inputs again; the defaults when there is no readable record."""
+    if work.config_toml.exists():
+        try:
+            return Settings.load(work.config_toml).localize
+        except ConfigError as exc:
+            log.warning("%s unreadable (%s); default localize settings", work.config_toml, exc)
+    return LocalizeSettings()
+
+
+def load_inputs(work: WorkDir, settings: LocalizeSettings | None = None) -> LocalizeInputs:
     """Join images.geojson, footprints.geojson and detections.json by image name.
 
     Entries ingest listed as ``ignored`` (not photos: a .txt, a sub-folder not searched) are
-    not photos here: only their names are kept (``ignored``), for the counts.
+    not photos here: only their names are kept (``ignored``), for the counts. ``settings``:
+    the localize stage's; None = those the run recorded (:func:`recorded_settings`).
     """
+    if settings is None:
+        settings = recorded_settings(work)
     records = load_photos(work)
     ignored = [p.image for p in records if p.status == STATUS_IGNORED]
     photos = {
@@ -132,7 +143,7 @@ def load_inputs(work: WorkDir) -> LocalizeInputs:
     georef = work.read_json(work.georeference_json) if work.georeference_json.exists() else {}
     _attach_dem(photos, fp_features, georef, frame)
     _join_sfm_status(photos, georef)
-    model, missing = _join_detections(work, photos)
+    model, missing = _join_detections(work, photos, settings.default_probability_threshold)
     return LocalizeInputs(
         frame,
         sorted(photos.values(), key=lambda p: p.image),
@@ -208,10 +219,11 @@ def _join_sfm_status(photos: dict[str, PhotoInput], georef: Any) -> None:
 
 
 def _join_detections(
-    work: WorkDir, photos: dict[str, PhotoInput]
+    work: WorkDir, photos: dict[str, PhotoInput], fallback_threshold: float
 ) -> tuple[dict[str, Any], list[str]]:
     """Decision, probability and pixel polygons of each photo; returns the detector's
-    ``model`` and the names ingest does not list."""
+    ``model`` and the names ingest does not list. An entry with a probability and no
+    decision is damage at the model's threshold, else at ``fallback_threshold``."""
     detections = work.read_json(work.detections_json)
     if not isinstance(detections, dict) or not isinstance(detections.get("images"), list):
         raise InputError(
@@ -219,7 +231,8 @@ def _join_detections(
         )
     model = detections.get("model") if isinstance(detections.get("model"), dict) else {}
     assert isinstance(model, dict)
-    default_threshold = float_or_none(model.get("threshold"))
+    model_threshold = float_or_none(model.get("threshold"))
+    threshold = model_threshold if model_threshold is not None else fallback_threshold
     unknown: list[str] = []
     for entry in detections["images"]:
         if not isinstance(entry, dict) or "image" not in entry:
@@ -228,23 +241,20 @@ def _join_detections(
         if photo is None:
             unknown.append(str(entry["image"]))
             continue
-        _apply_detection(photo, entry, default_threshold)
+        _apply_detection(photo, entry, threshold)
     return model, unknown
 
 
-def _apply_detection(
-    photo: PhotoInput, entry: dict[str, Any], default_threshold: float | None
-) -> None:
+def _apply_detection(photo: PhotoInput, entry: dict[str, Any], threshold: float) -> None:
     """One detections.json entry onto its photo (polygons scaled to the photo's pixels)."""
     photo.probability = float_or_none(entry.get("probability"))
     is_damage = entry.get("is_damage")
     if isinstance(is_damage, bool):
         photo.is_damage = is_damage
     elif photo.probability is not None:
-        # No decision given: apply the model's threshold (0.5 without one).
-        photo.is_damage = photo.probability >= (
-            default_threshold if default_threshold is not None else 0.5
-        )
+        # No decision given: the model's threshold (localize.default_probability_threshold
+        # without one).
+        photo.is_damage = photo.probability >= threshold
     else:
         photo.is_damage = False
         photo.problems.append("detection has neither is_damage nor probability")

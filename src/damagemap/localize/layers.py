@@ -20,10 +20,10 @@ from shapely.geometry.base import BaseGeometry
 
 from damagemap.config import LocalizeSettings
 from damagemap.errors import ConfigError
-from damagemap.geo import LocalFrame, feature, geometry_to_geojson, write_geojson
+from damagemap.geo import LocalFrame, feature, geojson_is_null, write_geojson
 from damagemap.gis import Layer
 from damagemap.localize.inputs import PhotoInput
-from damagemap.localize.votes import Region, dissolve_votes
+from damagemap.localize.votes import Region, dissolve_levels
 from damagemap.polygons import repair
 from damagemap.progress import log
 from damagemap.workdir import WorkDir
@@ -150,8 +150,9 @@ def point_estimate(photos: Sequence[PhotoInput], frame: LocalFrame) -> PointEsti
 def publishable(regions: list[Region], frame: LocalFrame) -> list[Region]:
     """The regions whose WGS84 GeoJSON geometry is not null (never publish an empty feature)."""
     kept = []
-    for r in regions:
-        if geometry_to_geojson(frame.geometry_to_wgs84(r.geometry)) is None:
+    null = geojson_is_null(_to_wgs84(frame, [r.geometry for r in regions]))
+    for r, vanishes in zip(regions, null.tolist(), strict=True):
+        if vanishes:
             log.warning(
                 "localize: dropping a region of %.3g m2 that vanishes at GeoJSON precision",
                 r.geometry.area,
@@ -159,6 +160,17 @@ def publishable(regions: list[Region], frame: LocalFrame) -> list[Region]:
             continue
         kept.append(r)
     return kept
+
+
+def _to_wgs84(frame: LocalFrame, geoms: Sequence[BaseGeometry]) -> list[BaseGeometry]:
+    """:meth:`LocalFrame.geometry_to_wgs84` of every geometry, in one transform call."""
+    if not geoms:
+        return []
+    out = shapely.transform(
+        np.array(geoms, dtype=object),
+        lambda xy: np.column_stack(frame.to_wgs84(xy[:, 0], xy[:, 1])),
+    )
+    return list(out.tolist())
 
 
 def write_estimates_geojson(
@@ -179,10 +191,8 @@ def write_estimates_geojson(
         (work.damage_geojson, cam, "sfm+cam"),
         (work.damage_footprints_geojson, footprints, "sfm+footprints"),
     ):
-        feats = [
-            feature(frame.geometry_to_wgs84(r.geometry), pr)
-            for r, pr in zip(est.regions, est.properties, strict=True)
-        ]
+        wgs84 = _to_wgs84(frame, [r.geometry for r in est.regions])
+        feats = [feature(g, pr) for g, pr in zip(wgs84, est.properties, strict=True)]
         write_geojson(path, feats, {**extra, "estimate": name})
     write_geojson(
         work.damage_points_geojson,
@@ -239,12 +249,13 @@ def votes_layers(
     """``damage_votes_ge_K`` and ``damage_footprints_votes_ge_K``: each level dissolved."""
     layers: list[Layer] = []
     vote_areas: dict[str, dict[str, float]] = {"cam": {}, "footprints": {}}
+    by_level = {
+        "cam": dissolve_levels(cam_regions, levels),
+        "footprints": dissolve_levels(fp_regions, levels),
+    }
     for k in sorted(set(levels)):
-        for est, regions, prefix in (
-            ("cam", cam_regions, "damage"),
-            ("footprints", fp_regions, "damage_footprints"),
-        ):
-            dissolved = dissolve_votes(regions, k)
+        for est, prefix in (("cam", "damage"), ("footprints", "damage_footprints")):
+            dissolved = by_level[est][k]
             if dissolved_m2 is not None:
                 dissolved_m2[(est, k)] = float(dissolved.area)
             vote_areas[est][str(k)] = round(dissolved.area / 1e6, 6)

@@ -14,16 +14,10 @@ from shapely.geometry import Polygon, box
 from shapely.geometry.base import BaseGeometry
 
 from damagemap.camera import CameraModel
+from damagemap.config import LocalizeSettings
 from damagemap.dem import Surface, project_pixels
 from damagemap.localize.inputs import PhotoInput
-from damagemap.polygons import EMPTY, polygonal, repair
-
-#: Longest polygon edge (pixels) before ray casting: between vertices the ground image of a
-#: straight pixel edge is curved by the relief (and the lens), so edges are densified first.
-DEM_EDGE_PX = 4.0
-#: How far (metres) rays that miss the terrain reach when the photo has no footprint to
-#: bound them (they are sent past it; the footprint clip cuts them).
-DEM_MISS_REACH_M = 3000.0
+from damagemap.polygons import EMPTY, clip_half_plane, polygonal, repair
 
 
 def project_homography(h: np.ndarray, geom: BaseGeometry) -> BaseGeometry:
@@ -45,20 +39,24 @@ def project_dem(
     surface: Surface,
     pixel: BaseGeometry,
     footprint: BaseGeometry | None,
+    settings: LocalizeSettings | None = None,
 ) -> BaseGeometry:
-    """Map a pixel-space geometry onto the DEM by casting a ray through every (densified) vertex.
+    """Map a pixel-space geometry onto the DEM by casting a ray through every vertex, edges
+    densified to ``settings.dem_edge_px`` first (``settings`` None: the defaults).
 
     Rays that miss the terrain (sky above the horizon, beyond the range) are sent to a point
-    far along their horizontal direction, past the footprint: the footprint clip that follows
-    then cuts the polygon where the visible ground ends, as with the homography.
+    far along their horizontal direction, past the footprint (or ``dem_miss_reach_m`` without
+    one): the footprint clip that follows then cuts the polygon where the visible ground
+    ends, as with the homography.
     """
-    dense = shapely.segmentize(pixel, DEM_EDGE_PX)
+    settings = settings if settings is not None else LocalizeSettings()
+    dense = shapely.segmentize(pixel, settings.dem_edge_px)
     centre = camera.center
     if footprint is not None and not footprint.is_empty:
         xy = shapely.get_coordinates(footprint)
         reach = float(np.max(np.hypot(xy[:, 0] - centre[0], xy[:, 1] - centre[1])))
     else:
-        reach = DEM_MISS_REACH_M
+        reach = settings.dem_miss_reach_m
     far = 2.0 * reach + 100.0
 
     def fn(px: np.ndarray) -> np.ndarray:
@@ -110,20 +108,11 @@ def visible_region(photo: PhotoInput) -> BaseGeometry:
 
 
 def _half_plane(a: float, b: float, c: float, rect: Polygon | None) -> BaseGeometry:
-    """{(x, y): a x + b y + c >= 0} intersected with ``rect`` (Sutherland-Hodgman on a convex box)."""
+    """{(x, y): a x + b y + c >= 0} intersected with ``rect`` (:func:`clip_half_plane`)."""
     if rect is None:
         # No photo size known: a large square stands in for the plane.
         rect = box(-1e7, -1e7, 1e7, 1e7)
-    pts = list(rect.exterior.coords)[:-1]
-    out: list[tuple[float, float]] = []
-    for i in range(len(pts)):
-        p, q = pts[i], pts[(i + 1) % len(pts)]
-        fp, fq = a * p[0] + b * p[1] + c, a * q[0] + b * q[1] + c
-        if fp >= 0:
-            out.append(p)
-        if (fp >= 0) != (fq >= 0):
-            t = fp / (fp - fq)
-            out.append((p[0] + t * (q[0] - p[0]), p[1] + t * (q[1] - p[1])))
+    out = clip_half_plane(list(rect.exterior.coords)[:-1], a, b, c)
     return Polygon(out) if len(out) >= 3 else EMPTY
 
 
@@ -132,8 +121,10 @@ def project_footprint_damage(photo: PhotoInput) -> BaseGeometry:
     return photo.footprint if photo.footprint is not None else EMPTY
 
 
-def project_cam_damage(photo: PhotoInput, clip_to_footprint: bool = True) -> BaseGeometry:
-    """Estimate (c) for one photo: its damage polygons on the ground (local frame, polygonal)."""
+def project_cam_damage(photo: PhotoInput, settings: LocalizeSettings | None = None) -> BaseGeometry:
+    """Estimate (c) for one photo: its damage polygons on the ground (local frame, polygonal),
+    with ``settings`` (None: the defaults) for the footprint clip and the DEM ray casting."""
+    settings = settings if settings is not None else LocalizeSettings()
     if photo.homography is None or not photo.pixel_polygons:
         return EMPTY
     pixel = shapely.union_all(photo.pixel_polygons)
@@ -143,7 +134,7 @@ def project_cam_damage(photo: PhotoInput, clip_to_footprint: bool = True) -> Bas
         )
         if pixel.is_empty:
             return EMPTY
-        ground = project_dem(photo.camera, photo.surface, pixel, photo.footprint)
+        ground = project_dem(photo.camera, photo.surface, pixel, photo.footprint, settings)
     else:
         pixel = polygonal(shapely.intersection(pixel, visible_region(photo)))
         if pixel.is_empty:
@@ -152,6 +143,6 @@ def project_cam_damage(photo: PhotoInput, clip_to_footprint: bool = True) -> Bas
     if not ground.is_valid:
         ground = repair(ground)
     ground = polygonal(ground)
-    if clip_to_footprint and photo.footprint is not None:
+    if settings.clip_to_footprint and photo.footprint is not None:
         ground = polygonal(shapely.intersection(ground, photo.footprint))
     return ground

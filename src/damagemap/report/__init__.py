@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from typing import Any
 
-from damagemap.config import ConfigError, LocalizeSettings, Settings
-from damagemap.progress import log
+from damagemap.config import LocalizeSettings
+from damagemap.localize.inputs import recorded_settings
 from damagemap.report.figures import write_figures
 from damagemap.report.inputs import RunOutputs, load_outputs
 from damagemap.report.pdf import write_pdf
@@ -28,14 +28,7 @@ def write_report(work: WorkDir, settings: LocalizeSettings | None = None) -> dic
     ``OUT/config.toml``, so a re-rendered map keeps the basemap the run was given.
     """
     if settings is None:
-        settings = LocalizeSettings()
-        if work.config_toml.exists():
-            try:
-                settings = Settings.load(work.config_toml).localize
-            except ConfigError as exc:
-                log.warning(
-                    "report: %s unreadable (%s); default map settings", work.config_toml, exc
-                )
+        settings = recorded_settings(work)
     out = load_outputs(work)
     result = write_map(out, settings.basemap, settings.basemap_max_tiles)
     result["figures"] = write_figures(out)

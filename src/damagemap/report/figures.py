@@ -129,7 +129,7 @@ def _map_extent(out: RunOutputs) -> BaseGeometry | None:
     # footprints can be kilometres long and would shrink everything else to a dot).
     if out.boundary is not None:
         return out.boundary
-    used = [f for f in out.footprints if f["properties"].get("status") == "used"]
+    used = out.used_footprints
     parts = [
         g for g in (union_of(used), union_of(out.damage), union_of(out.images)) if g is not None
     ]

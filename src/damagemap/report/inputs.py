@@ -24,11 +24,17 @@ from damagemap.evaluate import load_extent as evaluate_load_extent
 from damagemap.geo import WGS84, LocalFrame, feature_geometry, read_geojson, transform_geometry
 from damagemap.ingest import STATUS_IGNORED
 from damagemap.progress import log
+from damagemap.statuses import STATUS_USED
 from damagemap.workdir import WorkDir
 
 #: Displayed reference / boundary geometries are simplified until they have at most this
 #: many vertices, so a parish-sized flood extent does not make the page tens of MB.
 MAX_DISPLAY_VERTICES = 150_000
+
+
+def is_used(footprint: dict[str, Any]) -> bool:
+    """A footprints.geojson feature kept by the filters (status ``used``)."""
+    return (footprint.get("properties") or {}).get("status") == STATUS_USED
 
 
 @dataclass
@@ -58,6 +64,11 @@ class RunOutputs:
     #: unreadable).
     reference: BaseGeometry | None = None
     boundary: BaseGeometry | None = None
+
+    @property
+    def used_footprints(self) -> list[dict[str, Any]]:
+        """The footprints kept by the filters (status ``used``): the photos of (b) and (c)."""
+        return [f for f in self.footprints if is_used(f)]
 
     @property
     def images_dir(self) -> Path | None:

@@ -36,7 +36,7 @@ def run_summary(out: RunOutputs) -> dict[str, Any]:
     photos = len(out.images)
     with_gps = sum(1 for f in out.images if f["properties"].get("status") == "ok")
     georeferenced = sum(1 for f in out.footprints if f["properties"].get("homography") is not None)
-    used = sum(1 for f in out.footprints if f["properties"].get("status") == "used")
+    used = len(out.used_footprints)
     damaged = sum(1 for d in out.detections.values() if d.get("is_damage"))
     summary: dict[str, Any] = {
         "photos": photos,

@@ -40,7 +40,7 @@ from damagemap.geo import geometry_to_geojson
 from damagemap.localize import estimate_c_label
 from damagemap.progress import log
 from damagemap.report.basemap import embed_tiles
-from damagemap.report.inputs import RunOutputs, thumbnail_data_uri
+from damagemap.report.inputs import RunOutputs, is_used, thumbnail_data_uri
 from damagemap.report.summary import run_summary, summary_rows
 from damagemap.styles import ALIASES, votes_classes
 
@@ -310,7 +310,7 @@ class _Page:
                 },
             )
             if display is not None:
-                (used if str(props.get("status")) == "used" else filtered).append(display)
+                (used if is_used(f) else filtered).append(display)
         self.add_layer(
             "filtered_footprints",
             "Filtered footprints (reason in popup)",
@@ -433,7 +433,7 @@ def initial_view(out: RunOutputs) -> tuple[float, float, float, float] | None:
     """(west, south, east, north) of the first view: the photos, used footprints, damage,
     and the boundary only when it is not much larger (a parish outline around a survey of
     a few km2 would make the damage a dot in the middle)."""
-    used = [f for f in out.footprints if (f.get("properties") or {}).get("status") == "used"]
+    used = out.used_footprints
     geoms = _bounds_of(out.images) + _bounds_of(used) + _bounds_of(out.damage)
     geoms = [g for g in geoms if not g.is_empty]
     if not geoms:

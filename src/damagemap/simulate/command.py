@@ -172,7 +172,8 @@ masks/NAME.png (255 = flooded ground in that photo).
     type=float,
     default=None,
     metavar="MIN MAX",
-    help="Off-nadir tilt range, deg (0 = straight down). [default: 30 60]",
+    help="Off-nadir tilt range, deg (0 = straight down). [default: "
+    f"{_spec_class().tilt_min_deg:g} {_spec_class().tilt_max_deg:g}]",
 )
 @_options
 @click.option("--overwrite", is_flag=True, help="Replace a flight already in OUT_DIR.")
