@@ -76,9 +76,16 @@ class LocalFrame:
         )
 
     def geometry_to_wgs84(self, geom: BaseGeometry) -> BaseGeometry:
-        return shapely.transform(
-            geom, lambda xy: np.column_stack(self.to_wgs84(xy[:, 0], xy[:, 1]))
-        )
+        return shapely.transform(geom, self._xy_to_wgs84)
+
+    def geometries_to_wgs84(self, geoms: Sequence[BaseGeometry]) -> list[BaseGeometry]:
+        """:meth:`geometry_to_wgs84` of every geometry, in one transform call."""
+        if not geoms:
+            return []
+        return list(shapely.transform(np.array(geoms, dtype=object), self._xy_to_wgs84).tolist())
+
+    def _xy_to_wgs84(self, xy: np.ndarray) -> np.ndarray:
+        return np.column_stack(self.to_wgs84(xy[:, 0], xy[:, 1]))
 
 
 def transform_geometry(

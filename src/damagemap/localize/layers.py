@@ -150,7 +150,7 @@ def point_estimate(photos: Sequence[PhotoInput], frame: LocalFrame) -> PointEsti
 def publishable(regions: list[Region], frame: LocalFrame) -> list[Region]:
     """The regions whose WGS84 GeoJSON geometry is not null (never publish an empty feature)."""
     kept = []
-    null = geojson_is_null(_to_wgs84(frame, [r.geometry for r in regions]))
+    null = geojson_is_null(frame.geometries_to_wgs84([r.geometry for r in regions]))
     for r, vanishes in zip(regions, null.tolist(), strict=True):
         if vanishes:
             log.warning(
@@ -160,17 +160,6 @@ def publishable(regions: list[Region], frame: LocalFrame) -> list[Region]:
             continue
         kept.append(r)
     return kept
-
-
-def _to_wgs84(frame: LocalFrame, geoms: Sequence[BaseGeometry]) -> list[BaseGeometry]:
-    """:meth:`LocalFrame.geometry_to_wgs84` of every geometry, in one transform call."""
-    if not geoms:
-        return []
-    out = shapely.transform(
-        np.array(geoms, dtype=object),
-        lambda xy: np.column_stack(frame.to_wgs84(xy[:, 0], xy[:, 1])),
-    )
-    return list(out.tolist())
 
 
 def write_estimates_geojson(
@@ -191,7 +180,7 @@ def write_estimates_geojson(
         (work.damage_geojson, cam, "sfm+cam"),
         (work.damage_footprints_geojson, footprints, "sfm+footprints"),
     ):
-        wgs84 = _to_wgs84(frame, [r.geometry for r in est.regions])
+        wgs84 = frame.geometries_to_wgs84([r.geometry for r in est.regions])
         feats = [feature(g, pr) for g, pr in zip(wgs84, est.properties, strict=True)]
         write_geojson(path, feats, {**extra, "estimate": name})
     write_geojson(

@@ -265,8 +265,8 @@ def clean_pieces(
     if not pieces:
         return {}
     geoms = [g for g, _ in pieces]
-    small = [i for i, g in enumerate(geoms) if g.area < min_area]
-    borders = noded_borders(geoms) if small else _NO_BORDERS
+    # Only pieces under min_area start a merge: without one, no border is needed.
+    borders = noded_borders(geoms) if any(g.area < min_area for g in geoms) else _NO_BORDERS
     return _clean(pieces, min_area, grid_size, borders)
 
 
