@@ -149,18 +149,24 @@ def cam_runner(model: Any, meta: Any, overrides: dict[str, Any]) -> Any:
 
 
 def segment_runner(
-    model: Any, meta: Any, long_side: int | None, cam_gate: tuple[Any, Any, str] | None = None
+    model: Any,
+    meta: Any,
+    long_side: int | None,
+    cam_gate: tuple[Any, Any, str] | None = None,
+    tta: str | None = None,
 ) -> Any:
-    """As detect runs a segment model: at its own input size unless ``long_side``.
+    """As detect runs a segment model: at its own input size unless ``long_side``, with
+    test-time augmentation ``tta`` (None: the model file's own, as detect does).
 
     ``cam_gate = (cam model, cam meta, rule)``: the combined method, segment pixels with the
     photo decided by the CAM classifier (``rule`` ``cam``: its probability >= its threshold)
     or by either model (``either``: CAM or the segment model's own decision); the returned
     probability is then 1 / 0 for flooded / not (score() thresholds it at 0.5)."""
-    from damagemap.classify.segment import photo_probability
+    from damagemap.classify.segment import photo_probability, predict_tta
 
     settings = DetectSettings()
     size = long_side or meta.input_size
+    tta = tta or meta.tta
 
     def decide(photo: Photo, seg_prob: float) -> float:
         if cam_gate is None:
@@ -182,7 +188,7 @@ def segment_runner(
         # here is inside the timed call already.
         own = decode_s if cached else 0.0
         run.extra_s += own - photo.decode_s  # type: ignore[attr-defined]
-        probs, heads = model.predict(image[None])
+        probs, heads = predict_tta(model.predict, image[None], tta)
         pm = probs[0].numpy()
         prob = photo_probability(
             pm, float(heads[0]), meta.photo_score, meta.photo_quantile, meta.photo_area
@@ -250,7 +256,9 @@ def baseline(photos: list[Photo]) -> dict[str, Any]:
     }
 
 
-def detect_speed(model: Path, samples: list[Sample], threads: int) -> dict[str, Any]:
+def detect_speed(
+    model: Path, samples: list[Sample], threads: int, tta: str | None = None
+) -> dict[str, Any]:
     """photos/s of the real detect stage (default settings, overlays and masks written)."""
     import tempfile
 
@@ -272,7 +280,9 @@ def detect_speed(model: Path, samples: list[Sample], threads: int) -> dict[str, 
 
         t = time.perf_counter()
         cpu = resource.getrusage(resource.RUSAGE_SELF)
-        summary = detect.detect(work, folder, DetectSettings(model=str(model), num_threads=threads))
+        summary = detect.detect(
+            work, folder, DetectSettings(model=str(model), num_threads=threads, segment_tta=tta)
+        )
         seconds = time.perf_counter() - t
         after = resource.getrusage(resource.RUSAGE_SELF)
         cpu_s = after.ru_utime - cpu.ru_utime + after.ru_stime - cpu.ru_stime
@@ -305,7 +315,7 @@ def cross_validate_rules(
     results: dict[str, Any] = {"settings": vars(args) | {"data": str(args.data)}, "models": {}}
     for sp in seg_paths:
         model, meta = load_model(resolve_model_path(str(sp)))
-        for part in args.splits.split(","):
+        for part, tta in [(p, t) for p in args.splits.split(",") for t in ttas(args, meta)]:
             items = [nadir_item(by_key[k], meta.input_size) for k in split[part]]
             items += [
                 render_item(r, by_key[r.source], meta.input_size)
@@ -315,10 +325,10 @@ def cross_validate_rules(
             cpu0 = resource.getrusage(resource.RUSAGE_SELF)
             t0 = time.perf_counter()
             with torch.no_grad():
-                preds = predict_items(model, items)
+                preds = predict_items(model, items, tta=tta)
             n_obl = sum(it.oblique for it in items)
             print(
-                f"\n== {sp.name} on {part}: {len(items) - n_obl} photos + {n_obl} renders "
+                f"\n== {sp.name} tta {tta} on {part}: {len(items) - n_obl} photos + {n_obl} renders "
                 f"({sum(it.label for it in items)} flooded items), leave one source photo out; "
                 f"load average {os.getloadavg()[0]:.1f}"
             )
@@ -345,11 +355,16 @@ def cross_validate_rules(
             cpu1 = resource.getrusage(resource.RUSAGE_SELF)
             cpu = cpu1.ru_utime - cpu0.ru_utime + cpu1.ru_stime - cpu0.ru_stime
             print(f"({time.perf_counter() - t0:.0f} s wall, {cpu:.0f} CPU s)")
-            results["models"][f"{sp} {part}"] = rows
+            results["models"][f"{sp} {part} tta={tta}"] = rows
     if args.json:
         args.json.write_text(json.dumps(results, indent=1, default=str))
         print(f"\nwritten: {args.json}")
     return 0
+
+
+def ttas(args: Any, meta: Any) -> list[str]:
+    """The ``--segment-tta`` modes to score (default: the model file's own)."""
+    return args.segment_tta.split(",") if args.segment_tta else [meta.tta]
 
 
 def pct(v: float | None) -> str:
@@ -376,6 +391,11 @@ def main() -> int:
         "--segment-long-side",
         type=int,
         help="segment inference size (default: the model's own, as detect does)",
+    )
+    ap.add_argument(
+        "--segment-tta",
+        help="comma-separated test-time augmentations of the segment model(s) to score "
+        "(none, flip, flip+scale; default: the model file's own, as detect does)",
     )
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--no-speed", action="store_true", help="skip the detect-stage timing")
@@ -436,14 +456,20 @@ def main() -> int:
         (name, cam_runner(cam_model, cam_meta, over), cam_meta.threshold)
         for name, over in available
     ]
+    seg_runs: list[tuple[str, Path, str]] = []  # (label, model, tta) of the detect timing
     for sp in seg_paths:
         m, meta = load_model(resolve_model_path(str(sp)))
-        label = "segment" if len(seg_paths) == 1 else f"segment {sp.stem}"
-        methods.append((label, segment_runner(m, meta, args.segment_long_side), meta.threshold))
-        if args.combined:
-            for rule, what in (("cam", "CAM gate"), ("either", "CAM or seg gate")):
-                run = segment_runner(m, meta, args.segment_long_side, (cam_model, cam_meta, rule))
-                methods.append((f"{label} {what}", run, 0.5))
+        for tta in ttas(args, meta):
+            label = "segment" if len(seg_paths) == 1 else f"segment {sp.parent.name}/{sp.stem}"
+            label += f" tta {tta}" if args.segment_tta else ""
+            run = segment_runner(m, meta, args.segment_long_side, tta=tta)
+            methods.append((label, run, meta.threshold))
+            seg_runs.append((label, sp, tta))
+            if args.combined:
+                for rule, what in (("cam", "CAM gate"), ("either", "CAM or seg gate")):
+                    gate = (cam_model, cam_meta, rule)
+                    run = segment_runner(m, meta, args.segment_long_side, gate, tta)
+                    methods.append((f"{label} {what}", run, 0.5))
 
     rs = RenderSettings(views_per_photo=args.render_views, seed=0)
     renders = render_set(ds.samples, args.render_cache, rs)
@@ -480,7 +506,7 @@ def main() -> int:
                 f"flooded photo whole: pixel precision {pct(base['whole_photo_precision'])} %, recall 100 %"
             )
             print(
-                f"{'method':<24} {'acc':>6} {'prec':>6} {'rec':>6} | {'px prec':>7} {'px rec':>6} "
+                f"{'method':<34} {'acc':>6} {'prec':>6} {'rec':>6} | {'px prec':>7} {'px rec':>6} "
                 f"{'IoU':>6} | {'whole if flooded':>16} | {'photos/s':>8}"
             )
             rows = {}
@@ -491,12 +517,12 @@ def main() -> int:
                     r = score(run, photos, thr)
                 except Exception as exc:  # noqa: BLE001 - e.g. the CRF package is not installed
                     failed[label] = f"{type(exc).__name__}: {exc}"
-                    print(f"{label:<24} not available: {failed[label]}")
+                    print(f"{label:<34} not available: {failed[label]}")
                     continue
                 rows[label] = r
                 c = r["photos"]
                 print(
-                    f"{label:<24} {pct(c['accuracy']):>6} {pct(c['precision']):>6} {pct(c['recall']):>6} | "
+                    f"{label:<34} {pct(c['accuracy']):>6} {pct(c['precision']):>6} {pct(c['recall']):>6} | "
                     f"{pct(r['pixel_precision']):>7} {pct(r['pixel_recall']):>6} {pct(r['pixel_iou']):>6} | "
                     f"{pct(r['whole_photo_gated_precision']):>16} | {r['photos_per_s'] or 0:8.2f}"
                 )
@@ -507,12 +533,12 @@ def main() -> int:
         f"\ndetect stage end to end (default settings, {len(speed_samples)} FloodNet test photos, writes masks + overlays):"
     )
     results["detect_speed"] = {}
-    for label, path in [("cam (default settings)", cam_path)] + [
-        (f"segment {p.name}", p) for p in seg_paths
+    for label, path, tta in [("cam (default settings)", cam_path, None)] + [
+        (lab, p, t) for lab, p, t in seg_runs
     ]:
         if args.no_speed:
             break
-        sp = detect_speed(resolve_model_path(str(path)), speed_samples, args.threads)
+        sp = detect_speed(resolve_model_path(str(path)), speed_samples, args.threads, tta)
         results["detect_speed"][label] = sp
         print(
             f"  {label:<40} {sp['photos_per_s']:.2f} photos/s ({sp['seconds']} s wall, "

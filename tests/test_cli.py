@@ -7,6 +7,7 @@ import re
 from pathlib import Path
 
 import click
+import pytest
 from click.testing import CliRunner
 
 from damagemap.cli import cli
@@ -147,13 +148,15 @@ def test_help_defaults_come_from_the_settings(monkeypatch) -> None:
         shown = f"{value:g}" if isinstance(value, float) else str(value)
         assert f"[setting {dotted}, default: {shown}]" in " ".join(text.split()), dotted
     # Change a default in config.py: the help text follows without editing cli.py.
-    import damagemap.cli as cli_module
+    import damagemap.options as options_module
 
     monkeypatch.setattr(
-        cli_module, "Settings", lambda: type("S", (), {"detect": DetectSettings(long_side=512)})()
+        options_module,
+        "Settings",
+        lambda: type("S", (), {"detect": DetectSettings(long_side=512)})(),
     )
     assert (
-        cli_module.with_default("x", "detect.long_side")
+        options_module.with_default("x", "detect.long_side")
         == "x [setting detect.long_side, default: 512]"
     )
 
@@ -171,19 +174,14 @@ def _options() -> list[tuple[tuple[str, ...], click.Option]]:
 
 def _documented_default(path: tuple[str, ...], option: click.Option) -> list[float]:
     """The numbers an option's help may quote as its default: click's own default, or for
-    ``simulate`` (whose options leave unset values to FlightSpec) the FlightSpec field's."""
+    ``simulate --tilt`` (which sets two FlightSpec fields) the fields'."""
     value = option.default
     if value is None or not isinstance(value, int | float | tuple | list):
         value = None
-    if value is None and path == ("simulate",):
-        from damagemap.simulate.flight import FlightSpec
+    if path == ("simulate",) and option.name == "tilt":
+        from damagemap.config import FlightSpec
 
-        spec = FlightSpec()
-        name = option.name or ""
-        if name == "tilt":
-            value = (spec.tilt_min_deg, spec.tilt_max_deg)
-        elif hasattr(spec, name):
-            value = getattr(spec, name)
+        value = (FlightSpec.tilt_min_deg, FlightSpec.tilt_max_deg)
     values = value if isinstance(value, tuple | list) else [value]
     return [float(v) for v in values if isinstance(v, int | float)]
 
@@ -191,7 +189,7 @@ def _documented_default(path: tuple[str, ...], option: click.Option) -> list[flo
 def test_no_option_help_repeats_a_default_that_differs_from_the_config() -> None:
     """An option that sets a setting shows the config's default (generated, never typed);
     any other option's help that quotes a number as its default quotes its own default."""
-    from damagemap.cli import SettingOption, setting_default, setting_help, shown_default
+    from damagemap.options import SettingOption, setting_default, setting_help, shown_default
 
     quoted = re.compile(r"default:?\s+(-?\d+(?:\.\d+)?)(?=[\s\]),;]|$)")
     setting_options = 0
@@ -220,8 +218,83 @@ def test_no_option_help_repeats_a_default_that_differs_from_the_config() -> None
     )
 
 
+@pytest.mark.parametrize(
+    ("command", "flag", "dotted"),
+    [
+        ("train", "--epochs", "train.epochs"),
+        ("train", "--lr", "train.lr"),
+        ("train", "--time-budget", "train.time_budget_s"),
+        ("train", "--device", "train.device"),
+        ("simulate", "--agl", "simulate.agl_m"),
+        ("simulate", "--spacing", "simulate.spacing_m"),
+        ("simulate", "--gps-sigma", "simulate.gps_sigma_h_m"),
+        ("simulate", "--side", "simulate.side"),
+    ],
+)
+def test_train_and_simulate_help_shows_the_fields_doc_and_default(
+    command: str, flag: str, dotted: str
+) -> None:
+    """``train`` and ``simulate`` flags are SettingOptions over TrainSettings / FlightSpec
+    (config.COMMAND_SETTINGS): the help is the field's ``#:`` doc and its default, nothing typed."""
+    import dataclasses
+
+    from damagemap.config import COMMAND_SETTINGS, field_docs
+    from damagemap.options import SettingOption, shown_default
+
+    section, _, key = dotted.partition(".")
+    cls = COMMAND_SETTINGS[section]
+    (default,) = [f.default for f in dataclasses.fields(cls) if f.name == key]
+    option = next(p for p in cli.commands[command].params if flag in getattr(p, "opts", ()))
+    assert isinstance(option, SettingOption) and option.setting == dotted
+    text = " ".join(_runner().invoke(cli, [command, "--help"], terminal_width=1000).output.split())
+    doc_start = " ".join(field_docs(cls)[key].replace("``", "").split()[:5])
+    assert f"{doc_start}" in text, (flag, doc_start)
+    assert f"[setting {dotted}, default: {shown_default(default)}]" in text, flag
+
+
+def test_train_and_simulate_flags_set_their_fields(monkeypatch, tmp_path: Path) -> None:
+    """A flag given sets its field; one not given leaves the field's default (the CLI writes
+    no default of its own); --no-cache inverts cache_images, --tilt sets both tilt fields."""
+    from damagemap.classify import train
+    from damagemap.config import FlightSpec, TrainSettings
+    from damagemap.simulate import flight
+
+    seen: dict[str, object] = {}
+
+    def fake_train(dataset: object, settings: TrainSettings, out: Path) -> None:
+        seen["train"] = settings
+        raise click.exceptions.Exit(0)
+
+    def fake_simulate(out: Path, spec: FlightSpec) -> None:
+        seen["simulate"] = spec
+        raise click.exceptions.Exit(0)
+
+    monkeypatch.setattr(train, "train_classifier", fake_train)
+    monkeypatch.setattr(flight, "simulate_flight", fake_simulate)
+    folders = tmp_path / "photos"
+    for cls in ("flooded", "not_flooded"):
+        make_photo(folders / cls / "a.jpg")
+    args = ["train", "--folders", str(folders), "--out", str(tmp_path / "m.safetensors")]
+    done = _runner().invoke(cli, [*args, "--epochs", "3", "--no-cache", "--half"])
+    assert done.exit_code == 0, done.output
+    assert seen["train"] == TrainSettings(epochs=3, cache_images=False, half=True)
+    done = _runner().invoke(cli, [*args, "--oblique"])
+    assert done.exit_code == 0, done.output
+    assert seen["train"] == TrainSettings(vflip=False, rotate90=False)
+    sim = ["simulate", str(tmp_path / "sim")]
+    done = _runner().invoke(cli, [*sim, "--agl", "300", "--tilt", "50", "40", "--side", "left"])
+    assert done.exit_code == 0, done.output
+    assert seen["simulate"] == FlightSpec(
+        agl_m=300.0, tilt_min_deg=40, tilt_max_deg=50, side="left"
+    )
+    done = _runner().invoke(cli, sim)
+    assert done.exit_code == 0 and seen["simulate"] == FlightSpec()
+    bad = _runner().invoke(cli, [*sim, "--images", "0"])
+    _assert_one_line_error(bad, "--images must be >= 1")
+
+
 def test_setting_options_set_their_setting_only_when_given(tmp_path: Path) -> None:
-    from damagemap.cli import setting_flags, setting_option
+    from damagemap.options import setting_flags, setting_option
 
     @click.command()
     @setting_option("--gps-sigma", setting="georeference.gps_sigma_horizontal_m")

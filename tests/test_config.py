@@ -122,3 +122,64 @@ def test_to_toml_round_trip_and_hash(tmp_path: Path) -> None:
     changed = Settings.load(None, {"georeference.min_inlier_ratio": 0.5})
     assert changed.section_hash("georeference") != s.section_hash("georeference")
     assert changed.section_hash("ingest") == s.section_hash("ingest")
+
+
+#: Fields documented together with the field before them (no flag of their own).
+GROUPED = {
+    "TrainSettings": {
+        "backbone_lr_factor", "test_fraction", "hflip", "vflip", "rotate90", "rotate_degrees",
+        "color_jitter",
+    },
+    "FlightSpec": {"tilt_max_deg", "model"},
+}  # fmt: skip
+
+
+def test_command_settings_are_documented_and_validated() -> None:
+    """TrainSettings and FlightSpec (``damagemap train`` / ``simulate``) are config sections
+    like the others: each field has its own ``#:`` doc (the flags' help), bad values are
+    ConfigErrors, and the classes the old import paths give are these (one definition)."""
+    import dataclasses
+    import typing
+
+    from damagemap.classify import train
+    from damagemap.classify.backbones import BACKBONES
+    from damagemap.config import COMMAND_SETTINGS, FlightSpec, TrainSettings, field_docs
+    from damagemap.simulate import flight
+
+    assert {"train": TrainSettings, "simulate": FlightSpec} == COMMAND_SETTINGS
+    assert train.TrainSettings is TrainSettings and flight.FlightSpec is FlightSpec
+    for cls in COMMAND_SETTINGS.values():
+        docs = field_docs(cls)
+        names = [f.name for f in dataclasses.fields(cls)]
+        assert all(docs.get(n) for n in names), cls.__name__
+        # A field that shares the doc of the field before it (a documented group) has no
+        # flag of its own; every field with a flag has its own first sentence for the help.
+        sharing = {
+            n for before, n in zip(names, names[1:], strict=False) if docs[n] == docs[before]
+        }
+        assert sharing == GROUPED[cls.__name__], cls.__name__
+    hint = typing.get_type_hints(TrainSettings)["backbone"]
+    assert typing.get_args(hint) == BACKBONES
+    with pytest.raises(ConfigError, match="backbone must be one of efficientnet_lite0"):
+        TrainSettings(backbone="vgg")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="--agl"):
+        FlightSpec(agl_m=10.0)
+    assert FlightSpec(width=300).image_height == 200
+
+
+def test_from_fields_copies_the_same_named_fields_and_keeps_the_other_defaults() -> None:
+    from damagemap.config import FlightSpec, GeoreferenceSettings, from_fields
+    from damagemap.georeference.footprint import FootprintFilters
+    from damagemap.simulate.flight import render_options
+    from damagemap.simulate.render import RenderOptions
+
+    opts = render_options(FlightSpec(max_range_m=1200.0, noise_sigma=3.5))
+    assert (opts.max_range_m, opts.noise_sigma, opts.visibility_m) == (1200.0, 3.5, 15000.0)
+    assert opts.anisotropy == RenderOptions().anisotropy  # not a FlightSpec field: the default
+    f = from_fields(
+        FootprintFilters,
+        GeoreferenceSettings(max_footprint_aspect=3.0, horizon="clip"),
+        max_area_km2="max_footprint_area_km2",
+        max_aspect="max_footprint_aspect",
+    )
+    assert (f.max_aspect, f.horizon, f.max_area_km2) == (3.0, "clip", 5.0)

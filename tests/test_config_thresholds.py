@@ -57,6 +57,10 @@ def test_every_setting_is_documented() -> None:
         ("georeference.view_range_percentile", 120.0),
         ("localize.default_probability_threshold", 1.5),
         ("localize.dem_miss_reach_m", -1.0),
+        ("georeference.view_range_min_points", 0),
+        ("georeference.assumed_tilt_deg", 95.0),
+        ("georeference.tile_min_model_share", 1.5),
+        ("georeference.dem_tie_max_rounds", 0),
     ],
 )
 def test_bad_thresholds_are_config_errors(key: str, value: object) -> None:
@@ -71,6 +75,23 @@ def test_new_thresholds_are_keyed_only_when_changed() -> None:
     changed = Settings()
     changed.localize = LocalizeSettings(dem_miss_reach_m=5000.0)
     assert changed.section_hash("localize") != Settings().section_hash("localize")
+
+
+def test_fallback_view_range_follows_the_assumed_tilt() -> None:
+    from damagemap.georeference.sfm import altitude_range
+
+    s = GeoreferenceSettings()
+    half_fov = np.radians(20.0)
+    # 150 m up, a 45 + 20 degree ray: 150 / cos(65 deg).
+    base = altitude_range(150.0, half_fov, s.assumed_tilt_deg, s.assumed_max_ray_deg)
+    assert base == pytest.approx(150.0 / np.cos(np.radians(65.0)))
+    assert altitude_range(150.0, half_fov, 30.0, 80.0) == pytest.approx(
+        150.0 / np.cos(np.radians(50.0))
+    )
+    # The cap: a 70 + 20 degree ray is held at the 80 degree limit.
+    assert altitude_range(150.0, half_fov, 70.0, 80.0) == pytest.approx(
+        150.0 / np.cos(np.radians(80.0))
+    )
 
 
 def test_footprint_filters_take_the_settings() -> None:

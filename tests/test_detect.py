@@ -275,6 +275,7 @@ def _write_meta(path: Path, data: object) -> Path:
         (lambda d: {**d, "classes": ["a", "b", "c"]}, "does not match"),
         (lambda d: {**d, "method": "segment", "decoder": "lraspp"}, "does not match"),
         (lambda d: {**d, "method": "segment", "decoder": "unet"}, "decoder"),
+        (lambda d: {**d, "method": "segment", "decoder": "lraspp", "tta": "spin"}, "tta"),
     ],
 )
 def test_bad_model_files_are_input_errors_naming_file_and_field(
@@ -422,6 +423,27 @@ def test_runtimes_match_torch_fp32_and_are_recorded(
         assert abs(ea[key] - eb[key]) <= 1e-4
     if method == "segment":
         assert any(e["polygons"] for e in ref["images"])  # type: ignore[attr-defined]
+    assert min(_masks_iou(ref, got)) >= 0.99
+
+
+def test_segment_tta_runs_the_same_on_both_runtimes(tmp_path: Path, seg_model_path: Path) -> None:
+    """flip+scale feeds the network mirrored and resized uint8 batches: ONNX Runtime (its
+    graph has dynamic sizes) gives torch's probabilities and masks; detections.json says so."""
+    common = {
+        "model": str(seg_model_path),
+        "threshold": 0.0,
+        "min_polygon_area_fraction": 0.0,
+        "write_overlays": False,
+        "num_threads": 1,
+        "segment_tta": "flip+scale",
+    }
+    ref = _detections(tmp_path, "ref", DetectSettings(**common, runtime="torch"))  # type: ignore[arg-type]
+    got = _detections(tmp_path, "got", DetectSettings(**common, runtime="onnxruntime"))  # type: ignore[arg-type]
+    for doc in (ref, got):
+        assert doc["model"]["tta"] == "flip+scale"  # type: ignore[index]
+    for ea, eb in zip(ref["images"], got["images"], strict=True):  # type: ignore[call-overload]
+        assert abs(ea["probability"] - eb["probability"]) <= 1e-5
+        assert abs(ea["flood_fraction"] - eb["flood_fraction"]) <= 1e-4
     assert min(_masks_iou(ref, got)) >= 0.99
 
 

@@ -401,6 +401,146 @@ def test_detect_segment_writes_the_same_contract(tmp_path: Path, seg_model: Path
     assert all(e["polygons"] == [] for e in data["images"])
 
 
+def _per_pixel(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A stand-in segmenter that is flip-equivariant by construction: each pixel's
+    probability is a function of that pixel's colour only."""
+    x = images.float() / 255.0
+    probs = torch.sigmoid(4.0 * (x[:, 0] - x[:, 2]))
+    return probs, probs.mean(dim=(1, 2))
+
+
+def _ramp(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """A stand-in that is NOT flip-equivariant: probability = the column's position, photo
+    head = the left half's mean colour."""
+    n, _, h, w = images.shape
+    probs = torch.linspace(0.0, 1.0, w).expand(n, h, w).clone()
+    return probs, images[..., : w // 2].float().mean(dim=(1, 2, 3)) / 255.0
+
+
+def test_tta_maps_passes_back_and_averages_them() -> None:
+    x = torch.randint(0, 255, (2, 3, 24, 40), dtype=torch.uint8)
+    assert [segment.tta_passes(t) for t in segment.TTA_MODES] == [
+        [(1.0, False)],
+        [(1.0, False), (1.0, True)],
+        [(1.0, False), (1.0, True), (1.25, False), (1.25, True)],
+    ]
+    # A flip-equivariant model: the mirrored pass, mirrored back, is the plain pass exactly.
+    plain, head = segment.predict_tta(_per_pixel, x, "none")
+    flip, flip_head = segment.predict_tta(_per_pixel, x, "flip")
+    torch.testing.assert_close(flip, plain, rtol=0, atol=1e-7)
+    torch.testing.assert_close(flip_head, head, rtol=0, atol=1e-7)
+    # A model that is not: the mean of the pass and the mirrored-back mirrored pass.
+    ramp, ramp_head = segment.predict_tta(_ramp, x, "flip")
+    torch.testing.assert_close(ramp, torch.full_like(ramp, 0.5), rtol=0, atol=1e-6)
+    left = x[..., :20].float().mean(dim=(1, 2, 3)) / 255.0
+    right = x[..., 20:].float().mean(dim=(1, 2, 3)) / 255.0
+    torch.testing.assert_close(ramp_head, (left + right) / 2, rtol=0, atol=1e-6)
+    # A constant photo: every pass (both scales) gives the same map, so does their mean.
+    const = torch.full((1, 3, 24, 40), 200, dtype=torch.uint8)
+    const[:, 2] = 40
+    p1, _ = segment.predict_tta(_per_pixel, const, "none")
+    p4, _ = segment.predict_tta(_per_pixel, const, "flip+scale")
+    assert p4.shape == p1.shape == (1, 24, 40)
+    torch.testing.assert_close(p4, p1, rtol=0, atol=1e-6)
+    with pytest.raises(InputError, match="TTA"):
+        segment.predict_tta(_per_pixel, x, "rotate")
+
+
+def test_tta_of_a_network_is_the_mean_of_its_augmented_passes() -> None:
+    torch.manual_seed(1)
+    model = segment.FloodSegmenter("efficientnet_lite0").eval()
+    with torch.no_grad():
+        model.cls_low.weight.normal_(0, 2.0)
+    x = torch.randint(0, 255, (2, 3, 48, 64), dtype=torch.uint8)
+    p0, h0 = model.predict(x)
+    p1, h1 = model.predict(torch.flip(x, dims=(3,)))
+    got, got_head = segment.predict_tta(model.predict, x, "flip")
+    torch.testing.assert_close(got, (p0 + torch.flip(p1, dims=(2,))) / 2, rtol=0, atol=1e-5)
+    torch.testing.assert_close(got_head, (h0 + h1) / 2, rtol=0, atol=1e-5)
+    assert (got - p0).abs().max() > 1e-3  # a random network is not mirror-symmetric
+    big = segment._resized(x, (60, 80))
+    assert big.dtype == torch.uint8 and big.shape == (2, 3, 60, 80)
+    p2, h2 = model.predict(big)
+    p3, h3 = model.predict(torch.flip(big, dims=(3,)))
+    back = torch.nn.functional.interpolate(
+        (p2 + torch.flip(p3, dims=(2,)))[:, None], size=(48, 64), mode="bilinear", antialias=True
+    )[:, 0]
+    got4, got4_head = segment.predict_tta(model.predict, x, "flip+scale")
+    torch.testing.assert_close(got4, (p0 + torch.flip(p1, dims=(2,)) + back) / 4, rtol=0, atol=1e-5)
+    torch.testing.assert_close(got4_head, (h0 + h1 + h2 + h3) / 4, rtol=0, atol=1e-5)
+    # predict_items (calibration, cross-validation, benchmarks) computes the same.
+    items = [
+        segment.SegItem("k", x[i], torch.zeros(48, 64, dtype=torch.uint8), 1, False, None)  # type: ignore[arg-type]
+        for i in range(2)
+    ]
+    preds = segment.predict_items(model, items, tta="flip")
+    np.testing.assert_allclose(preds[1][0], got[1].numpy(), atol=1e-5)
+    assert preds[1][1] == pytest.approx(float(got_head[1]), abs=1e-5)
+
+
+def test_detect_segment_tta_setting_model_default_and_record(
+    tmp_path: Path, seg_model: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    used: list[str] = []
+    real = segment.predict_tta
+
+    def spy(predict: Any, images: torch.Tensor, tta: str = "none") -> Any:
+        used.append(tta)
+        return real(predict, images, tta)
+
+    monkeypatch.setattr(segment, "predict_tta", spy)
+    common: dict[str, Any] = dict(
+        model=str(seg_model), min_polygon_area_fraction=0.0, write_overlays=False
+    )
+    for tta in (None, "flip", "flip+scale"):
+        used.clear()
+        (tmp_path / str(tta)).mkdir()
+        work, photos = _run(tmp_path / str(tta))
+        detect.detect(work, photos, DetectSettings(**common, segment_tta=tta))
+        data = json.loads(work.detections_json.read_text())
+        assert detect.validate_detections(data) == []
+        # Unset: the model file's own (a file without "tta" is "none"); one call per batch.
+        assert data["model"]["tta"] == (tta or "none")
+        assert used == [tta or "none"] * 2
+    # A model file calibrated with flip: detect uses it unless told otherwise.
+    flipped = tmp_path / "flipped.safetensors"
+    flipped.write_bytes(seg_model.read_bytes())
+    data = json.loads(seg_model.with_suffix(".json").read_text())
+    flipped.with_suffix(".json").write_text(json.dumps({**data, "tta": "flip"}))
+    for setting, expected in ((None, "flip"), ("none", "none")):
+        used.clear()
+        (tmp_path / f"model-{setting}").mkdir()
+        work, photos = _run(tmp_path / f"model-{setting}")
+        settings = DetectSettings(**{**common, "model": str(flipped)}, segment_tta=setting)
+        detect.detect(work, photos, settings)
+        assert json.loads(work.detections_json.read_text())["model"]["tta"] == expected
+        assert used == [expected] * 2
+    flipped.with_suffix(".json").write_text(json.dumps({**data, "tta": "vflip"}))
+    with pytest.raises(InputError, match="'tta'"):
+        load_model(flipped)
+
+
+def test_segment_tta_setting_is_checked_and_keyed() -> None:
+    import dataclasses
+
+    from damagemap.config import Settings, keyed_values
+    from damagemap.errors import ConfigError
+
+    for bad in ("vflip", "", "FLIP", 1):
+        with pytest.raises(ConfigError, match="segment_tta"):
+            DetectSettings(segment_tta=bad)  # type: ignore[arg-type]
+    keys = set()
+    for tta in (None, "none", "flip", "flip+scale"):
+        s = Settings()
+        s.detect = DetectSettings(segment_tta=tta)
+        keys.add(s.section_hash("detect"))
+    assert len(keys) == 4  # a changed TTA redoes detect
+    # Unset stays out of the key: runs made before the setting existed keep their key.
+    names = [f.name for f in dataclasses.fields(DetectSettings)]
+    assert "segment_tta" not in keyed_values(DetectSettings(), names)
+    assert keyed_values(DetectSettings(segment_tta="flip"), names)["segment_tta"] == "flip"
+
+
 def test_detect_method_must_match_the_model(tmp_path: Path, seg_model: Path) -> None:
     work, photos = _run(tmp_path)
     with pytest.raises(InputError, match="segment model"):

@@ -110,6 +110,10 @@ def test_field_lists_come_from_the_metadata() -> None:
     assert "sift_max_image_size" in sfm.FEATURE_FIELDS
     assert "pair_min_inliers" in sfm.PAIR_FIELDS
     assert "mapper_init_min_inliers" in sfm.MAPPER_FIELDS
+    # The view-range rules (measured, or assumed without a pair) choose the pairs.
+    assert {"view_range_min_points", "assumed_tilt_deg", "assumed_max_ray_deg"} <= set(
+        sfm.PAIR_FIELDS
+    )
     # The footprint filters are cheap: never part of an SfM key.
     assert "max_footprint_area_km2" not in sfm.SFM_FIELDS
 
@@ -172,6 +176,12 @@ def test_added_fields_enter_the_keys_only_when_changed() -> None:
         if f.metadata.get(KEYED_WHEN_CHANGED)
     ]
     assert {"pair_min_inliers", "mapper_init_min_inliers", "plane_ransac_iterations"} <= set(added)
+    # Moved from literals in issue 13 with their old values: keyed only when changed, so the
+    # pinned default keys above (and every existing SfM cache) stay valid.
+    assert {
+        "view_range_min_points", "assumed_tilt_deg", "assumed_max_ray_deg",
+        "tile_min_model_share", "dem_tie_max_rounds",
+    } <= set(added)  # fmt: skip
     defaults = GeoreferenceSettings()
     assert not set(added) & set(keyed_values(defaults, added))
     changed = dataclasses.replace(defaults, pair_min_inliers=30)

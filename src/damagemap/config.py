@@ -21,10 +21,13 @@ import tomllib
 import types
 import typing
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from damagemap.errors import ConfigError
+
+_T = TypeVar("_T")
 
 
 def _check(cond: bool, message: str) -> None:
@@ -140,10 +143,18 @@ class GeoreferenceSettings:
     #: A photo's measured view range is kept within this factor of the flight's median (one
     #: bad pair should not make a photo see 10x farther than its flight).
     view_range_max_factor: float = field(default=3.0, metadata=sfm("matches", added=True))
+    #: A verified capture-order pair measures a view range only when it triangulates at least
+    #: this many points in front of both cameras (fewer give no stable percentile).
+    view_range_min_points: int = field(default=8, metadata=sfm("matches", added=True))
     #: When no pair measured the view ranges: the camera height (metres) above the ground
     #: assumed without ``ground_elevation_m``, and the least height taken either way.
     assumed_height_m: float = field(default=150.0, metadata=sfm("matches", added=True))
     min_height_m: float = field(default=30.0, metadata=sfm("matches", added=True))
+    #: ... and the view range such a height gives: the distance to the far edge of a view
+    #: tilted this many degrees off nadir (an oblique photo sees far), its ray capped at
+    #: ``assumed_max_ray_deg`` off nadir.
+    assumed_tilt_deg: float = field(default=45.0, metadata=sfm("matches", added=True))
+    assumed_max_ray_deg: float = field(default=80.0, metadata=sfm("matches", added=True))
     #: Assumed horizontal GPS error (1 sigma, metres) of the position priors. It is also the
     #: unit of ``view_range_min_baseline_sigmas`` and ``gps_outlier_sigmas``.
     gps_sigma_horizontal_m: float = field(default=4.0, metadata=sfm("mapping", also="matches"))
@@ -177,6 +188,10 @@ class GeoreferenceSettings:
     tile_size: int = 180
     #: Each tile also takes the nearest photos outside its core, this share of the core.
     tile_overlap: float = 0.25
+    #: A photo that several tiles register keeps, among the tiles whose model has at least
+    #: this share of the largest of their models' photos, the one where it is most central (a
+    #: tile that cut its line short registers it in a small, weaker model).
+    tile_min_model_share: float = field(default=0.5, metadata=ADDED)
     #: A track is near-collinear when the ratio of the 2nd to 1st principal axis of the GPS
     #: positions is below this; then the roll about the flight line is fixed by the ground plane.
     collinearity_ratio: float = 0.1
@@ -212,6 +227,10 @@ class GeoreferenceSettings:
     #: DEM GeoTIFF (any CRS, heights in metres) used instead of the fitted plane: footprints
     #: and damage polygons are ray-cast onto it. None = the plane.
     dem: str | None = None
+    #: DEM runs: most rounds of levelling the model on the DEM (turn off the residual
+    #: gradient of its points' heights, refit yaw + scale + translation to GPS); it stops
+    #: sooner once that gradient is below 0.001 degrees.
+    dem_tie_max_rounds: int = field(default=4, metadata=ADDED)
     #: Threads for COLMAP (-1 = all cores).
     num_threads: int = -1
     #: Random seed for RANSAC and COLMAP (the mapper's and the pair verification's).
@@ -312,6 +331,16 @@ class GeoreferenceSettings:
             "georeference.homography_ransac_confidence must be in (0, 1)",
         )
         _check(self.refine_ba_max_iterations >= 1, "georeference.refine_ba_max_iterations >= 1")
+        _check(self.view_range_min_points >= 1, "georeference.view_range_min_points must be >= 1")
+        _check(
+            0 <= self.assumed_tilt_deg < 90 and 0 < self.assumed_max_ray_deg < 90,
+            "georeference.assumed_tilt_deg / assumed_max_ray_deg must be in [0, 90) degrees",
+        )
+        _check(
+            0 <= self.tile_min_model_share <= 1,
+            "georeference.tile_min_model_share must be in [0, 1]",
+        )
+        _check(self.dem_tie_max_rounds >= 1, "georeference.dem_tie_max_rounds must be >= 1")
 
 
 @dataclass
@@ -336,6 +365,11 @@ class DetectSettings:
     #: segment: inference long side (pixels); None = the size the model was trained and
     #: calibrated at (its input_size). ``long_side`` applies to CAM models.
     segment_long_side: int | None = None
+    #: segment: test-time augmentation, the mean of the pixel and photo-head probabilities
+    #: over passes mapped back to the photo: "none" (one pass), "flip" (+ the left-right
+    #: mirror: 2 passes), "flip+scale" (both also at 1.25x the inference size: 4 passes);
+    #: None = the one the model's thresholds were chosen with (its file's ``tta``).
+    segment_tta: str | None = field(default=None, metadata=ADDED)
     #: CAM threshold: pixels with M_c >= this are damage (the paper uses 0).
     cam_threshold: float = 0.0
     #: Polygons smaller than this share of the photo area are specks and dropped.
@@ -428,6 +462,10 @@ class DetectSettings:
         _check(
             self.segment_long_side is None or self.segment_long_side >= 64,
             "detect.segment_long_side must be >= 64",
+        )
+        _check(
+            self.segment_tta in (None, "none", "flip", "flip+scale"),
+            "detect.segment_tta must be none, flip or flip+scale (or unset: the model's own)",
         )
         _check(self.num_threads >= 0, "detect.num_threads must be >= 0")
         _check(self.min_polygon_area_fraction >= 0, "detect.min_polygon_area_fraction must be >= 0")
@@ -568,6 +606,321 @@ class ClusterSettings:
         _check(self.retries >= 0, "cluster.retries must be >= 0")
 
 
+# -- the settings of the commands that are not pipeline stages ------------------------------
+# ``damagemap train`` and ``damagemap simulate`` take no --config / --set and write no
+# OUT/config.toml, so these are not sections of :class:`Settings`; their flags and help come
+# from the fields all the same (:data:`COMMAND_SETTINGS`, :mod:`damagemap.options`).
+
+
+@dataclass
+class TrainSettings:
+    """Settings of one training run of ``damagemap train`` (stored in the model metadata;
+    :meth:`key` is what a resumed run must match)."""
+
+    #: Backbone network: efficientnet_lite0 (ImageNet weights offline) or resnet50 (the
+    #: paper's). Must be one of :data:`damagemap.classify.backbones.BACKBONES`.
+    backbone: Literal["efficientnet_lite0", "resnet50"] = "efficientnet_lite0"
+    #: Start from: imagenet, none (random init), or a weights file / damagemap model.
+    pretrained: str = "imagenet"
+    #: Side of the square training crops (pixels); validation/test photos keep their aspect
+    #: ratio with this long side.
+    input_size: int = 320
+    #: Most passes over the training photos (early stopping may end sooner).
+    epochs: int = 12
+    #: Photos per optimiser step.
+    batch_size: int = 16
+    #: Learning rate of the head; the backbone uses ``lr * backbone_lr_factor``.
+    lr: float = 2e-3
+    backbone_lr_factor: float = 0.1
+    #: AdamW weight decay.
+    weight_decay: float = 1e-4
+    #: Epochs at the start in which only the linear head is trained.
+    warmup_epochs: int = 1
+    #: Number of early backbone stages never trained (stem = stage 0).
+    frozen_blocks: int = 0
+    #: Stop when the validation loss has not improved for this many epochs.
+    patience: int = 4
+    #: "balanced" (inverse class frequency weights in the loss) or "none".
+    class_weighting: Literal["balanced", "none"] = "balanced"
+    #: Decision threshold on the positive-class probability written into the model.
+    threshold: float = 0.5
+    #: Seed of the split, the augmentation and the weight initialisation.
+    seed: int = 0
+    #: Shares of the photos held out for validation (early stopping, threshold choices) and
+    #: for the test metrics (seeded, stratified split saved with the model).
+    val_fraction: float = 0.1
+    test_fraction: float = 0.1
+    #: Augmentation (:mod:`damagemap.classify.train`): smallest share of the photo a random
+    #: resized crop keeps, horizontal and vertical flips, 90-degree turns (off for oblique
+    #: photos with a horizon), small rotations (degrees) and colour jitter.
+    crop_scale_min: float = 0.35
+    hflip: bool = True
+    vflip: bool = True
+    rotate90: bool = True
+    rotate_degrees: float = 10.0
+    color_jitter: float = 0.25
+    #: Keep decoded, downscaled photos in memory (long side = 1.25 x input_size).
+    cache_images: bool = True
+    #: Stop training (after the current batch) once it has run this many seconds; None = no
+    #: limit.
+    time_budget_s: float | None = None
+    #: Where torch runs: auto (CUDA when present), cpu or cuda.
+    device: Literal["auto", "cpu", "cuda"] = "auto"
+    #: CPU threads for torch (0 = the idle cores, 1 on a busy machine: choose_threads in
+    #: damagemap.classify.train). Float reductions depend on the thread
+    #: count, so a fixed count is needed for reproducible weights.
+    num_threads: int = 0
+    #: Deterministic kernels (``torch.use_deterministic_algorithms``) while training: with a
+    #: fixed ``num_threads``, no time budget hit and the same data, two runs on one machine
+    #: give bitwise-equal weights.
+    deterministic: bool = False
+    #: Store weights as float16 (halves the file; the shipped model uses it).
+    half: bool = False
+    #: Continue from the checkpoint beside the output model (NAME.ckpt.pt) when its settings
+    #: match.
+    resume: bool = False
+    #: cam: classifier + class activation map (image labels); segment: pixel head (needs
+    #: masks; see damagemap.classify.segment).
+    method: Literal["cam", "segment"] = "cam"
+    #: segment: oblique renders per source photo (0 = nadir only; see
+    #: damagemap.classify.oblique).
+    oblique_views: int = 0
+    #: segment: oblique renders of each training photo shown per epoch (three times as many
+    #: for a flooded photo, capped at all of them).
+    oblique_views_per_epoch: int = 2
+
+    def __post_init__(self) -> None:
+        backbones = typing.get_args(typing.get_type_hints(TrainSettings)["backbone"])
+        _check(self.backbone in backbones, f"backbone must be one of {', '.join(backbones)}")
+        _check(self.input_size >= 32, "input_size must be >= 32")
+        _check(self.epochs >= 1, "epochs must be >= 1")
+        _check(self.batch_size >= 1, "batch_size must be >= 1")
+        _check(
+            self.lr > 0 and self.backbone_lr_factor >= 0, "lr must be > 0, backbone_lr_factor >= 0"
+        )
+        _check(
+            self.warmup_epochs >= 0 and self.frozen_blocks >= 0,
+            "warmup_epochs/frozen_blocks must be >= 0",
+        )
+        _check(self.patience >= 1, "patience must be >= 1")
+        _check(
+            self.class_weighting in ("balanced", "none"), "class_weighting must be balanced or none"
+        )
+        _check(0.0 < self.threshold < 1.0, "threshold must be in (0, 1)")
+        _check(0.05 <= self.crop_scale_min <= 1.0, "crop_scale_min must be in [0.05, 1]")
+        _check(self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda")
+        _check(self.num_threads >= 0, "num_threads must be >= 0")
+        _check(self.time_budget_s is None or self.time_budget_s > 0, "time_budget_s must be > 0")
+        _check(self.method in ("cam", "segment"), "method must be cam or segment")
+        _check(
+            self.oblique_views >= 0 and self.oblique_views_per_epoch >= 1,
+            "oblique_views must be >= 0, oblique_views_per_epoch >= 1",
+        )
+
+    def key(self) -> str:
+        """Hash of the settings that change what is trained (resume refuses a mismatch)."""
+        skip = {
+            "resume",
+            "time_budget_s",
+            "device",
+            "num_threads",
+            "epochs",
+            "patience",
+            "cache_images",
+        }
+        return hash_jsonable({k: v for k, v in dataclasses.asdict(self).items() if k not in skip})
+
+
+#: ``damagemap train --oblique --method segment``: oblique renders per photo when
+#: ``--oblique-views`` is not given (:attr:`TrainSettings.oblique_views` stays 0 without
+#: ``--oblique``).
+TRAIN_OBLIQUE_VIEWS = 6
+
+
+@dataclass
+class FlightSpec:
+    """Every parameter of a simulated flight (``damagemap simulate``; the defaults give a
+    useful oblique flight: a fixed-wing line at 450 m above ground, 24 photos of
+    1500 x 1000 px through a 35 mm lens on a 36 mm sensor, looking out of the right window
+    30-60 deg off nadir)."""
+
+    #: Random seed: the same spec and seed give byte-identical photos and truth.
+    seed: int = 0
+    # -- site ---------------------------------------------------------------------------
+    #: Latitude of the centre of the flight (WGS84); the default site is near Baton Rouge,
+    #: Louisiana.
+    lat: float = 30.45
+    #: Longitude of the centre of the flight (WGS84).
+    lon: float = -91.19
+    #: Height of the flat ground (metres above mean sea level; EXIF altitudes share the datum).
+    ground_elevation_m: float = 10.0
+    #: Gentle relief (DEM mode) amplitude in metres; 0 = flat ground. Written to truth/dem.tif.
+    dem_relief_m: float = 0.0
+    #: Share of the simulated area (boundary) that is flooded.
+    flood_fraction: float = 0.25
+    #: Texture resolution in metres per texel (coarsened automatically to fit the texel cap, max_texels).
+    ground_resolution_m: float = 0.5
+    #: Cap on texture texels (memory ~ 50 bytes per texel while generating).
+    max_texels: int = 16_000_000
+    #: Resolution (metres per texel) of the finer texture where some camera sees the ground
+    #: finer than a coarse texel (near the track).
+    fine_resolution_m: float = 0.3
+    #: Cap on the finer texture's texels (0 = no fine texture).
+    max_fine_texels: int = 16_000_000
+    # -- flight -------------------------------------------------------------------------
+    #: Number of photos (split evenly across the lines).
+    images: int = 24
+    #: Number of near-straight flight lines (flown back and forth, camera on the same side).
+    lines: int = 1
+    #: Sorties: separate flights over the same area at other times (a response flies several,
+    #: often other aircraft and photographers). Each flies ``lines`` lines; photos are split
+    #: evenly over all lines of all sorties.
+    sorties: int = 1
+    #: Heading of sortie k = ``heading_deg`` + k x this (deg): later sorties may cross the
+    #: first one's lines.
+    sortie_heading_step_deg: float = 0.0
+    #: Distance between the centres of consecutive sorties' line patterns (metres), along
+    #: each sortie's look direction: sorties re-fly the area on shifted tracks.
+    sortie_offset_m: float = 200.0
+    #: Time between the end of one sortie and the start of the next (seconds).
+    sortie_gap_s: float = 5400.0
+    #: Height above ground (metres; 150-900 m is typical).
+    agl_m: float = 450.0
+    #: Altitude wander along the line (metres, 1 sigma of a smooth random walk).
+    agl_jitter_m: float = 8.0
+    #: Direction of travel of the first line (deg clockwise from north).
+    heading_deg: float = 75.0
+    #: Random wander of the heading (deg per photo, bounded to +-6 deg): near-straight lines.
+    heading_wander_deg: float = 1.0
+    #: Distance between flight lines (metres), towards the side the camera looks at.
+    line_spacing_m: float = 800.0
+    #: Mean distance between photos (metres); None = from ``overlap`` (near edge of the frame).
+    spacing_m: float | None = None
+    #: Target forward overlap between neighbouring photos at the near edge of the frame (auto
+    #: spacing).
+    overlap: float = 0.75
+    #: Opportunistic irregular spacing: each gap is mean x U(1 - j, 1 + j).
+    spacing_jitter: float = 0.35
+    #: Ground speed (m/s), for the timestamps.
+    speed_mps: float = 55.0
+    #: Capture time of the first photo (ISO 8601, local time as a camera would store it).
+    start_time: str = "2016-08-15T15:30:00"
+    # -- handheld camera ------------------------------------------------------------------
+    #: Window the photographer shoots from (relative to the direction of travel).
+    side: Literal["right", "left"] = "right"
+    #: Off-nadir tilt range of the optical axis (deg; 0 = straight down, 90 = horizontal).
+    tilt_min_deg: float = 30.0
+    tilt_max_deg: float = 60.0
+    #: Share of photos tilted up to show the horizon (sky in the upper 15-35 % of the frame).
+    horizon_fraction: float = 0.1
+    #: Jitter of the look direction (yaw, deg 1 sigma).
+    yaw_jitter_deg: float = 8.0
+    #: Jitter of the roll about the optical axis (deg 1 sigma).
+    roll_jitter_deg: float = 4.0
+    # -- optics -------------------------------------------------------------------------
+    #: Image width in pixels.
+    width: int = 1500
+    #: Image height in pixels; None = 2/3 of the width (3:2 like a DSLR).
+    height: int | None = None
+    #: Focal length (mm).
+    focal_mm: float = 35.0
+    #: Sensor width (mm; 36 = full frame).
+    sensor_width_mm: float = 36.0
+    #: Radial distortion k1 (COLMAP RADIAL, on normalised coordinates).
+    k1: float = 0.0
+    #: Radial distortion k2 (COLMAP RADIAL, on normalised coordinates).
+    k2: float = 0.0
+    #: JPEG quality of the photos (1-100).
+    jpeg_quality: int = 90
+    #: Sensor noise (DN, 1 sigma).
+    noise_sigma: float = 2.0
+    #: Maximum defocus blur (px, Gaussian sigma).
+    blur_sigma_max: float = 0.6
+    #: Exposure change between photos (+- share).
+    exposure_jitter: float = 0.08
+    #: Meteorological visibility for the haze (metres).
+    visibility_m: float = 15000.0
+    #: Camera make and model written to the EXIF.
+    make: str = "Damagemap"
+    model: str = "SimCam FX"
+    # -- GPS ----------------------------------------------------------------------------
+    #: Consumer-GPS error in the EXIF per horizontal axis (metres, 1 sigma).
+    gps_sigma_h_m: float = 4.0
+    #: Consumer-GPS error of the EXIF altitude (metres, 1 sigma).
+    gps_sigma_v_m: float = 8.0
+    # -- truth --------------------------------------------------------------------------
+    #: Masks and footprints stop at this horizontal distance from the camera (metres).
+    max_range_m: float = 3000.0
+    #: The simulated area (ground, flood, boundary) also covers the flight track buffered by
+    #: this distance (metres), so the photos' GPS points lie inside the boundary (estimate (a)).
+    track_buffer_m: float = 300.0
+    #: File names are PREFIX0001.jpg, ...
+    image_prefix: str = "IMG_"
+
+    def __post_init__(self) -> None:
+        _check(self.images >= 1, "--images must be >= 1")
+        _check(1 <= self.lines <= self.images, "--lines must be between 1 and the number of images")
+        _check(
+            self.sorties >= 1 and self.sorties * self.lines <= self.images,
+            "--sorties must be >= 1 and sorties x lines at most the number of images",
+        )
+        _check(self.sortie_gap_s >= 0, "--sortie-gap must be >= 0 s")
+        _check(20.0 <= self.agl_m <= 5000.0, "--agl must be between 20 and 5000 m")
+        _check(
+            0.0 <= self.tilt_min_deg <= self.tilt_max_deg < 89.0,
+            "tilt range must satisfy 0 <= min <= max < 89 deg",
+        )
+        _check(0.0 <= self.horizon_fraction <= 1.0, "--horizon-fraction must be in [0, 1]")
+        _check(64 <= self.width <= 12000, "--width must be between 64 and 12000 px")
+        _check(
+            self.height is None or 48 <= self.height <= 12000,
+            "--height must be between 48 and 12000 px",
+        )
+        _check(
+            self.focal_mm > 0 and self.sensor_width_mm > 0,
+            "focal length and sensor width must be > 0",
+        )
+        _check(0.0 <= self.flood_fraction <= 0.9, "--flood-fraction must be in [0, 0.9]")
+        _check(self.gps_sigma_h_m >= 0 and self.gps_sigma_v_m >= 0, "GPS sigmas must be >= 0")
+        _check(0.0 < self.overlap < 0.98, "--overlap must be in (0, 0.98)")
+        _check(0.0 <= self.spacing_jitter < 1.0, "--spacing-jitter must be in [0, 1)")
+        _check(self.spacing_m is None or self.spacing_m > 0, "--spacing must be > 0")
+        _check(1 <= self.jpeg_quality <= 100, "--jpeg-quality must be in 1..100")
+        _check(
+            self.max_range_m > self.agl_m * 0.5,
+            "--max-range must exceed half the height above ground",
+        )
+        _check(self.ground_resolution_m > 0, "--ground-resolution must be > 0")
+        _check(self.fine_resolution_m > 0, "--fine-resolution must be > 0")
+        _check(
+            abs(self.k1) < 0.5 and abs(self.k2) < 0.5, "distortion k1, k2 must be small (|k| < 0.5)"
+        )
+        _check(self.track_buffer_m >= 0, "track_buffer_m must be >= 0")
+        _check(self.side in ("right", "left"), "--side must be right or left")
+        _check(-90 < self.lat < 90 and -180 <= self.lon <= 180, "--lat/--lon out of range")
+        try:
+            datetime.fromisoformat(self.start_time)
+        except ValueError:
+            raise ConfigError(f"--start-time is not ISO 8601: {self.start_time!r}") from None
+
+    @property
+    def image_height(self) -> int:
+        return self.height if self.height is not None else int(round(self.width * 2 / 3))
+
+    @property
+    def focal_px(self) -> float:
+        return self.focal_mm / self.sensor_width_mm * self.width
+
+    @property
+    def sensor_height_mm(self) -> float:
+        return self.sensor_width_mm * self.image_height / self.width
+
+
+#: Settings sections of the commands that are not stages, by the prefix their command's
+#: setting options use (``train.epochs``, ``simulate.agl_m``).
+COMMAND_SETTINGS: dict[str, type] = {"train": TrainSettings, "simulate": FlightSpec}
+
+
 @dataclass
 class Settings:
     """All settings of a run."""
@@ -630,6 +983,14 @@ class Settings:
         """Stable hash of one section, recorded in stage markers (:func:`keyed_values`)."""
         obj = getattr(self, section)
         return hash_jsonable(keyed_values(obj, [f.name for f in dataclasses.fields(obj)]))
+
+
+def from_fields(cls: type[_T], source: Any, **renamed: str) -> _T:
+    """A ``cls`` dataclass built from the same-named attributes of ``source`` (a settings
+    section; field ``f`` from ``source.<renamed[f]>`` where named there); the fields
+    ``source`` has no attribute for keep their defaults."""
+    names = {f.name: renamed.get(f.name, f.name) for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    return cls(**{k: getattr(source, v) for k, v in names.items() if hasattr(source, v)})
 
 
 def hash_jsonable(value: Any) -> str:

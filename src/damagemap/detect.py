@@ -370,6 +370,12 @@ def detect_long_side(settings: DetectSettings, meta: Any) -> int:
     )
 
 
+def segment_tta(settings: DetectSettings, meta: Any) -> str:
+    """The test-time augmentation of a segment model: ``detect.segment_tta``, else the one
+    its thresholds were chosen with (the model file's ``tta``)."""
+    return str(settings.segment_tta or meta.tta)
+
+
 def inference_groups(sizes: list[tuple[int, int]], long_side: int, batch_size: int) -> list[int]:
     """How many photos each inference batch takes, photos (full-resolution ``sizes``) in run
     order: consecutive photos of equal inference size, at most ``batch_size``."""
@@ -537,6 +543,7 @@ def detect(
                 "photo_quantile": meta.photo_quantile,
                 "photo_area": meta.photo_area,
                 "decoder": meta.decoder,
+                "tta": segment_tta(settings, meta),
             }
             if meta.method == "segment"
             else {}
@@ -638,9 +645,9 @@ def _segment_batch(
     polygons (the same tracing as CAM), masks/ and cam/ overlays (the probability map minus
     the pixel threshold as heat map: red = flood). Appends to ``entries``; returns the
     number of polygons."""
-    from damagemap.classify.segment import photo_probability
+    from damagemap.classify.segment import photo_probability, predict_tta
 
-    probs, heads = model.predict(x)
+    probs, heads = predict_tta(model.predict, x, segment_tta(settings, meta))
     probs_np = probs.float().cpu().numpy()
     n = 0
     for i, (rec, _path, w, h) in enumerate(batch):

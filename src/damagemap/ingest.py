@@ -84,25 +84,17 @@ from damagemap.digest import stream_digest
 from damagemap.errors import InputError
 from damagemap.geo import GEOJSON_DECIMALS, feature, read_geojson, write_geojson
 from damagemap.progress import log, track
-from damagemap.workdir import WorkDir
-
-#: ``status`` values in images.geojson. Later stages only use photos with status "ok".
-STATUS_OK = "ok"
-STATUS_NO_GPS = "no_gps"
-STATUS_UNREADABLE = "unreadable"
-STATUS_DUPLICATE = "duplicate"
-STATUS_NAME_CONFLICT = "name_conflict"
-STATUS_IGNORED = "ignored"
-STATUSES = (
-    STATUS_OK,
-    STATUS_NO_GPS,
-    STATUS_UNREADABLE,
+from damagemap.statuses import IMAGE_STATUSES as STATUSES
+from damagemap.statuses import (  # images.geojson's status words (a file contract)
+    PHOTO_STATUSES,
     STATUS_DUPLICATE,
-    STATUS_NAME_CONFLICT,
     STATUS_IGNORED,
+    STATUS_NAME_CONFLICT,
+    STATUS_NO_GPS,
+    STATUS_OK,
+    STATUS_UNREADABLE,
 )
-#: Statuses of photo files (``ignored`` entries are not photos: they are not counted as such).
-PHOTO_STATUSES = STATUSES[:-1]
+from damagemap.workdir import WorkDir
 
 #: ``gps_source`` values.
 GPS_FROM_EXIF = "exif"

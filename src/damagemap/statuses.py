@@ -1,10 +1,38 @@
-"""The status words of ``footprints.geojson`` (a public file contract), one definition.
+"""The status words of ``images.geojson`` and ``footprints.geojson`` (public file
+contracts), one definition.
 
-georeference writes them (:mod:`damagemap.georeference.footprint`); localize, evaluate and
-report read them. They live in the base layer so the readers need not import the SfM code.
+ingest writes the first (:mod:`damagemap.ingest`), georeference the second
+(:mod:`damagemap.georeference.footprint`); localize, evaluate, report and the GIS styles read
+them. They live in the base layer so the readers need not import the stages that write them.
 """
 
 from __future__ import annotations
+
+# -- images.geojson ``status`` (ingest) ----------------------------------------------------
+#: Readable, with a position: the photos georeference and localize use.
+STATUS_OK = "ok"
+#: Readable, but without a GPS position (EXIF or --ladi-metadata): detect still classifies it.
+STATUS_NO_GPS = "no_gps"
+#: Not decodable or not readable (the reason says why; the list is in :mod:`damagemap.ingest`).
+STATUS_UNREADABLE = "unreadable"
+#: Its bytes repeat an earlier photo's (``ingest.skip_duplicates``).
+STATUS_DUPLICATE = "duplicate"
+#: Its outputs (``masks/``, ``cam/``) would be an earlier photo's file (a.jpg next to a.JPG).
+STATUS_NAME_CONFLICT = "name_conflict"
+#: Not a photo (another extension, a hidden file, a folder not searched): listed, not counted.
+STATUS_IGNORED = "ignored"
+IMAGE_STATUSES = (
+    STATUS_OK,
+    STATUS_NO_GPS,
+    STATUS_UNREADABLE,
+    STATUS_DUPLICATE,
+    STATUS_NAME_CONFLICT,
+    STATUS_IGNORED,
+)
+#: Statuses of photo files (``ignored`` entries are not photos: they are not counted as such).
+PHOTO_STATUSES = IMAGE_STATUSES[:-1]
+
+# -- footprints.geojson ``status`` (georeference) -------------------------------------------
 
 #: Registered and kept by the footprint filters: the photos of estimates (b) and (c).
 STATUS_USED = "used"

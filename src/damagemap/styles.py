@@ -23,6 +23,14 @@ from xml.sax.saxutils import escape, quoteattr
 
 from matplotlib import colormaps
 
+from damagemap.statuses import (
+    STATUS_HORIZON,
+    STATUS_LOW_INLIERS,
+    STATUS_TOO_ELONGATED,
+    STATUS_TOO_LARGE,
+    STATUS_USED,
+)
+
 
 class Layer(Protocol):
     """What a style needs of a layer (a :class:`damagemap.gis.Layer` is one; gis writes the
@@ -45,7 +53,8 @@ ALIASES = {
     "image": "Photo",
     "status": "Status",
     "footprint_status": "Footprint status",
-    "used": "Used (georeferenced, kept by the filters)",
+    # The photos layer's boolean column named after the status.
+    STATUS_USED: "Used (georeferenced, kept by the filters)",
     "probability": "Damage probability",
     "is_damage": "Classified as damage",
     "n_polygons": "CAM polygons",
@@ -72,11 +81,11 @@ ALIASES = {
 
 #: Footprint statuses (georeference contract), their colour and label.
 STATUS_CLASSES = (
-    ("used", "46,125,50", "Used"),
-    ("low_inliers", "120,120,120", "Filtered: few homography inliers"),
-    ("horizon", "150,150,150", "Filtered: sees the horizon"),
-    ("too_large", "170,120,60", "Filtered: above gamma_area"),
-    ("too_elongated", "120,90,160", "Filtered: above gamma_aspect"),
+    (STATUS_USED, "46,125,50", "Used"),
+    (STATUS_LOW_INLIERS, "120,120,120", "Filtered: few homography inliers"),
+    (STATUS_HORIZON, "150,150,150", "Filtered: sees the horizon"),
+    (STATUS_TOO_LARGE, "170,120,60", "Filtered: above gamma_area"),
+    (STATUS_TOO_ELONGATED, "120,90,160", "Filtered: above gamma_aspect"),
 )
 
 
@@ -131,7 +140,7 @@ def status_classes() -> list[StyleClass]:
     out = []
     for value, rgb, label in STATUS_CLASSES:
         r, g, b = (int(c) for c in rgb.split(","))
-        out.append(StyleClass(label, (r, g, b), value=value, dashed=value != "used"))
+        out.append(StyleClass(label, (r, g, b), value=value, dashed=value != STATUS_USED))
     return out
 
 

@@ -5,13 +5,16 @@ torch is imported inside the command functions so ``damagemap --help`` stays fas
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import click
 
+from damagemap.config import TRAIN_OBLIQUE_VIEWS, TrainSettings
 from damagemap.errors import InputError
+from damagemap.options import command_settings, setting_option
 
 _existing_dir = click.Path(exists=True, file_okay=False, path_type=Path)
 _existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
@@ -127,56 +130,18 @@ def _fmt(v: Any) -> str:
     type=click.Path(dir_okay=False, path_type=Path),
     help="Model file to write (NAME.safetensors; NAME.json beside it).",
 )
-@click.option(
-    "--backbone",
-    type=click.Choice(["efficientnet_lite0", "resnet50"]),
-    default="efficientnet_lite0",
-    show_default=True,
-)
-@click.option(
-    "--pretrained",
-    default="imagenet",
-    show_default=True,
-    help="imagenet, none, or a weights file / damagemap model to start from.",
-)
-@click.option(
-    "--input-size", type=int, default=320, show_default=True, help="Training crop size (pixels)."
-)
-@click.option("--epochs", type=int, default=12, show_default=True)
-@click.option("--batch-size", type=int, default=16, show_default=True)
-@click.option(
-    "--lr", type=float, default=2e-3, show_default=True, help="Head learning rate (backbone: x0.1)."
-)
-@click.option(
-    "--warmup-epochs", type=int, default=1, show_default=True, help="Epochs training only the head."
-)
-@click.option(
-    "--frozen-blocks",
-    type=int,
-    default=0,
-    show_default=True,
-    help="Early backbone stages kept frozen.",
-)
-@click.option(
-    "--patience", type=int, default=4, show_default=True, help="Early stopping patience (epochs)."
-)
-@click.option(
-    "--threshold",
-    type=float,
-    default=0.5,
-    show_default=True,
-    help="Decision threshold stored in the model.",
-)
-@click.option(
-    "--seed", type=int, default=0, show_default=True, help="Seed of the split and the training."
-)
-@click.option(
-    "--method",
-    type=click.Choice(["cam", "segment"]),
-    default="cam",
-    show_default=True,
-    help="cam: classifier + class activation map (image labels); segment: pixel head (needs masks).",
-)
+@setting_option("--backbone", setting="train.backbone")
+@setting_option("--pretrained", setting="train.pretrained")
+@setting_option("--input-size", setting="train.input_size")
+@setting_option("--epochs", setting="train.epochs")
+@setting_option("--batch-size", setting="train.batch_size")
+@setting_option("--lr", setting="train.lr")
+@setting_option("--warmup-epochs", setting="train.warmup_epochs")
+@setting_option("--frozen-blocks", setting="train.frozen_blocks")
+@setting_option("--patience", setting="train.patience")
+@setting_option("--threshold", setting="train.threshold")
+@setting_option("--seed", setting="train.seed")
+@setting_option("--method", setting="train.method")
 @click.option(
     "--oblique",
     is_flag=True,
@@ -187,17 +152,11 @@ def _fmt(v: Any) -> str:
 @click.option(
     "--oblique-views",
     type=int,
-    default=6,
+    default=TRAIN_OBLIQUE_VIEWS,
     show_default=True,
-    help="Oblique renders per photo (--oblique --method segment).",
+    help="Oblique renders per photo (--oblique --method segment; setting train.oblique_views).",
 )
-@click.option(
-    "--oblique-views-per-epoch",
-    type=int,
-    default=2,
-    show_default=True,
-    help="Renders of each training photo shown per epoch (3x for flooded photos).",
-)
+@setting_option("--oblique-views-per-epoch", setting="train.oblique_views_per_epoch")
 @click.option(
     "--render-cache",
     type=click.Path(file_okay=False, path_type=Path),
@@ -221,49 +180,28 @@ def _fmt(v: Any) -> str:
     help="segment: cosine decay over the epochs, or over whichever of the epochs and "
     "--time-budget ends first.",
 )
-@click.option("--half", is_flag=True, help="Store weights as float16.")
-@click.option("--resume", is_flag=True, help="Continue from NAME.ckpt.pt when the settings match.")
-@click.option("--time-budget", type=float, help="Stop training after this many seconds.")
-@click.option(
-    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
+@setting_option("--half", setting="train.half", is_flag=True)
+@setting_option("--resume", setting="train.resume", is_flag=True)
+@setting_option("--time-budget", setting="train.time_budget_s")
+@setting_option("--device", setting="train.device")
+@setting_option("--threads", setting="train.num_threads")
+@setting_option(
+    "--no-cache",
+    setting="train.cache_images",
+    is_flag=True,
+    help="Decode photos every epoch instead of keeping them in memory.",
+    to_setting=lambda no_cache: not no_cache,
 )
-@click.option(
-    "--threads",
-    type=int,
-    default=0,
-    show_default=True,
-    help="CPU threads for torch (0 = the idle cores, 1 on a busy machine).",
-)
-@click.option(
-    "--no-cache", is_flag=True, help="Decode photos every epoch instead of keeping them in memory."
-)
+@click.pass_context
 def train_command(
+    ctx: click.Context,
     out_model: Path,
-    backbone: str,
-    pretrained: str,
-    input_size: int,
-    epochs: int,
-    batch_size: int,
-    lr: float,
-    warmup_epochs: int,
-    frozen_blocks: int,
-    patience: int,
-    threshold: float,
-    seed: int,
-    method: str,
     oblique: bool,
     oblique_views: int,
-    oblique_views_per_epoch: int,
     render_cache: Path | None,
     photo_rule: str,
     lr_schedule: str,
-    half: bool,
-    resume: bool,
-    time_budget: float | None,
-    device: str,
-    threads: int,
-    no_cache: bool,
-    **data: Any,
+    **values: Any,
 ) -> None:
     """Fine-tune a flood classifier or segmenter (seeded 80/10/10 split; metrics written with
     the model).
@@ -274,33 +212,19 @@ def train_command(
       damagemap train --floodnet data/floodnet --method segment --oblique --input-size 320 \\
           --frozen-blocks 6 --out flood_segment.safetensors
     """
-    from damagemap.classify.train import TrainSettings, train_classifier
+    from damagemap.classify.train import train_classifier
 
-    dataset = load_dataset(**data)
+    dataset = load_dataset(**{k: values[k] for k in inspect.signature(load_dataset).parameters})
+    method = values["method"] or TrainSettings.method
     segment_oblique = method == "segment" and oblique
-    settings = TrainSettings(
-        backbone=backbone,
-        pretrained=pretrained,
-        input_size=input_size,
-        epochs=epochs,
-        batch_size=batch_size,
-        lr=lr,
-        warmup_epochs=warmup_epochs,
-        frozen_blocks=frozen_blocks,
-        patience=patience,
-        threshold=threshold,
-        seed=seed,
-        vflip=not oblique or method == "segment",
-        rotate90=not oblique or method == "segment",
-        method=method,
+    # Oblique cam photos have a horizon: no vertical flips or 90-degree turns.
+    nadir_augmentation = not oblique or method == "segment"
+    settings = command_settings(
+        ctx,
+        "train",
+        vflip=nadir_augmentation,
+        rotate90=nadir_augmentation,
         oblique_views=oblique_views if segment_oblique else 0,
-        oblique_views_per_epoch=oblique_views_per_epoch,
-        half=half,
-        resume=resume,
-        time_budget_s=time_budget,
-        device=device,
-        num_threads=threads,
-        cache_images=not no_cache,
     )
     click.echo(f"training on {dataset.counts()} ({dataset.source['kind']})", err=True)
     if method == "segment":

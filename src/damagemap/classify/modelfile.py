@@ -61,6 +61,9 @@ class ModelMeta:
     photo_area: float = 0.1
     #: segment: decoder name (see :mod:`damagemap.classify.segment`).
     decoder: str = ""
+    #: segment: the test-time augmentation the thresholds were chosen with and ``detect``
+    #: uses by default (:data:`damagemap.classify.segment.TTA_MODES`).
+    tta: str = "none"
 
     def to_json(self) -> dict[str, Any]:
         from damagemap import __version__
@@ -87,13 +90,16 @@ class ModelMeta:
             out["photo_score"] = self.photo_score
             out["photo_quantile"] = self.photo_quantile
             out["photo_area"] = self.photo_area
+            out["tta"] = self.tta
             out["segment"] = (
                 "per-pixel flood/water probability (sigmoid of one logit); photo probability = "
                 "the photo head's sigmoid (photo_score head), the photo_quantile quantile of "
                 "the pixel probabilities (photo_score quantile), the larger of the two "
                 "(photo_score max) or min(head, share of pixels >= 0.5 / photo_area) "
                 "(photo_score area); mask = pixel probability >= "
-                "pixel_threshold when the photo probability >= threshold, else empty"
+                "pixel_threshold when the photo probability >= threshold, else empty; "
+                "probabilities are the mean of the tta passes (none: one pass, flip: + the "
+                "left-right mirror, flip+scale: both also at 1.25x), mapped back"
             )
         out.update(
             {
@@ -186,6 +192,10 @@ class ModelMeta:
 
             if decoder not in DECODERS:
                 raise bad("decoder", f"must be one of {', '.join(DECODERS)}, got {decoder!r}")
+            from damagemap.classify.segment import TTA_MODES
+
+            if data.get("tta", "none") not in TTA_MODES:
+                raise bad("tta", f"must be one of {', '.join(TTA_MODES)}, got {data.get('tta')!r}")
         return cls(
             backbone=str(backbone),
             classes=[str(c) for c in classes],
@@ -203,6 +213,7 @@ class ModelMeta:
             photo_quantile=quantile,
             photo_area=area,
             decoder=str(decoder),
+            tta=str(data.get("tta", "none")) if method == "segment" else "none",
         )
 
 

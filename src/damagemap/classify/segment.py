@@ -78,6 +78,12 @@ MIN_PHOTO_RECALL = 0.9
 #: Learning-rate schedules of :func:`train_segmenter`: cosine decay over the epochs, or over
 #: whichever of the epochs and the time budget runs out first.
 LR_SCHEDULES = ("epochs", "time")
+#: Test-time augmentations (:func:`predict_tta`; ``detect.segment_tta``, a model file's
+#: ``tta``): one pass, the mean of the photo and its left-right mirror, or that mirror pair at
+#: the inference size and at :data:`TTA_SCALE` times it (4 passes).
+TTA_MODES = ("none", "flip", "flip+scale")
+#: ``flip+scale``: the second inference scale (320 -> 400 px long side).
+TTA_SCALE = 1.25
 
 
 def _conv_bn_relu(cin: int, cout: int, k: int = 1) -> nn.Sequential:
@@ -201,6 +207,52 @@ class FloodSegmenter(nn.Module):
         pixel, photo = self(images)
         up = F.interpolate(pixel, size=images.shape[-2:], mode="bilinear", align_corners=False)
         return torch.sigmoid(up[:, 0].float()), torch.sigmoid(photo.float())
+
+
+def _resized(images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """A batch resampled (bilinear) to ``size`` = (H, W), in its own dtype (uint8 rounded)."""
+    out = F.interpolate(images.float(), size=size, mode="bilinear", align_corners=False)
+    if images.dtype == torch.uint8:
+        out = out.round_().clamp_(0, 255).to(torch.uint8)
+    return out
+
+
+def tta_passes(tta: str) -> list[tuple[float, bool]]:
+    """The (scale, mirrored) passes of a test-time augmentation (:data:`TTA_MODES`)."""
+    if tta not in TTA_MODES:
+        raise InputError(f"segment TTA must be one of {', '.join(TTA_MODES)}, got {tta!r}")
+    scales = [1.0] + ([TTA_SCALE] if tta == "flip+scale" else [])
+    return [(s, m) for s in scales for m in ((False,) if tta == "none" else (False, True))]
+
+
+def predict_tta(
+    predict: Any, images: torch.Tensor, tta: str = "none"
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(pixel probabilities (N, H, W) at the input size, photo-head probabilities (N,)) of
+    ``predict`` (a segmenter's :meth:`FloodSegmenter.predict`, or a stand-in with its
+    contract) under test-time augmentation ``tta``: the MEAN of the passes' probabilities,
+    each mapped back to the input pixels (a mirrored pass mirrored back, a rescaled pass
+    resized back bilinearly). ``none`` is one plain pass. The mirror pair of a scale runs as
+    one batch of 2N."""
+    passes = tta_passes(tta)
+    if len(passes) == 1:
+        probs, heads = predict(images)
+        return probs.float(), heads.float()
+    n, h, w = images.shape[0], images.shape[-2], images.shape[-1]
+    prob_sum = torch.zeros((n, h, w), dtype=torch.float32)
+    head_sum = torch.zeros(n, dtype=torch.float32)
+    for scale in sorted({s for s, _ in passes}):
+        x = images if scale == 1.0 else _resized(images, (round(h * scale), round(w * scale)))
+        probs, heads = predict(torch.cat([x, torch.flip(x, dims=(3,))]))
+        probs, heads = probs.float().cpu(), heads.float().cpu()
+        pair = probs[:n] + torch.flip(probs[n:], dims=(2,))
+        if pair.shape[-2:] != (h, w):
+            pair = F.interpolate(
+                pair[:, None], size=(h, w), mode="bilinear", align_corners=False, antialias=True
+            )[:, 0]
+        prob_sum += pair
+        head_sum += heads[:n] + heads[n:]
+    return prob_sum / len(passes), head_sum / len(passes)
 
 
 def photo_probability(
@@ -399,9 +451,10 @@ def _loss(
 
 @torch.no_grad()
 def predict_items(
-    model: FloodSegmenter, items: list[SegItem], batch_size: int = 8
+    model: FloodSegmenter, items: list[SegItem], batch_size: int = 8, tta: str = "none"
 ) -> list[tuple[np.ndarray, float]]:
-    """(pixel probability map at the item's size, photo-head probability) per item."""
+    """(pixel probability map at the item's size, photo-head probability) per item, under
+    test-time augmentation ``tta`` (:func:`predict_tta`), as ``detect`` computes them."""
     was = model.training
     model.eval()
     groups: dict[tuple[int, int], list[int]] = {}
@@ -411,7 +464,9 @@ def predict_items(
     for idx in groups.values():
         for start in range(0, len(idx), batch_size):
             part = idx[start : start + batch_size]
-            probs, heads = model.predict(torch.stack([items[i].image for i in part]))
+            probs, heads = predict_tta(
+                model.predict, torch.stack([items[i].image for i in part]), tta
+            )
             for j, i in enumerate(part):
                 out[i] = (probs[j].numpy().astype(np.float32), float(heads[j]))
     model.train(was)
@@ -725,11 +780,14 @@ def recalibrate(
     render_settings: Any = None,
     photo_rule: str = "f1",
     score_test: bool = True,
+    tta: str | None = None,
 ) -> dict[str, Any]:
     """Re-choose a segment model's thresholds on its validation photos (nadir + oblique
     renders of the validation photos) with :func:`calibrate` (``photo_rule``), rescore val
     (and test unless ``score_test`` is false: its metrics are then dropped) and rewrite the
-    model description; the weights are unchanged."""
+    model description; the weights are unchanged. ``tta``: the test-time augmentation the
+    probabilities are computed with and the model file records (its ``tta``, the default of
+    ``detect``); None keeps the model's own."""
     import json
 
     from damagemap.classify.modelfile import ModelMeta, load_model, meta_path
@@ -758,7 +816,9 @@ def recalibrate(
         )
         for part in items:
             items[part] += [render_item(r, by_key[r.source], meta.input_size) for r in parts[part]]
-    preds = {part: predict_items(model, items[part]) for part in items}
+    tta = meta.tta if tta is None else tta
+    tta_passes(tta)  # validates
+    preds = {part: predict_items(model, items[part], tta=tta) for part in items}
     cal = calibrate(items["val"], preds["val"], photo_rule=photo_rule)
     metrics: dict[str, Any] = {"calibration": cal.scores}
     for part in items:
@@ -777,6 +837,7 @@ def recalibrate(
             "photo_score": cal.photo_score,
             "photo_quantile": cal.photo_quantile,
             "photo_area": cal.photo_area,
+            "tta": tta,
             "metrics": metrics,
         }
     )

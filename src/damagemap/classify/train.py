@@ -13,6 +13,8 @@ balance). Class imbalance: the cross-entropy is weighted by inverse class freque
 Training first updates only the head for ``warmup_epochs`` (so random head gradients do not
 wreck the pretrained features), then also the backbone except its first ``frozen_blocks``
 stages (cheaper on CPU, and early filters transfer unchanged).
+
+Its settings, with their defaults, are :class:`damagemap.config.TrainSettings`.
 """
 
 from __future__ import annotations
@@ -34,7 +36,6 @@ from PIL import Image
 from torch import nn
 
 from damagemap.classify.backbones import (
-    BACKBONES,
     FloodClassifier,
     build_model,
     freeze_batchnorm_of_frozen,
@@ -42,119 +43,10 @@ from damagemap.classify.backbones import (
 )
 from damagemap.classify.datasets import PhotoDataset, Sample, split_dataset
 from damagemap.classify.modelfile import ModelMeta, save_model
-from damagemap.config import hash_jsonable
+from damagemap.config import TrainSettings
 from damagemap.errors import ConfigError, InputError
 from damagemap.progress import log, track
 from damagemap.workdir import atomic_path, write_json_atomic
-
-
-def _check(cond: bool, message: str) -> None:
-    if not cond:
-        raise ConfigError(message)
-
-
-@dataclass
-class TrainSettings:
-    """Settings of one training run (stored in the model metadata)."""
-
-    #: "efficientnet_lite0" (ImageNet weights offline) or "resnet50" (the paper's).
-    backbone: str = "efficientnet_lite0"
-    #: "imagenet", "none" (random init) or a path to weights / a damagemap model.
-    pretrained: str = "imagenet"
-    #: Side of the square training crops; validation/test photos keep their aspect ratio with
-    #: this long side.
-    input_size: int = 320
-    epochs: int = 12
-    batch_size: int = 16
-    #: Learning rate of the head; the backbone uses ``lr * backbone_lr_factor``.
-    lr: float = 2e-3
-    backbone_lr_factor: float = 0.1
-    weight_decay: float = 1e-4
-    #: Epochs at the start in which only the linear head is trained.
-    warmup_epochs: int = 1
-    #: Number of early backbone stages never trained (stem = stage 0).
-    frozen_blocks: int = 0
-    #: Stop when the validation loss has not improved for this many epochs.
-    patience: int = 4
-    #: "balanced" (inverse class frequency weights in the loss) or "none".
-    class_weighting: str = "balanced"
-    #: Decision threshold on the positive-class probability written into the model.
-    threshold: float = 0.5
-    seed: int = 0
-    val_fraction: float = 0.1
-    test_fraction: float = 0.1
-    #: Augmentation (see the module docstring).
-    crop_scale_min: float = 0.35
-    hflip: bool = True
-    vflip: bool = True
-    rotate90: bool = True
-    rotate_degrees: float = 10.0
-    color_jitter: float = 0.25
-    #: Keep decoded, downscaled photos in memory (long side = 1.25 x input_size).
-    cache_images: bool = True
-    #: Stop (after the current batch) once training has run this long; None = no limit.
-    time_budget_s: float | None = None
-    #: "auto" (CUDA when present), "cpu" or "cuda".
-    device: str = "auto"
-    #: CPU threads for torch; 0 = automatic (see :func:`choose_threads`). Float reductions
-    #: depend on the thread count, so a fixed count is needed for reproducible weights.
-    num_threads: int = 0
-    #: Deterministic kernels (``torch.use_deterministic_algorithms``) while training: with a
-    #: fixed ``num_threads``, no time budget hit and the same data, two runs on one machine
-    #: give bitwise-equal weights.
-    deterministic: bool = False
-    #: Store weights as float16 (halves the file; the shipped model uses it).
-    half: bool = False
-    #: Resume from the checkpoint beside the output model when its settings match.
-    resume: bool = False
-    #: "cam" (classifier + class activation map) or "segment" (pixel head, needs masks; see
-    #: :mod:`damagemap.classify.segment`).
-    method: str = "cam"
-    #: segment: oblique renders per source photo (0 = nadir only; see
-    #: :mod:`damagemap.classify.oblique`) and how many of them an epoch shows per photo
-    #: (three times as many for a flooded photo, capped at all of them).
-    oblique_views: int = 0
-    oblique_views_per_epoch: int = 2
-
-    def __post_init__(self) -> None:
-        _check(self.backbone in BACKBONES, f"backbone must be one of {', '.join(BACKBONES)}")
-        _check(self.input_size >= 32, "input_size must be >= 32")
-        _check(self.epochs >= 1, "epochs must be >= 1")
-        _check(self.batch_size >= 1, "batch_size must be >= 1")
-        _check(
-            self.lr > 0 and self.backbone_lr_factor >= 0, "lr must be > 0, backbone_lr_factor >= 0"
-        )
-        _check(
-            self.warmup_epochs >= 0 and self.frozen_blocks >= 0,
-            "warmup_epochs/frozen_blocks must be >= 0",
-        )
-        _check(self.patience >= 1, "patience must be >= 1")
-        _check(
-            self.class_weighting in ("balanced", "none"), "class_weighting must be balanced or none"
-        )
-        _check(0.0 < self.threshold < 1.0, "threshold must be in (0, 1)")
-        _check(0.05 <= self.crop_scale_min <= 1.0, "crop_scale_min must be in [0.05, 1]")
-        _check(self.device in ("auto", "cpu", "cuda"), "device must be auto, cpu or cuda")
-        _check(self.num_threads >= 0, "num_threads must be >= 0")
-        _check(self.time_budget_s is None or self.time_budget_s > 0, "time_budget_s must be > 0")
-        _check(self.method in ("cam", "segment"), "method must be cam or segment")
-        _check(
-            self.oblique_views >= 0 and self.oblique_views_per_epoch >= 1,
-            "oblique_views must be >= 0, oblique_views_per_epoch >= 1",
-        )
-
-    def key(self) -> str:
-        """Hash of the settings that change what is trained (resume refuses a mismatch)."""
-        skip = {
-            "resume",
-            "time_budget_s",
-            "device",
-            "num_threads",
-            "epochs",
-            "patience",
-            "cache_images",
-        }
-        return hash_jsonable({k: v for k, v in dataclasses.asdict(self).items() if k not in skip})
 
 
 @dataclass

@@ -32,7 +32,7 @@ import resource
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -193,37 +193,44 @@ def _unit_row(kind: str, plan: UnitPlan) -> dict[str, Any]:
     }
 
 
+def _unit_task(kind: str, plan: UnitPlan, run: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    """A tile task's ``cluster.json`` row on a worker: the unit, what ``run()`` returns, and
+    the task's cost (:func:`measured`). A failing mapper is reported, not raised: the
+    driver's georeference stage retries that unit and records the error as a single
+    process does."""
+    from damagemap.georeference.sfm import MapperError
+
+    _worker_console()
+    result = _unit_row(kind, plan)
+    with measured() as stats:
+        try:
+            result.update(run())
+        except MapperError as exc:
+            result["mapper_error"] = str(exc)
+    return {**result, **stats}
+
+
 def sfm_task(
     root: str, images_dir: str, settings: GeoreferenceSettings, epsg: int, plan: UnitPlan
 ) -> dict[str, Any]:
     """One SfM unit (a GPS tile, or the whole flight) on a worker: its features, matches and
-    mapping cached under its own keys in ``OUT/sfm/``. A failing mapper is reported, not
-    raised: the driver's georeference stage retries that unit and records the error as a
-    single process does."""
+    mapping cached under its own keys in ``OUT/sfm/`` (a failing mapper: see
+    :func:`_unit_task`)."""
     from damagemap.geo import LocalFrame
-    from damagemap.georeference.sfm import MapperError, run_sfm
+    from damagemap.georeference.sfm import run_sfm
 
-    _worker_console()
-    result = _unit_row("sfm", plan)
-    with measured() as stats:
-        try:
-            sfm = run_sfm(
-                WorkDir(root, create=False),
-                Path(images_dir),
-                plan.photos,
-                LocalFrame(epsg),
-                settings,
-            )
-        except MapperError as exc:
-            result["mapper_error"] = str(exc)
-        else:
-            result.update(
-                key=sfm.key,
-                cached=sfm.cached,
-                models=[r.num_reg_images() for r in sfm.reconstructions],
-                timings=sfm.timings,
-            )
-    return {**result, **stats}
+    def run() -> dict[str, Any]:
+        sfm = run_sfm(
+            WorkDir(root, create=False), Path(images_dir), plan.photos, LocalFrame(epsg), settings
+        )
+        return {
+            "key": sfm.key,
+            "cached": sfm.cached,
+            "models": [r.num_reg_images() for r in sfm.reconstructions],
+            "timings": sfm.timings,
+        }
+
+    return _unit_task("sfm", plan, run)
 
 
 def sfm_is_cached(work: WorkDir, plan: UnitPlan, settings: GeoreferenceSettings) -> bool:
@@ -251,37 +258,30 @@ def register_task(
 ) -> dict[str, Any]:
     """The georegistration of one SfM unit on a worker, after its SfM (``sfm``: the result of
     the unit's :func:`sfm_task`, which makes it a Dask dependency; None when the SfM was
-    cached before the run). Written to ``OUT/sfm/register-KEY/``; a failing mapper is
-    reported, not raised (the driver's stage retries the unit and records the error)."""
+    cached before the run). Written to ``OUT/sfm/register-KEY/`` (a failing mapper: see
+    :func:`_unit_task`)."""
     from damagemap.geo import LocalFrame
-    from damagemap.georeference.sfm import MapperError
     from damagemap.georeference.stage import georegister_unit
 
-    _worker_console()
-    result = _unit_row("register", plan)
-    with measured() as stats:
+    def run() -> dict[str, Any]:
         if sfm is not None and sfm.get("mapper_error"):
-            result["mapper_error"] = sfm["mapper_error"]  # nothing to register
-        else:
-            try:
-                reg = georegister_unit(
-                    WorkDir(root, create=False),
-                    Path(images_dir),
-                    plan,
-                    LocalFrame(epsg),
-                    settings,
-                    dem_id=dem_id,
-                )
-            except MapperError as exc:
-                result["mapper_error"] = str(exc)
-            else:
-                result.update(
-                    key=reg.key,
-                    cached=reg.cached,
-                    models=len(reg.doc["models"]),
-                    registered=sum(1 for p in reg.doc["photos"].values() if p["model"] is not None),
-                )
-    return {**result, **stats}
+            return {"mapper_error": sfm["mapper_error"]}  # nothing to register
+        reg = georegister_unit(
+            WorkDir(root, create=False),
+            Path(images_dir),
+            plan,
+            LocalFrame(epsg),
+            settings,
+            dem_id=dem_id,
+        )
+        return {
+            "key": reg.key,
+            "cached": reg.cached,
+            "models": len(reg.doc["models"]),
+            "registered": sum(1 for p in reg.doc["photos"].values() if p["model"] is not None),
+        }
+
+    return _unit_task("register", plan, run)
 
 
 def register_is_cached(

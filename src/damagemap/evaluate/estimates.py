@@ -18,8 +18,8 @@ from shapely.geometry.base import BaseGeometry
 from damagemap.errors import InputError
 from damagemap.geo import CRS_KEY, LocalFrame, transform_geometry
 from damagemap.gis import VectorData, read_vector
-from damagemap.localize import GRID_STATUSES, STATUS_USED
 from damagemap.polygons import polygonal, union
+from damagemap.statuses import GRID_STATUSES, STATUS_OK, STATUS_USED
 from damagemap.workdir import WorkDir
 
 
@@ -66,7 +66,7 @@ class RunEstimates:
             g
             for g, d, s in zip(self.photos.geometries, is_damage, status, strict=True)
             if g is not None
-            and s == "ok"
+            and s == STATUS_OK
             and d is not None
             and not (isinstance(d, float) and math.isnan(d))
             and int(d) == 0

@@ -18,7 +18,7 @@ import shapely
 from shapely.geometry import Point, Polygon
 from shapely.geometry.base import BaseGeometry
 
-from damagemap.config import GeoreferenceSettings
+from damagemap.config import GeoreferenceSettings, from_fields
 from damagemap.dem import CameraModel, Surface, project_pixels
 from damagemap.georeference.homography import apply_homography
 from damagemap.polygons import clip_half_plane
@@ -32,6 +32,16 @@ from damagemap.statuses import (
 
 #: Longest ray (m) cast for a DEM footprint border: effectively unlimited, like the homography.
 DEM_MAX_RANGE_M = 50_000.0
+#: A border point with w at or below this maps to infinity or behind the camera (a float
+#: tolerance: w of a point that sees the ground is of order 1).
+HORIZON_W_EPS = 1e-9
+#: The below-horizon region stops where w falls to this share of the border's largest w:
+#: ground distance grows like 1/w, so there it is far beyond any clip radius, yet finite.
+CLIP_W_SHARE = 1e-4
+#: DEM clip: rays are cast this factor past the clip disk's slant range, plus this many DEM
+#: cells, so the outline's far edge lies outside the disk (the disk, not the rows, shapes it).
+CLIP_CAST_FACTOR = 1.5
+CLIP_CAST_CELLS = 3.0
 
 
 _DEFAULTS = GeoreferenceSettings()
@@ -51,13 +61,8 @@ class FootprintFilters:
 
     @classmethod
     def from_settings(cls, settings: GeoreferenceSettings) -> FootprintFilters:
-        return cls(
-            min_inlier_ratio=settings.min_inlier_ratio,
-            max_area_km2=settings.max_footprint_area_km2,
-            max_aspect=settings.max_footprint_aspect,
-            horizon=settings.horizon,
-            clip_min_depression_deg=settings.clip_min_depression_deg,
-            clip_max_range_m=settings.clip_max_range_m,
+        return from_fields(
+            cls, settings, max_area_km2="max_footprint_area_km2", max_aspect="max_footprint_aspect"
         )
 
 
@@ -90,7 +95,7 @@ def border_pixels(width: int, height: int, per_side: int = 32) -> np.ndarray:
     return np.vstack([top, right, bottom, left])
 
 
-def crosses_horizon(h: np.ndarray, width: int, height: int, eps: float = 1e-9) -> bool:
+def crosses_horizon(h: np.ndarray, width: int, height: int, eps: float = HORIZON_W_EPS) -> bool:
     """True when some border point maps to infinity or behind the camera (w <= 0 or flips sign)."""
     _, w = apply_homography(h, border_pixels(width, height))
     return bool((w <= eps).any() or not np.all(np.sign(w) == np.sign(w[0])))
@@ -157,7 +162,7 @@ def clip_below_horizon(
         return None
     # Close to the line at infinity ground distance grows like 1/w: stop where it is still
     # far beyond the clip radius but finite (w_min is tiny compared with the photo's w).
-    w_min = 1e-4 * w_max
+    w_min = CLIP_W_SHARE * w_max
     region = _below_horizon_pixels(h, width, height, w_min)
     if len(region) < 3:
         return None
@@ -273,7 +278,8 @@ def assess_dem(
         )
     # Rays that hit beyond the clip disk are cut by it anyway; casting half as far again
     # keeps the outline's far edge outside the disk (the disk, not the row spacing, shapes it).
-    clip_range = 1.5 * float(np.hypot(radius, camera_height_m)) + 3.0 * surface.step
+    slant = float(np.hypot(radius, camera_height_m))
+    clip_range = CLIP_CAST_FACTOR * slant + CLIP_CAST_CELLS * surface.step
     geom = _clip_dem(camera, surface, clip_range, radius, per_side, rows)
     if geom is None:
         return Footprint.horizon_only("horizon photo: nothing left after clipping")

@@ -22,6 +22,16 @@ from damagemap.config import GeoreferenceSettings
 #: The settings' defaults, for callers (tests, benchmarks) that give no value.
 _DEFAULTS = GeoreferenceSettings()
 
+# Numerical safeguards (not settings: they guard degenerate input, the method has no say).
+#: A homography needs 4 point pairs, whatever ``georeference.min_correspondences`` says.
+HOMOGRAPHY_MIN_POINTS = 4
+#: The least-squares refit on RANSAC's inliers needs twice the minimum to average noise.
+REFIT_MIN_INLIERS = 8
+#: |det| of a ground -> pixel homography below this: singular (the ground maps to a line).
+SINGULAR_DET = 1e-18
+#: |w| at the pixels that saw the ground below this: the ground is at infinity (no scale).
+INFINITE_W = 1e-15
+
 
 @dataclass
 class HomographyFit:
@@ -55,13 +65,13 @@ def fit_homography(
     pixels = np.asarray(pixels, np.float64).reshape(-1, 2)
     ground = np.asarray(ground, np.float64).reshape(-1, 2)
     n = len(pixels)
-    if n < max(4, min_correspondences):
+    if n < max(HOMOGRAPHY_MIN_POINTS, min_correspondences):
         return HomographyFit(
             None,
             n,
             0,
             None,
-            f"only {n} keypoints with 3D points (need {max(4, min_correspondences)})",
+            f"only {n} keypoints with 3D points (need {max(HOMOGRAPHY_MIN_POINTS, min_correspondences)})",
         )
     # Condition the ground side: subtract its centroid (absolute UTM numbers lose precision).
     centre = ground.mean(axis=0)
@@ -74,11 +84,11 @@ def fit_homography(
         h_g2p is None
         or mask is None
         or not np.isfinite(h_g2p).all()
-        or abs(np.linalg.det(h_g2p)) < 1e-18
+        or abs(np.linalg.det(h_g2p)) < SINGULAR_DET
     ):
         return HomographyFit(None, n, 0, None, "homography RANSAC found no consistent model")
     inl = mask.ravel().astype(bool)
-    if inl.sum() >= 8:
+    if inl.sum() >= REFIT_MIN_INLIERS:
         # Least-squares refit on the inliers (RANSAC's model comes from the best minimal set).
         refit, _ = cv2.findHomography(g[inl], pixels[inl], 0)
         if refit is not None and np.isfinite(refit).all():
@@ -93,7 +103,7 @@ def fit_homography(
     # the camera, so scale it such that w = 1 (typically) at the pixels that saw the ground.
     _, w = apply_homography(h, pixels[inl] if inl.any() else pixels)
     w_ref = float(np.median(w))
-    if abs(w_ref) < 1e-15:
+    if abs(w_ref) < INFINITE_W:
         return HomographyFit(None, n, 0, None, "degenerate homography (ground at infinity)")
     h = h / w_ref
     return HomographyFit(

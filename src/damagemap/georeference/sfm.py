@@ -64,6 +64,14 @@ from damagemap.workdir import SFM_DATABASE, SFM_MANIFEST, SFM_PAIRS, WorkDir, at
 #: Bump when the cache layout or the SfM recipe changes, so old caches are not reused.
 SFM_VERSION = 3
 
+# Numerical safeguards of the view-range triangulation (not settings: degenerate input).
+#: A relative pose from fewer matches than the eight-point minimum is not trusted.
+RELATIVE_POSE_MIN_MATCHES = 8
+#: COLMAP's relative translation has unit length; one shorter than this is no baseline.
+MIN_UNIT_BASELINE = 1e-9
+#: Rays this close to parallel (determinant of their 2x2 normal equations) give no depth.
+PARALLEL_RAYS_DET = 1e-12
+
 #: Settings each level's key holds, from the fields' metadata in config.py (``sfm(level)``):
 #: the features (level 1), the pairs and matches (level 2, besides the features and GPS) and
 #: the mapping (level 3, besides the matches). Everything else is cheap to redo.
@@ -245,13 +253,15 @@ def half_fov_rad(intr: Intrinsics) -> float:
     return math.atan(math.hypot(intr.width, intr.height) / (2.0 * intr.focal_px))
 
 
-def altitude_range(height_m: float, half_fov: float) -> float:
+def altitude_range(height_m: float, half_fov: float, tilt_deg: float, max_ray_deg: float) -> float:
     """Fallback view range (metres) from a height above the ground when no pair measured it.
 
-    The distance from the camera to the far edge of a view tilted 45 degrees off nadir (an
-    oblique photo sees far); capped at an 80 degree ray.
+    The distance from the camera to the far edge of a view tilted ``tilt_deg`` off nadir (an
+    oblique photo sees far), its ray capped at ``max_ray_deg`` off nadir
+    (``georeference.assumed_tilt_deg``, ``assumed_max_ray_deg``).
     """
-    return float(height_m / math.cos(min(math.radians(45.0) + half_fov, math.radians(80.0))))
+    ray = min(math.radians(tilt_deg) + half_fov, math.radians(max_ray_deg))
+    return float(height_m / math.cos(ray))
 
 
 def gps_pair_radius(range_a: float, range_b: float, settings: GeoreferenceSettings) -> float:
@@ -361,13 +371,13 @@ def pair_depths(
     by the midpoint method in closed form; empty when the geometry is unusable.
     """
     matches = np.asarray(tvg.inlier_matches, int).reshape(-1, 2)
-    if len(matches) < 8 or baseline_m <= 0:
+    if len(matches) < RELATIVE_POSE_MIN_MATCHES or baseline_m <= 0:
         return np.zeros(0)
     pose = tvg.cam2_from_cam1
     rot = np.asarray(pose.rotation.matrix(), float)
     t = np.asarray(pose.translation, float).reshape(3)
     norm_t = float(np.linalg.norm(t))
-    if not np.isfinite(norm_t) or norm_t < 1e-9:
+    if not np.isfinite(norm_t) or norm_t < MIN_UNIT_BASELINE:
         return np.zeros(0)
 
     def rays(kp: np.ndarray, intr: Intrinsics) -> np.ndarray:
@@ -384,7 +394,7 @@ def pair_depths(
     at = a @ t
     bt = r2 @ t
     det = aa * bb - ab * ab
-    ok = det > 1e-12
+    ok = det > PARALLEL_RAYS_DET
     d1 = np.where(ok, (-at * bb + ab * bt) / np.where(ok, det, 1.0), np.nan)
     d2 = np.where(ok, (aa * bt - ab * at) / np.where(ok, det, 1.0), np.nan)
     good = ok & (d1 > 0) & (d2 > 0)
@@ -755,7 +765,7 @@ def view_ranges(
             )
         except (RuntimeError, ValueError, IndexError):
             continue
-        if len(depths) < 8:
+        if len(depths) < settings.view_range_min_points:
             continue
         far = float(np.percentile(depths, settings.view_range_percentile))
         # Both photos see about the same ground from about the same distance.
@@ -777,7 +787,12 @@ def view_ranges(
         heights = np.clip(np.nan_to_num(heights, nan=assumed), settings.min_height_m, None)
         ranges = np.array(
             [
-                altitude_range(float(h), half_fov_rad(intrinsics[p.image]))
+                altitude_range(
+                    float(h),
+                    half_fov_rad(intrinsics[p.image]),
+                    settings.assumed_tilt_deg,
+                    settings.assumed_max_ray_deg,
+                )
                 for h, p in zip(heights, photos, strict=True)
             ]
         )

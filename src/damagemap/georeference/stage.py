@@ -40,9 +40,13 @@ from damagemap.georeference.footprint import (
 from damagemap.georeference.homography import HomographyFit, fit_homography
 from damagemap.georeference.sfm import MapperError, SfmResult, run_sfm, sfm_key, timed
 from damagemap.georeference.tiles import Tile, centrality, partition
-from damagemap.ingest import PhotoRecord, load_photos
+from damagemap.ingest import STATUS_IGNORED, PhotoRecord, load_photos
 from damagemap.progress import log, track
 from damagemap.workdir import WorkDir, atomic_path
+
+#: A model counts as level on the DEM below this residual tilt (degrees): the DEM levelling
+#: rounds stop (a convergence tolerance, far below what the footprints can show).
+DEM_TIE_LEVEL_DEG = 1e-3
 
 # Statuses of photos that get no footprint (georeference.json / images.geojson).
 NOT_ENOUGH_PHOTOS = "not_enough_photos"
@@ -312,7 +316,7 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
                     if r["status"] == NOT_REGISTERED:
                         r["reason"] = mapper_error
             else:
-                models = _merge_units(regs, photos, results)
+                models = _merge_units(regs, photos, results, settings.tile_min_model_share)
 
     # Each unit's SfM steps and registration (its task's cost on a cluster).
     timings = _sum_timings(regs)
@@ -344,7 +348,7 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
         "photos": len(photos),
         "registered": registered,
         "footprints": sum(1 for r in results.values() if r["feature"] is not None),
-        "used": counts.get(STATUS_USED, 0),
+        STATUS_USED: counts.get(STATUS_USED, 0),
         "statuses": counts,
         "gps_residual_median_m": round(float(np.median(res)), 2) if res else None,
         "sfm_cached": bool(regs) and all(u.sfm_cached for u in regs),
@@ -491,7 +495,7 @@ def has_baseline(
     """Whether the GPS positions spread enough to fix scale and orientation, and the spread."""
     x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
     spread = float(np.hypot(np.ptp(np.atleast_1d(x)), np.ptp(np.atleast_1d(y))))
-    return spread >= max(1.0, settings.gps_sigma_horizontal_m), spread
+    return spread >= max(upright.MIN_GPS_SPREAD_M, settings.gps_sigma_horizontal_m), spread
 
 
 def _sum_timings(regs: list[UnitRegistration]) -> dict[str, dict[str, Any]]:
@@ -762,11 +766,13 @@ def _merge_units(
     regs: list[UnitRegistration],
     photos: list[PhotoRecord],
     results: dict[str, dict[str, Any]],
+    min_model_share: float,
 ) -> list[dict[str, Any]]:
     """The units' photo outcomes into ``results`` and their model reports renumbered across
     units (returned). With tiles, each photo comes from its most central tile among those
-    that registered it in a model at least half the size of its largest (else any that
-    registered it; else the most central tile's status)."""
+    that registered it in a model of at least ``min_model_share`` of its largest
+    (``georeference.tile_min_model_share``; else any that registered it; else the most
+    central tile's status)."""
     offsets = _model_offsets(regs)
     models = [
         {**m, "index": m["index"] + off} for u, off in zip(regs, offsets, strict=True)
@@ -794,9 +800,9 @@ def _merge_units(
             for _, k in options
         }
         # A tile that cut the photo's line into a short piece registers it in a small model
-        # (weaker georegistration): prefer tiles whose model is at least half the largest.
+        # (weaker georegistration): prefer tiles whose model is not much smaller than the largest.
         largest = max(size.values(), default=0)
-        options.sort(key=lambda o: (size[o[1]] < 0.5 * largest, o[0]))
+        options.sort(key=lambda o: (size[o[1]] < min_model_share * largest, o[0]))
         registered = [k for _, k in options if size[k] > 0]
         best = registered[0] if registered else (options[0][1] if options else None)
         if best is not None:
@@ -960,11 +966,11 @@ def _dem_surface(
     o = np.asarray(origin, float)
     first: DemTie | None = None
     tie: DemTie | None = None
-    for _ in range(4):
+    for _ in range(settings.dem_tie_max_rounds):
         _, _, pts = _model_arrays(rec, names, gps)
         tie = tie_to_dem(dem, pts + o)
         first = first or tie
-        if tie.tilt_deg < 1e-3:
+        if tie.tilt_deg < DEM_TIE_LEVEL_DEG:
             break
         gx, gy = tie.gradient
         # Rotate the residual plane's normal (-gx, -gy, 1) onto vertical, about the centre.
@@ -1178,7 +1184,7 @@ def _update_images_geojson(
     for feat in data.get("features", []):
         props = feat.setdefault("properties", {})
         r = results.get(props.get("image"))
-        if r is None and props.get("status") == "ignored":
+        if r is None and props.get("status") == STATUS_IGNORED:
             continue  # Not a photo (ingest lists every folder entry): nothing to georeference.
         if r is None:
             props["georeference_status"] = NOT_USABLE

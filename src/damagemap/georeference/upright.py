@@ -25,6 +25,14 @@ from damagemap.config import GeoreferenceSettings
 #: The settings' defaults, for callers (tests, benchmarks) that give no value.
 _DEFAULTS = GeoreferenceSettings()
 
+# Numerical safeguards (not settings: they guard degenerate geometry).
+#: A spread (metres, or a singular value) at or below this is a single point.
+POINT_SPREAD = 1e-9
+#: A cross product of unit vectors shorter than this: (anti)parallel, no unique axis or plane.
+PARALLEL_NORM = 1e-12
+#: GPS positions spread less than this (metres) fix no scale, however small the GPS sigma.
+MIN_GPS_SPREAD_M = 1.0
+
 
 @dataclass
 class Plane:
@@ -56,7 +64,7 @@ def principal_axis_ratio(positions: np.ndarray) -> float:
         return 0.0
     centered = pts - pts.mean(axis=0)
     s = np.linalg.svd(centered, compute_uv=False)
-    if s[0] <= 1e-9:
+    if s[0] <= POINT_SPREAD:
         return 0.0
     return float(s[1] / s[0]) if len(s) > 1 else 0.0
 
@@ -80,7 +88,7 @@ def fit_plane_ransac(
         sample = pts[rng.choice(n, 3, replace=False)]
         normal = np.cross(sample[1] - sample[0], sample[2] - sample[0])
         norm = np.linalg.norm(normal)
-        if norm < 1e-12:
+        if norm < PARALLEL_NORM:
             continue
         normal /= norm
         dist = np.abs((pts - sample[0]) @ normal)
@@ -121,7 +129,7 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     v = np.cross(a, b)
     c = float(a @ b)
     s = float(np.linalg.norm(v))
-    if s < 1e-12:
+    if s < PARALLEL_NORM:
         if c > 0:
             return np.eye(3)
         # Opposite vectors: rotate 180 degrees about any axis perpendicular to a.
@@ -269,7 +277,7 @@ def georegister(
         raise RegistrationError("fewer than 2 registered photos with GPS")
     spread_gps = float(np.sqrt(((gps - gps.mean(axis=0)) ** 2).sum(axis=1).mean()))
     spread_cam = float(np.sqrt(((cameras - cameras.mean(axis=0)) ** 2).sum(axis=1).mean()))
-    if spread_gps < max(1.0, 0.5 * gps_sigma_m) or spread_cam <= 1e-9:
+    if spread_gps < max(MIN_GPS_SPREAD_M, 0.5 * gps_sigma_m) or spread_cam <= POINT_SPREAD:
         raise RegistrationError(
             f"GPS positions span only {spread_gps:.1f} m (all photos at about one position): "
             "scale and orientation cannot be fixed"

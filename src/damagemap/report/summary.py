@@ -11,6 +11,7 @@ from typing import Any
 
 from damagemap.localize import estimate_c_label
 from damagemap.report.inputs import RunOutputs
+from damagemap.statuses import STATUS_OK, STATUS_USED
 
 #: The three estimates of the paper, as evaluation.json names them.
 ESTIMATE_KEYS = ("gps", "footprints", "cam")
@@ -34,7 +35,7 @@ def run_summary(out: RunOutputs) -> dict[str, Any]:
     other entries of the folder (not photos).
     """
     photos = len(out.images)
-    with_gps = sum(1 for f in out.images if f["properties"].get("status") == "ok")
+    with_gps = sum(1 for f in out.images if f["properties"].get("status") == STATUS_OK)
     georeferenced = sum(1 for f in out.footprints if f["properties"].get("homography") is not None)
     used = len(out.used_footprints)
     damaged = sum(1 for d in out.detections.values() if d.get("is_damage"))
@@ -43,7 +44,7 @@ def run_summary(out: RunOutputs) -> dict[str, Any]:
         "ignored": len(out.ignored),
         "with_gps": with_gps,
         "georeferenced": georeferenced,
-        "used": used,
+        STATUS_USED: used,
         "classified_damage": damaged,
         "damage_polygons": len(out.damage),
     }
@@ -80,7 +81,7 @@ def summary_rows(summary: dict[str, Any], model: dict[str, Any]) -> list[list[st
     rows += [
         ["With GPS", str(summary["with_gps"])],
         ["Georeferenced (SfM)", str(summary["georeferenced"])],
-        ["Used (after filters)", str(summary["used"])],
+        ["Used (after filters)", str(summary[STATUS_USED])],
         ["Classified as damage", str(summary["classified_damage"])],
     ]
     for key, label in estimates(model):

@@ -42,6 +42,12 @@ from damagemap.progress import log
 from damagemap.report.basemap import embed_tiles
 from damagemap.report.inputs import RunOutputs, is_used, thumbnail_data_uri
 from damagemap.report.summary import run_summary, summary_rows
+from damagemap.statuses import (
+    STATUS_HORIZON,
+    STATUS_LOW_INLIERS,
+    STATUS_TOO_ELONGATED,
+    STATUS_TOO_LARGE,
+)
 from damagemap.styles import ALIASES, votes_classes
 
 #: Colour map for damage probability (blue = dry, red = flooded) and the no-detection grey.
@@ -52,10 +58,10 @@ THUMBNAIL_BUDGET_BYTES = 6_000_000
 
 #: Human-readable reasons for the footprint filter statuses (footprints.geojson ``status``).
 FILTER_REASONS = {
-    "low_inliers": "homography inlier ratio below georeference.min_inlier_ratio",
-    "horizon": "the photo sees the horizon (unbounded footprint)",
-    "too_large": "footprint area above gamma_area (georeference.max_footprint_area_km2)",
-    "too_elongated": "footprint aspect ratio above gamma_aspect (georeference.max_footprint_aspect)",
+    STATUS_LOW_INLIERS: "homography inlier ratio below georeference.min_inlier_ratio",
+    STATUS_HORIZON: "the photo sees the horizon (unbounded footprint)",
+    STATUS_TOO_LARGE: "footprint area above gamma_area (georeference.max_footprint_area_km2)",
+    STATUS_TOO_ELONGATED: "footprint aspect ratio above gamma_aspect (georeference.max_footprint_aspect)",
 }
 
 #: The opt-in online basemap (never loaded unless the user picks it in the layer switcher).

@@ -2,150 +2,75 @@
 
 from __future__ import annotations
 
-import dataclasses
 from pathlib import Path
 from typing import Any
 
 import click
 
+from damagemap.config import FlightSpec
 from damagemap.errors import InputError
+from damagemap.options import command_settings, setting_help, setting_option
 
-# (flag, FlightSpec field, click type, help). Defaults come from FlightSpec itself.
-_OPTIONS: list[tuple[str, str, Any, str]] = [
-    ("--images", "images", int, "Number of photos."),
-    ("--lines", "lines", int, "Number of near-straight flight lines (flown back and forth)."),
-    (
-        "--sorties",
-        "sorties",
-        int,
-        "Separate flights over the same area, each of --lines lines, hours apart.",
-    ),
-    (
-        "--sortie-heading-step",
-        "sortie_heading_step_deg",
-        float,
-        "Each sortie's lines turn by this much from the previous sortie's, deg.",
-    ),
-    (
-        "--sortie-offset",
-        "sortie_offset_m",
-        float,
-        "Shift between consecutive sorties' tracks (along the look direction), metres.",
-    ),
-    ("--sortie-gap", "sortie_gap_s", float, "Time between sorties, seconds."),
-    ("--agl", "agl_m", float, "Height above ground, metres (150-900 m is typical)."),
-    ("--heading", "heading_deg", float, "Direction of travel of the first line, deg from north."),
-    ("--line-spacing", "line_spacing_m", float, "Distance between flight lines, metres."),
-    (
-        "--spacing",
-        "spacing_m",
-        float,
-        "Mean distance between photos, metres (default: from --overlap).",
-    ),
-    (
-        "--overlap",
-        "overlap",
-        float,
-        "Target forward overlap at the near edge of the frame (auto spacing).",
-    ),
-    (
-        "--spacing-jitter",
-        "spacing_jitter",
-        float,
-        "Irregular spacing: each gap is mean x U(1-j, 1+j).",
-    ),
-    ("--side", "side", click.Choice(["right", "left"]), "Window the photographer shoots from."),
-    (
-        "--horizon-fraction",
-        "horizon_fraction",
-        float,
-        "Share of photos tilted up to show the horizon and sky.",
-    ),
-    ("--yaw-jitter", "yaw_jitter_deg", float, "Look-direction jitter, deg (1 sigma)."),
-    (
-        "--roll-jitter",
-        "roll_jitter_deg",
-        float,
-        "Roll jitter about the optical axis, deg (1 sigma).",
-    ),
-    ("--width", "width", int, "Image width in pixels."),
-    ("--height", "height", int, "Image height in pixels (default: 2/3 of the width)."),
-    ("--focal-mm", "focal_mm", float, "Focal length, mm."),
-    ("--sensor-width-mm", "sensor_width_mm", float, "Sensor width, mm (36 = full frame)."),
-    ("--k1", "k1", float, "Radial distortion k1 (COLMAP RADIAL)."),
-    ("--k2", "k2", float, "Radial distortion k2 (COLMAP RADIAL)."),
-    ("--jpeg-quality", "jpeg_quality", int, "JPEG quality 1-100."),
-    ("--noise", "noise_sigma", float, "Sensor noise, DN (1 sigma)."),
-    ("--blur", "blur_sigma_max", float, "Maximum defocus blur, px (Gaussian sigma)."),
-    ("--exposure-jitter", "exposure_jitter", float, "Exposure change between photos (+- share)."),
-    (
-        "--gps-sigma",
-        "gps_sigma_h_m",
-        float,
-        "EXIF GPS error per horizontal axis, metres (1 sigma).",
-    ),
-    ("--gps-sigma-v", "gps_sigma_v_m", float, "EXIF GPS altitude error, metres (1 sigma)."),
-    ("--lat", "lat", float, "Latitude of the site centre (WGS84)."),
-    ("--lon", "lon", float, "Longitude of the site centre (WGS84)."),
-    (
-        "--ground-elevation",
-        "ground_elevation_m",
-        float,
-        "Ground height above mean sea level, metres.",
-    ),
-    (
-        "--dem-relief",
-        "dem_relief_m",
-        float,
-        "Gentle relief amplitude, metres (0 = flat; writes truth/dem.tif).",
-    ),
-    ("--flood-fraction", "flood_fraction", float, "Share of the simulated area that is flooded."),
-    (
-        "--ground-resolution",
-        "ground_resolution_m",
-        float,
-        "Texture resolution, metres per texel (coarsened to fit --max-texels).",
-    ),
-    (
-        "--max-texels",
-        "max_texels",
-        int,
-        "Texel budget of the texture (memory ~50 bytes each while generating).",
-    ),
-    (
-        "--fine-resolution",
-        "fine_resolution_m",
-        float,
-        "Resolution of the finer texture near the track, metres per texel.",
-    ),
-    ("--max-fine-texels", "max_fine_texels", int, "Texel budget of the finer texture (0 = none)."),
-    (
-        "--max-range",
-        "max_range_m",
-        float,
-        "Masks and footprints stop at this distance from the camera, metres.",
-    ),
-    ("--speed", "speed_mps", float, "Ground speed, m/s (for the timestamps)."),
-    ("--start-time", "start_time", str, "Capture time of the first photo (ISO 8601)."),
-    ("--seed", "seed", int, "Random seed (same seed, same flight, byte for byte)."),
+#: ``damagemap simulate``'s flags and the FlightSpec fields they set (type, help and the
+#: default shown come from the field: :class:`damagemap.options.SettingOption`).
+_FLAGS: list[tuple[str, str]] = [
+    ("--images", "images"),
+    ("--lines", "lines"),
+    ("--sorties", "sorties"),
+    ("--sortie-heading-step", "sortie_heading_step_deg"),
+    ("--sortie-offset", "sortie_offset_m"),
+    ("--sortie-gap", "sortie_gap_s"),
+    ("--agl", "agl_m"),
+    ("--heading", "heading_deg"),
+    ("--line-spacing", "line_spacing_m"),
+    ("--spacing", "spacing_m"),
+    ("--overlap", "overlap"),
+    ("--spacing-jitter", "spacing_jitter"),
+    ("--side", "side"),
+    ("--horizon-fraction", "horizon_fraction"),
+    ("--yaw-jitter", "yaw_jitter_deg"),
+    ("--roll-jitter", "roll_jitter_deg"),
+    ("--width", "width"),
+    ("--height", "height"),
+    ("--focal-mm", "focal_mm"),
+    ("--sensor-width-mm", "sensor_width_mm"),
+    ("--k1", "k1"),
+    ("--k2", "k2"),
+    ("--jpeg-quality", "jpeg_quality"),
+    ("--noise", "noise_sigma"),
+    ("--blur", "blur_sigma_max"),
+    ("--exposure-jitter", "exposure_jitter"),
+    ("--gps-sigma", "gps_sigma_h_m"),
+    ("--gps-sigma-v", "gps_sigma_v_m"),
+    ("--lat", "lat"),
+    ("--lon", "lon"),
+    ("--ground-elevation", "ground_elevation_m"),
+    ("--dem-relief", "dem_relief_m"),
+    ("--flood-fraction", "flood_fraction"),
+    ("--ground-resolution", "ground_resolution_m"),
+    ("--max-texels", "max_texels"),
+    ("--fine-resolution", "fine_resolution_m"),
+    ("--max-fine-texels", "max_fine_texels"),
+    ("--max-range", "max_range_m"),
+    ("--speed", "speed_mps"),
+    ("--start-time", "start_time"),
+    ("--seed", "seed"),
 ]
 
 
 def _options(func: Any) -> Any:
-    defaults = {f.name: f.default for f in dataclasses.fields(_spec_class())}
-    for flag, name, typ, text in reversed(_OPTIONS):
-        default = defaults[name]
-        shown = "auto" if default is None else default
-        func = click.option(flag, name, type=typ, default=None, help=f"{text} [default: {shown}]")(
-            func
-        )
+    for flag, name in reversed(_FLAGS):
+        func = setting_option(flag, name, setting=f"simulate.{name}")(func)
     return func
 
 
-def _spec_class() -> Any:
-    from damagemap.simulate.flight import FlightSpec
-
-    return FlightSpec
+def _tilt_help() -> str:
+    """--tilt's help: the tilt fields' documentation and defaults (it sets both)."""
+    spec = FlightSpec()
+    return (
+        f"{setting_help('simulate.tilt_min_deg')} [settings simulate.tilt_min_deg, "
+        f"simulate.tilt_max_deg, default: {spec.tilt_min_deg:g} {spec.tilt_max_deg:g}]"
+    )
 
 
 @click.command(
@@ -172,13 +97,17 @@ masks/NAME.png (255 = flooded ground in that photo).
     type=float,
     default=None,
     metavar="MIN MAX",
-    help="Off-nadir tilt range, deg (0 = straight down). [default: "
-    f"{_spec_class().tilt_min_deg:g} {_spec_class().tilt_max_deg:g}]",
+    help=_tilt_help(),
 )
 @_options
 @click.option("--overwrite", is_flag=True, help="Replace a flight already in OUT_DIR.")
+@click.pass_context
 def simulate_command(
-    out_dir: Path, tilt: tuple[float, float] | None, overwrite: bool, **values: Any
+    ctx: click.Context,
+    out_dir: Path,
+    tilt: tuple[float, float] | None,
+    overwrite: bool,
+    **_: Any,
 ) -> None:
     """Render a simulated oblique flight over a flooded landscape into OUT_DIR.
 
@@ -190,11 +119,8 @@ def simulate_command(
     from damagemap.progress import log
     from damagemap.simulate.flight import simulate_flight
 
-    spec_cls = _spec_class()
-    kwargs = {k: v for k, v in values.items() if v is not None}
-    if tilt is not None:
-        kwargs["tilt_min_deg"], kwargs["tilt_max_deg"] = sorted(tilt)
-    spec = spec_cls(**kwargs)
+    tilts = dict(zip(("tilt_min_deg", "tilt_max_deg"), sorted(tilt), strict=True)) if tilt else {}
+    spec = command_settings(ctx, "simulate", **tilts)
     _prepare(out_dir, overwrite)
     sim = simulate_flight(out_dir, spec)
     n_h = sum(c.horizon for c in sim.cameras)

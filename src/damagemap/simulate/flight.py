@@ -1,8 +1,9 @@
 """Simulated flights: plan a handheld oblique photo flight, render it, write photos and truth.
 
-:func:`simulate_flight` is the entry point; :class:`FlightSpec` holds every parameter with
-documented defaults (a fixed-wing line at 450 m above ground, 24 photos of 1500 x 1000 px
-through a 35 mm lens on a 36 mm sensor, looking out of the right window 30-60 deg off nadir).
+:func:`simulate_flight` is the entry point; :class:`damagemap.config.FlightSpec` holds every
+parameter with documented defaults (a fixed-wing line at 450 m above ground, 24 photos of
+1500 x 1000 px through a 35 mm lens on a 36 mm sensor, looking out of the right window 30-60
+deg off nadir).
 """
 
 from __future__ import annotations
@@ -14,12 +15,13 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timedelta
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import cv2
 import numpy as np
 import shapely
 
+from damagemap.config import FlightSpec, from_fields
 from damagemap.errors import ConfigError
 from damagemap.geo import LocalFrame, feature, utm_epsg, write_geojson
 from damagemap.progress import log, track
@@ -31,179 +33,11 @@ from damagemap.simulate.truth import CONVENTIONS, TrueCamera
 from damagemap.workdir import write_bytes_atomic, write_json_atomic
 
 
-@dataclass
-class FlightSpec:
-    """Every parameter of a simulated flight (defaults give a useful oblique flight)."""
-
-    #: Random seed: the same spec and seed give byte-identical photos and truth.
-    seed: int = 0
-    # -- site ---------------------------------------------------------------------------
-    #: Centre of the flight (WGS84); default near Baton Rouge, Louisiana.
-    lat: float = 30.45
-    lon: float = -91.19
-    #: Height of the flat ground (metres above mean sea level; EXIF altitudes share the datum).
-    ground_elevation_m: float = 10.0
-    #: Gentle relief (DEM mode) amplitude in metres; 0 = flat ground. Written to truth/dem.tif.
-    dem_relief_m: float = 0.0
-    #: Share of the simulated area (boundary) that is flooded.
-    flood_fraction: float = 0.25
-    #: Texture resolution in metres per texel (coarsened automatically for very large areas).
-    ground_resolution_m: float = 0.5
-    #: Cap on texture texels (memory ~ 50 bytes per texel while generating).
-    max_texels: int = 16_000_000
-    #: Finer texture where some camera sees the ground finer than a coarse texel (near the
-    #: track): its resolution (metres per texel) and texel cap (0 = no fine texture).
-    fine_resolution_m: float = 0.3
-    max_fine_texels: int = 16_000_000
-    # -- flight -------------------------------------------------------------------------
-    #: Number of photos (split evenly across the lines).
-    images: int = 24
-    #: Number of near-straight flight lines (flown back and forth, camera on the same side).
-    lines: int = 1
-    #: Sorties: separate flights over the same area at other times (a response flies several,
-    #: often other aircraft and photographers). Each flies ``lines`` lines; photos are split
-    #: evenly over all lines of all sorties.
-    sorties: int = 1
-    #: Heading of sortie k = ``heading_deg`` + k x this (deg): later sorties may cross the
-    #: first one's lines.
-    sortie_heading_step_deg: float = 0.0
-    #: Distance between the centres of consecutive sorties' line patterns (metres), along
-    #: each sortie's look direction: sorties re-fly the area on shifted tracks.
-    sortie_offset_m: float = 200.0
-    #: Time between the end of one sortie and the start of the next (seconds).
-    sortie_gap_s: float = 5400.0
-    #: Height above ground (metres).
-    agl_m: float = 450.0
-    #: Altitude wander along the line (metres, 1 sigma of a smooth random walk).
-    agl_jitter_m: float = 8.0
-    #: Direction of travel of the first line (deg clockwise from north).
-    heading_deg: float = 75.0
-    #: Random wander of the heading (deg per photo, bounded to +-6 deg): near-straight lines.
-    heading_wander_deg: float = 1.0
-    #: Distance between flight lines (metres), towards the side the camera looks at.
-    line_spacing_m: float = 800.0
-    #: Mean distance between photos (metres); None = from ``overlap`` (near edge of the frame).
-    spacing_m: float | None = None
-    #: Target forward overlap between neighbouring photos at the near edge (auto spacing).
-    overlap: float = 0.75
-    #: Opportunistic irregular spacing: each gap is mean x U(1 - j, 1 + j).
-    spacing_jitter: float = 0.35
-    #: Ground speed (m/s), for the timestamps.
-    speed_mps: float = 55.0
-    #: Capture time of the first photo (ISO 8601, local time as a camera would store it).
-    start_time: str = "2016-08-15T15:30:00"
-    # -- handheld camera ------------------------------------------------------------------
-    #: Window the photographer shoots from (relative to the direction of travel).
-    side: Literal["right", "left"] = "right"
-    #: Off-nadir tilt range of the optical axis (deg; 0 = straight down, 90 = horizontal).
-    tilt_min_deg: float = 30.0
-    tilt_max_deg: float = 60.0
-    #: Share of photos tilted up to show the horizon (sky in the upper 15-35 % of the frame).
-    horizon_fraction: float = 0.1
-    #: Jitter of the look direction (yaw, deg 1 sigma) and roll about the optical axis.
-    yaw_jitter_deg: float = 8.0
-    roll_jitter_deg: float = 4.0
-    # -- optics -------------------------------------------------------------------------
-    width: int = 1500
-    #: Image height in pixels; None = 2/3 of the width (3:2 like a DSLR).
-    height: int | None = None
-    focal_mm: float = 35.0
-    sensor_width_mm: float = 36.0
-    #: Radial distortion (COLMAP RADIAL k1, k2 on normalised coordinates).
-    k1: float = 0.0
-    k2: float = 0.0
-    jpeg_quality: int = 90
-    #: Sensor noise (DN, 1 sigma), maximum defocus blur (px sigma), exposure change (+-).
-    noise_sigma: float = 2.0
-    blur_sigma_max: float = 0.6
-    exposure_jitter: float = 0.08
-    #: Meteorological visibility for the haze (metres).
-    visibility_m: float = 15000.0
-    make: str = "Damagemap"
-    model: str = "SimCam FX"
-    # -- GPS ----------------------------------------------------------------------------
-    #: Consumer-GPS error in the EXIF: sigma per horizontal axis, and vertical (metres).
-    gps_sigma_h_m: float = 4.0
-    gps_sigma_v_m: float = 8.0
-    # -- truth --------------------------------------------------------------------------
-    #: Footprints and masks stop at this horizontal distance from the camera (metres).
-    max_range_m: float = 3000.0
-    #: The simulated area (ground, flood, boundary) also covers the flight track buffered by
-    #: this distance (metres), so the photos' GPS points lie inside the boundary (estimate (a)).
-    track_buffer_m: float = 300.0
-    #: File names are PREFIX0001.jpg, ...
-    image_prefix: str = "IMG_"
-
-    def __post_init__(self) -> None:
-        def check(cond: bool, msg: str) -> None:
-            if not cond:
-                raise ConfigError(msg)
-
-        check(self.images >= 1, "--images must be >= 1")
-        check(1 <= self.lines <= self.images, "--lines must be between 1 and the number of images")
-        check(
-            self.sorties >= 1 and self.sorties * self.lines <= self.images,
-            "--sorties must be >= 1 and sorties x lines at most the number of images",
-        )
-        check(self.sortie_gap_s >= 0, "--sortie-gap must be >= 0 s")
-        check(20.0 <= self.agl_m <= 5000.0, "--agl must be between 20 and 5000 m")
-        check(
-            0.0 <= self.tilt_min_deg <= self.tilt_max_deg < 89.0,
-            "tilt range must satisfy 0 <= min <= max < 89 deg",
-        )
-        check(0.0 <= self.horizon_fraction <= 1.0, "--horizon-fraction must be in [0, 1]")
-        check(64 <= self.width <= 12000, "--width must be between 64 and 12000 px")
-        check(
-            self.height is None or 48 <= self.height <= 12000,
-            "--height must be between 48 and 12000 px",
-        )
-        check(
-            self.focal_mm > 0 and self.sensor_width_mm > 0,
-            "focal length and sensor width must be > 0",
-        )
-        check(0.0 <= self.flood_fraction <= 0.9, "--flood-fraction must be in [0, 0.9]")
-        check(self.gps_sigma_h_m >= 0 and self.gps_sigma_v_m >= 0, "GPS sigmas must be >= 0")
-        check(0.0 < self.overlap < 0.98, "--overlap must be in (0, 0.98)")
-        check(0.0 <= self.spacing_jitter < 1.0, "--spacing-jitter must be in [0, 1)")
-        check(self.spacing_m is None or self.spacing_m > 0, "--spacing must be > 0")
-        check(1 <= self.jpeg_quality <= 100, "--jpeg-quality must be in 1..100")
-        check(
-            self.max_range_m > self.agl_m * 0.5,
-            "--max-range must exceed half the height above ground",
-        )
-        check(self.ground_resolution_m > 0, "--ground-resolution must be > 0")
-        check(self.fine_resolution_m > 0, "--fine-resolution must be > 0")
-        check(
-            abs(self.k1) < 0.5 and abs(self.k2) < 0.5, "distortion k1, k2 must be small (|k| < 0.5)"
-        )
-        check(self.track_buffer_m >= 0, "track_buffer_m must be >= 0")
-        check(self.side in ("right", "left"), "--side must be right or left")
-        check(-90 < self.lat < 90 and -180 <= self.lon <= 180, "--lat/--lon out of range")
-        try:
-            datetime.fromisoformat(self.start_time)
-        except ValueError:
-            raise ConfigError(f"--start-time is not ISO 8601: {self.start_time!r}") from None
-
-    @property
-    def image_height(self) -> int:
-        return self.height if self.height is not None else int(round(self.width * 2 / 3))
-
-    @property
-    def focal_px(self) -> float:
-        return self.focal_mm / self.sensor_width_mm * self.width
-
-    @property
-    def sensor_height_mm(self) -> float:
-        return self.sensor_width_mm * self.image_height / self.width
-
-    def render_options(self) -> RenderOptions:
-        return RenderOptions(
-            max_range_m=self.max_range_m,
-            visibility_m=self.visibility_m,
-            exposure_jitter=self.exposure_jitter,
-            noise_sigma=self.noise_sigma,
-            blur_sigma_max=self.blur_sigma_max,
-        )
+def render_options(spec: FlightSpec) -> RenderOptions:
+    """The render's photographic effects and truth limits of the flight's photos: the spec's
+    fields of the same names (max_range_m, visibility_m, exposure_jitter, noise_sigma,
+    blur_sigma_max); the others are the renderer's."""
+    return from_fields(RenderOptions, spec)
 
 
 @dataclass
@@ -546,7 +380,7 @@ def simulate_flight(
     flood = shapely.intersection(ground.flood_geometry(simplify_m=0.05), boundary)
     standing = ground.standing_water if ground.standing_water is not None else shapely.Polygon()
 
-    opts = spec.render_options()
+    opts = render_options(spec)
     truth_dir = root / "truth"
     images: list[Path] = []
     cameras: list[TrueCamera] = []
