@@ -48,14 +48,14 @@ INPUTS = ("config.toml", "images.geojson", "footprints.geojson", "detections.jso
 OPTIONAL_INPUTS = ("run.json", "georeference.json")
 GEOJSON_OUTPUTS = ("damage.geojson", "damage_footprints.geojson", "damage_points.geojson")
 
-#: The previous session's measurements (README "Large simulated flights", the same simulated
-#: 200- and 1600-photo runs, localize alone): CPU seconds per photo, and localize CPU seconds
-#: at 1600 photos before / after its last optimisation.
-BASELINE_CPU_PER_PHOTO = {200: 0.10, 1600: 0.55}
-BASELINE_1600_CPU = (1009.0, 872.0)
-#: The previous session's whole 1600-photo ``damagemap run``: total CPU seconds and the part
-#: of it spent in localize (for the projection).
-BASELINE_RUN_1600_CPU, BASELINE_RUN_1600_LOCALIZE_CPU = 1843.0, 909.0
+#: The previous session's measurements (``docs/notes/localize_evaluate.md`` "Localize at
+#: scale": this script on the same simulated 200- and 1600-photo runs, commit f944304, a
+#: shared machine at load ~2.5): localize CPU seconds per run.
+BASELINE_CPU = {200: 4.8, 1600: 256.5}
+BASELINE_CPU_PER_PHOTO = {n: cpu / n for n, cpu in BASELINE_CPU.items()}
+#: The previous session's whole 1600-photo ``damagemap run`` (README, quiet machine): total
+#: CPU seconds and the part of it spent in localize (for the projection).
+BASELINE_RUN_1600_CPU, BASELINE_RUN_1600_LOCALIZE_CPU = 1025.0, 227.0
 TARGET_GROWTH = 1.5
 
 _CHILD = r"""
@@ -231,12 +231,12 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"\nCPU s/photo growth {small['photos']} -> {large['photos']} photos: {growth:.2f}x"
             f" (target <= {TARGET_GROWTH}x; baseline, previous session, 200 -> 1600: "
-            f"{BASELINE_CPU_PER_PHOTO[200]} -> {BASELINE_CPU_PER_PHOTO[1600]} CPU s/photo ="
-            f" {base_growth:.1f}x)"
+            f"{BASELINE_CPU_PER_PHOTO[200]:.3f} -> {BASELINE_CPU_PER_PHOTO[1600]:.3f} CPU s/photo"
+            f" = {base_growth:.1f}x)"
         )
     print(
-        f"baseline localize CPU s at 1600 photos (previous session): "
-        f"{BASELINE_1600_CPU[0]:.0f} -> {BASELINE_1600_CPU[1]:.0f}"
+        "baseline localize CPU s (previous session, not measured by this call): "
+        + ", ".join(f"{n} photos {cpu:.1f}" for n, cpu in BASELINE_CPU.items())
     )
     if large["photos"] >= 1500:
         projected = BASELINE_RUN_1600_CPU - BASELINE_RUN_1600_LOCALIZE_CPU + large["cpu_s"]

@@ -4,6 +4,9 @@ The merge of small pieces needs the border length every pair of pieces shares. I
 from the noded arrangement (segments shared by two faces, summed per piece pair); the
 reference here is the direct geometric computation it replaced (the length of the
 intersection of the two boundaries), which is quadratic in the vertices of large pieces.
+The faces' keys (covering sources, seen count) are checked against every probe tested
+against every polygon one by one, the numpy pre-test of the point-in-polygon query against
+the GEOS query, and the batched GeoJSON conversion against the one-at-a-time mapping path.
 """
 
 from __future__ import annotations
@@ -25,12 +28,16 @@ from damagemap.geo import (
     _round_array,
     _round_coords,
     geojson_is_null,
+    geometries_to_geojson,
     geometry_to_geojson,
 )
 from damagemap.localize.votes import (
     Borders,
     Region,
     _arrangement,
+    _face_keys,
+    _faces,
+    _points_in,
     clean_pieces,
     dissolve_levels,
     dissolve_votes,
@@ -148,6 +155,145 @@ def test_arrangement_borders_match_the_geometric_reference(
     assert_same_borders(as_dict(borders), reference)
     # The general path (re-noding the pieces) finds the same borders.
     assert_same_borders(as_dict(noded_borders(geoms)), reference)
+
+
+def reference_face_keys(
+    probes: np.ndarray, srcs: list[BaseGeometry], ctx: list[BaseGeometry]
+) -> list[tuple[tuple[int, ...], int] | None]:
+    """The straightforward reference: every probe against every polygon, one by one."""
+    keys: list[tuple[tuple[int, ...], int] | None] = []
+    for probe in probes.tolist():
+        covering = tuple(i for i, g in enumerate(srcs) if not g.is_empty and g.contains(probe))
+        seen = sum(bool(c.contains(probe)) for c in ctx)
+        keys.append((covering, seen) if covering else None)
+    return keys
+
+
+@settings(max_examples=max(60, settings.default.max_examples))
+@given(
+    # Multipolygon sources too (two shapes apart, or touching at a corner): queried by part.
+    sources=st.lists(
+        st.one_of(shape, speck, st.builds(lambda a, b: shapely.union(a, b), shape, shape)),
+        min_size=1,
+        max_size=7,
+    ),
+    context=st.lists(st.one_of(lattice_box(), rotated_square()), max_size=6),
+    duplicate=st.booleans(),
+)
+@example(
+    sources=[MultiPolygon([box(0, 0, 2, 2), box(2, 2, 4, 4)]), box(1, 1, 3, 3)],
+    context=[box(0, 0, 4, 4)],
+    duplicate=False,
+)
+def test_face_keys_match_the_one_by_one_reference(
+    sources: list[Polygon], context: list[Polygon], duplicate: bool
+) -> None:
+    # Duplicate polygons (a source twice, a context footprint twice) cover the same faces.
+    if duplicate:
+        sources = [*sources, sources[0]]
+        context = [*context, *context[:1]]
+    srcs = [shapely.set_precision(g, GRID) for g in sources]
+    ctx = [shapely.set_precision(g, GRID) for g in context if not g.is_empty]
+    live = [i for i, g in enumerate(srcs) if not g.is_empty and g.area > 0]
+    if not live:
+        return
+    faces = _faces(srcs, live, ctx, GRID)
+    if not faces:
+        return
+    probes = shapely.point_on_surface(np.array(faces, dtype=object))
+    want = reference_face_keys(probes, srcs, ctx)
+    assert _face_keys(probes, srcs, live, ctx) == want
+    # With the numpy pre-test on every polygon (not only those with many candidates).
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("damagemap.localize.votes._FILTER_MIN_POINTS", 0)
+        assert _face_keys(probes, srcs, live, ctx) == want
+
+
+def test_face_keys_query_in_chunks() -> None:
+    # More polygons than one query chunk: the pairs of every chunk are gathered.
+    from damagemap.localize import votes
+
+    srcs = [box(i * 0.5, 0, i * 0.5 + 3, 3) for i in range(votes._QUERY_CHUNK + 9)]
+    ctx = [box(i * 0.25, -1, i * 0.25 + 5, 4) for i in range(2 * votes._QUERY_CHUNK + 3)]
+    live = list(range(len(srcs)))
+    faces = _faces(srcs, live, ctx, GRID)
+    probes = shapely.point_on_surface(np.array(faces, dtype=object))
+    got = _face_keys(probes, srcs, live, ctx)
+    assert got == reference_face_keys(probes, srcs, ctx)
+    assert max(len(k[0]) for k in got if k is not None) > 1
+
+
+def densified(points: list[tuple[float, float]], per_side: int = 32) -> Polygon:
+    """A polygon through ``points`` with every side cut into ``per_side`` pieces (as the
+    footprints are: a projected photo border, densified)."""
+    ring = []
+    for (x0, y0), (x1, y1) in zip(points, [*points[1:], points[0]], strict=True):
+        ring += [
+            (x0 + (x1 - x0) * t / per_side, y0 + (y1 - y0) * t / per_side) for t in range(per_side)
+        ]
+    return Polygon(ring)
+
+
+utm = st.floats(-40.0, 40.0)
+
+
+@st.composite
+def filtered_polygon(draw: st.DrawFn) -> BaseGeometry:
+    """Convex densified quadrilaterals at UTM-sized coordinates (the outline decides most
+    points), non-convex and holed polygons (only the outside test), multipolygons (GEOS)."""
+    x0, y0 = 612_345.67, 3_412_345.67
+    kind = draw(st.sampled_from(["quad", "quad", "concave", "holed", "multi"]))
+    a, b, c, d = (draw(st.floats(5.0, 40.0)) for _ in range(4))
+    skew = draw(st.floats(-4.0, 4.0))
+    quad = [
+        (x0 - a, y0 - c),
+        (x0 + b, y0 - c + skew),
+        (x0 + b * 0.8, y0 + d),
+        (x0 - a * 0.7, y0 + d),
+    ]
+    if kind == "quad":
+        return densified(quad)
+    if kind == "concave":
+        return densified([*quad[:3], (x0, y0), quad[3]], 8)
+    if kind == "holed":
+        return Polygon(
+            densified(quad).exterior.coords, [box(x0 - 2, y0 - 2, x0 + 2, y0 + 2).exterior.coords]
+        )
+    return MultiPolygon([densified(quad, 4), box(x0 + 50, y0, x0 + 60, y0 + 10)])
+
+
+@settings(max_examples=max(60, settings.default.max_examples))
+@given(
+    poly=filtered_polygon(),
+    offsets=st.lists(st.tuples(utm, utm), min_size=0, max_size=150),
+    near=st.sampled_from([0.0, 1e-9, 1e-7, 1e-6, 2e-6, 1e-3]),
+)
+def test_points_in_equals_the_geos_query(
+    poly: BaseGeometry, offsets: list[tuple[float, float]], near: float
+) -> None:
+    # Random points, every vertex, and points just off the sides (both ways) at ``near``.
+    x0, y0 = 612_345.67, 3_412_345.67
+    coords = shapely.get_coordinates(poly.boundary)
+    mids = (coords[1:] + coords[:-1]) / 2
+    step = coords[1:] - coords[:-1]
+    normal = np.column_stack([-step[:, 1], step[:, 0]])
+    normal /= np.maximum(np.hypot(normal[:, 0], normal[:, 1]), 1e-300)[:, None]
+    pts = np.vstack(
+        [
+            np.array([(x0 + dx, y0 + dy) for dx, dy in offsets]).reshape(-1, 2),
+            coords,
+            mids + near * normal,
+            mids - near * normal,
+        ]
+    )
+    points = shapely.points(pts)
+    tree = shapely.STRtree(points)
+    want = tree.query(np.array([poly]), predicate="contains")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("damagemap.localize.votes._FILTER_MIN_POINTS", 0)
+        got = _points_in(np.array([poly]), tree, pts)
+    assert sorted(got[1].tolist()) == sorted(want[1].tolist())
+    assert np.all(got[0] == 0)
 
 
 def test_near_collinear_edges_are_not_borders() -> None:
@@ -341,3 +487,58 @@ def test_geometry_to_geojson_matches_the_mapping_path(
     assert nulls.tolist() == [
         geometry_to_geojson(g) is None for g in [None, *candidates, box(x, y, x + 1e-9, y + 1e-9)]
     ]
+
+
+def test_geometries_to_geojson_batch_equals_one_at_a_time() -> None:
+    # Polygons (holes, reversed rings), multipolygons, a 3-D polygon, points, lines, a
+    # collection, slivers that vanish at 7 decimals, empties and None, in one batch.
+    x, y = -91.2, 30.45
+    hull = MultiPoint([(x, y), (x + 1e-3, y), (x + 5e-4, y + 1e-3)]).convex_hull
+    geoms: list[BaseGeometry | None] = [
+        None,
+        Polygon(),
+        hull,
+        hull.difference(Point(x + 5e-4, y + 3e-4).buffer(1e-4)),
+        Polygon(box(x, y, x + 1e-3, y + 1e-3).exterior.coords[::-1]),
+        MultiPolygon([box(x, y, x + 1e-3, y + 1e-3), box(x + 2e-3, y, x + 3e-3, y + 1e-3)]),
+        Polygon([(x, y, 1.0), (x + 1e-3, y, 2.0), (x, y + 1e-3, 3.0)]),
+        box(x, y, x + 1e-9, y + 1e-9),
+        Point(x + 1.23456789e-4, y),
+        LineString([(x, y), (x + 1e-3, y + 1e-3)]),
+        MultiLineString([[(x, y), (x + 1e-3, y)], [(x, y + 1e-3), (x + 1e-3, y + 1e-3)]]),
+        shapely.GeometryCollection([Point(x, y), hull]),
+    ]
+    got = geometries_to_geojson(geoms)
+    want = [
+        None
+        if g is None or g.is_empty or shapely.set_precision(g, 1e-7).is_empty
+        else _old_geojson(g)
+        for g in geoms
+    ]
+    assert json.dumps(got) == json.dumps(want)
+    assert [g is None for g in got] == geojson_is_null(geoms).tolist()
+
+
+def test_publish_drops_vanishing_regions_and_keeps_their_geojson() -> None:
+    from damagemap.geo import LocalFrame
+    from damagemap.localize.layers import publish
+
+    frame = LocalFrame(32615)
+    x, y = 676_000.0, 3_371_000.0
+    regions = [
+        Region(box(x, y, x + 20, y + 15), (0,), 2),
+        Region(box(x + 30, y, x + 30.001, y + 0.001), (1,), 1),  # 1 mm: null at 7 decimals
+        Region(
+            Polygon(
+                box(x, y + 20, x + 30, y + 50).exterior.coords,
+                [box(x + 5, y + 25, x + 9, y + 29).exterior.coords],
+            ),
+            (0, 1),
+            2,
+        ),
+    ]
+    kept, geojson = publish(regions, frame)
+    assert kept == [regions[0], regions[2]]
+    want = [geometry_to_geojson(frame.geometry_to_wgs84(r.geometry)) for r in kept]
+    assert json.dumps(geojson) == json.dumps(want)
+    assert publish([], frame) == ([], [])

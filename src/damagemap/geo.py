@@ -108,18 +108,66 @@ def _orient_rfc7946(geom: BaseGeometry) -> BaseGeometry:
 
 def geometry_to_geojson(geom: BaseGeometry | None) -> dict[str, Any] | None:
     """A WGS84 shapely geometry as an RFC 7946 geometry object (rounded, ring order fixed)."""
-    if geom is None or geom.is_empty:
-        return None
-    geom = (
-        shapely.set_precision(geom, 10.0**-GEOJSON_DECIMALS) if geom.geom_type != "Point" else geom
-    )
-    if geom.is_empty:  # A sliver thinner than the 7-decimal grid collapses: publish null.
-        return None
-    geom = _orient_rfc7946(geom)
-    fast = _geojson_coordinates(geom)
-    if fast is not None:
-        return {"type": geom.geom_type, "coordinates": fast}
-    return _round_coords(mapping(geom))
+    return geometries_to_geojson([geom])[0]
+
+
+def geometries_to_geojson(geoms: Sequence[BaseGeometry | None]) -> list[dict[str, Any] | None]:
+    """:func:`geometry_to_geojson` of every geometry (None: null), batched.
+
+    The snapping to the 7-decimal grid is one vectorised ``set_precision``, and the
+    coordinates of all 2-D polygons and multipolygons are rounded in one array and cut into
+    rings, parts and geometries; other types go one by one. Same objects as one at a time."""
+    out: list[dict[str, Any] | None] = [None] * len(geoms)
+    present = [i for i, g in enumerate(geoms) if g is not None and not g.is_empty]
+    if not present:
+        return out
+    arr = np.empty(len(present), dtype=object)
+    arr[:] = [geoms[i] for i in present]
+    not_point = shapely.get_type_id(arr) != 0
+    arr[not_point] = shapely.set_precision(arr[not_point], 10.0**-GEOJSON_DECIMALS)
+    # A sliver thinner than the 7-decimal grid collapses: publish null.
+    kept = [(i, g) for i, g in zip(present, arr.tolist(), strict=True) if not g.is_empty]
+    batch: list[tuple[int, BaseGeometry]] = []
+    for i, g in kept:
+        g = _orient_rfc7946(g)
+        if g.geom_type in ("Polygon", "MultiPolygon") and not g.has_z:
+            batch.append((i, g))
+            continue
+        fast = _geojson_coordinates(g)
+        out[i] = (
+            {"type": g.geom_type, "coordinates": fast}
+            if fast is not None
+            else _round_coords(mapping(g))
+        )
+    if batch:
+        for (i, g), coords in zip(
+            batch, _polygonal_coordinates([g for _, g in batch]), strict=True
+        ):
+            out[i] = (
+                {"type": g.geom_type, "coordinates": coords}
+                if coords is not None
+                else _round_coords(mapping(g))
+            )
+    return out
+
+
+def _polygonal_coordinates(geoms: Sequence[BaseGeometry]) -> list[Any]:
+    """:func:`_geojson_coordinates` of 2-D polygons and multipolygons, all rounded at once
+    (None for one with an empty part, which ``mapping`` handles)."""
+    arr = np.empty(len(geoms), dtype=object)
+    arr[:] = list(geoms)
+    parts, part_of = shapely.get_parts(arr, return_index=True)
+    empty_part = np.zeros(len(arr), dtype=bool)
+    empty_part[part_of[shapely.is_empty(parts)]] = True
+    rings, ring_part = shapely.get_rings(parts, return_index=True)
+    flat = _round_array(shapely.get_coordinates(rings)).tolist()
+    ring_lists = _split(flat, shapely.get_num_coordinates(rings))
+    part_lists = _split(ring_lists, np.bincount(ring_part, minlength=len(parts)))
+    geom_lists = _split(part_lists, np.bincount(part_of, minlength=len(arr)))
+    return [
+        None if bad else (polys[0] if g.geom_type == "Polygon" else polys)
+        for g, bad, polys in zip(geoms, empty_part.tolist(), geom_lists, strict=True)
+    ]
 
 
 def geojson_is_null(geoms: Sequence[BaseGeometry | None]) -> np.ndarray:
@@ -204,7 +252,12 @@ def _round_coords(obj: Any) -> Any:
 
 
 def feature(geom: BaseGeometry | None, properties: dict[str, Any]) -> dict[str, Any]:
-    return {"type": "Feature", "geometry": geometry_to_geojson(geom), "properties": properties}
+    return geojson_feature(geometry_to_geojson(geom), properties)
+
+
+def geojson_feature(geometry: dict[str, Any] | None, properties: dict[str, Any]) -> dict[str, Any]:
+    """A GeoJSON Feature of an already converted geometry (:func:`geometries_to_geojson`)."""
+    return {"type": "Feature", "geometry": geometry, "properties": properties}
 
 
 #: Top-level member naming the run's local metric CRS in every GeoJSON file damagemap

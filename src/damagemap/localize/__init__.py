@@ -53,7 +53,7 @@ from damagemap.localize.layers import (
     layer_descriptions,
     output_crs,
     point_estimate,
-    publishable,
+    publish,
     region_estimate,
     write_estimates_geojson,
 )
@@ -135,14 +135,10 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
 
     # 3. The partition of each estimate into regions with votes (and seen by the used photos).
     grid, min_area = settings.grid_size_m, settings.min_region_area_m2
-    cam = region_estimate(
-        "damage", publishable(partition(cam_geoms, context, grid, min_area), frame), used_damage
-    )
-    footprints = region_estimate(
-        "damage_footprints",
-        publishable(partition(fp_geoms, context, grid, min_area), frame),
-        used_damage,
-    )
+    cam_regions, cam_geojson = publish(partition(cam_geoms, context, grid, min_area), frame)
+    cam = region_estimate("damage", cam_regions, used_damage, cam_geojson)
+    fp_regions, fp_geojson = publish(partition(fp_geoms, context, grid, min_area), frame)
+    footprints = region_estimate("damage_footprints", fp_regions, used_damage, fp_geojson)
     points = point_estimate(photos, frame)  # (a): GPS points of the damage photos
 
     # 4. Publish: GeoJSON in WGS84, the GeoPackage (and FileGDB) in the output CRS.

@@ -20,7 +20,13 @@ from shapely.geometry.base import BaseGeometry
 
 from damagemap.config import LocalizeSettings
 from damagemap.errors import ConfigError
-from damagemap.geo import LocalFrame, feature, geojson_is_null, write_geojson
+from damagemap.geo import (
+    LocalFrame,
+    feature,
+    geojson_feature,
+    geometries_to_geojson,
+    write_geojson,
+)
 from damagemap.gis import Layer
 from damagemap.localize.inputs import PhotoInput
 from damagemap.localize.votes import Region, dissolve_levels
@@ -87,16 +93,22 @@ class RegionEstimate:
     regions: list[Region]
     properties: list[dict[str, Any]]
     layer: Layer
+    #: The regions' WGS84 GeoJSON geometries (:func:`publish`), when already converted.
+    geojson: list[dict[str, Any] | None] | None = None
 
 
 def region_estimate(
-    name: str, regions: list[Region], photos: Sequence[PhotoInput]
+    name: str,
+    regions: list[Region],
+    photos: Sequence[PhotoInput],
+    geojson: list[dict[str, Any] | None] | None = None,
 ) -> RegionEstimate:
-    """The regions' properties (provenance, votes, areas) and their GIS layer ``name``."""
+    """The regions' properties (provenance, votes, areas) and their GIS layer ``name``
+    (``geojson``: their GeoJSON geometries from :func:`publish`, reused when writing)."""
     props = [_region_properties(r, photos, i + 1) for i, r in enumerate(regions)]
     columns = {key: [p[key] for p in props] for key in REGION_DTYPES}
     layer = Layer(name, "MultiPolygon", [r.geometry for r in regions], columns, REGION_DTYPES)
-    return RegionEstimate(regions, props, layer)
+    return RegionEstimate(regions, props, layer, geojson)
 
 
 def _region_properties(region: Region, photos: Sequence[PhotoInput], rid: int) -> dict[str, Any]:
@@ -147,19 +159,25 @@ def point_estimate(photos: Sequence[PhotoInput], frame: LocalFrame) -> PointEsti
     return PointEstimate(chosen, props, wgs, [frame.geometry_to_local(g) for g in wgs])
 
 
-def publishable(regions: list[Region], frame: LocalFrame) -> list[Region]:
-    """The regions whose WGS84 GeoJSON geometry is not null (never publish an empty feature)."""
-    kept = []
-    null = geojson_is_null(frame.geometries_to_wgs84([r.geometry for r in regions]))
-    for r, vanishes in zip(regions, null.tolist(), strict=True):
-        if vanishes:
+def publish(
+    regions: list[Region], frame: LocalFrame
+) -> tuple[list[Region], list[dict[str, Any] | None]]:
+    """The regions whose WGS84 GeoJSON geometry is not null (never publish an empty feature),
+    and their GeoJSON geometries (converted once: the GeoJSON writer reuses them through
+    :func:`region_estimate`)."""
+    kept: list[Region] = []
+    geojson: list[dict[str, Any] | None] = []
+    converted = geometries_to_geojson(frame.geometries_to_wgs84([r.geometry for r in regions]))
+    for r, gj in zip(regions, converted, strict=True):
+        if gj is None:
             log.warning(
                 "localize: dropping a region of %.3g m2 that vanishes at GeoJSON precision",
                 r.geometry.area,
             )
             continue
         kept.append(r)
-    return kept
+        geojson.append(gj)
+    return kept, geojson
 
 
 def write_estimates_geojson(
@@ -180,8 +198,12 @@ def write_estimates_geojson(
         (work.damage_geojson, cam, "sfm+cam"),
         (work.damage_footprints_geojson, footprints, "sfm+footprints"),
     ):
-        wgs84 = frame.geometries_to_wgs84([r.geometry for r in est.regions])
-        feats = [feature(g, pr) for g, pr in zip(wgs84, est.properties, strict=True)]
+        geojson = est.geojson
+        if geojson is None:
+            geojson = geometries_to_geojson(
+                frame.geometries_to_wgs84([r.geometry for r in est.regions])
+            )
+        feats = [geojson_feature(g, pr) for g, pr in zip(geojson, est.properties, strict=True)]
         write_geojson(path, feats, {**extra, "estimate": name})
     write_geojson(
         work.damage_points_geojson,

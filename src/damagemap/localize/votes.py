@@ -9,7 +9,6 @@ it); ``votes >= k`` selects the regions at least k photos call damage.
 from __future__ import annotations
 
 import heapq
-from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -94,8 +93,11 @@ def _arrangement(
     probes = shapely.point_on_surface(np.array(faces, dtype=object))
     keys = _face_keys(probes, srcs, live, ctx)
     pieces, piece_of = _pieces(faces, probes, keys, grid_size)
-    fa, fb, length = _shared_edges(faces)
-    return pieces, _piece_borders(piece_of[fa], piece_of[fb], length)
+    # Only faces in some piece can border one: a segment between a piece and the outside
+    # (or a face no source covers) is no border, so the others are left out of the count.
+    inside = np.flatnonzero(piece_of >= 0)
+    fa, fb, length = _shared_edges([faces[i] for i in inside.tolist()])
+    return pieces, _piece_borders(piece_of[inside[fa]], piece_of[inside[fb]], length)
 
 
 def _faces(
@@ -112,9 +114,8 @@ def _faces(
 
 def _polygonize(noded: BaseGeometry) -> list[BaseGeometry]:
     """The faces (of positive area) of fully noded linework."""
-    return [
-        f for f in shapely.get_parts(shapely.polygonize(shapely.get_parts(noded))) if f.area > 0
-    ]
+    faces = shapely.get_parts(shapely.polygonize(shapely.get_parts(noded)))
+    return list(faces[shapely.area(faces) > 0].tolist())
 
 
 def _face_keys(
@@ -127,19 +128,174 @@ def _face_keys(
     interior point ``probes[i]``."""
     # The tree holds the probe points and the sources are the (prepared) query geometries:
     # "source contains probe" is "probe within source", tested with each source's indexed
-    # point-in-polygon instead of a full scan of its rings per candidate probe.
+    # point-in-polygon instead of a full scan of its rings per candidate probe. The pairs
+    # are gathered in numpy (queried in chunks of polygons: bounded memory) and cut into
+    # one sorted tuple per face, the seen counts are a bincount.
+    # A multipolygon source is queried part by part: a point is in the interior of a valid
+    # multipolygon exactly when it is in the interior of one of its parts, and a part's
+    # bounding box holds far fewer candidate probes than the whole source's.
+    n = len(probes)
     probe_tree = shapely.STRtree(probes)
-    src_j, face_i = probe_tree.query([srcs[i] for i in live], predicate="contains")
-    covering: dict[int, list[int]] = {}
-    for face, src in zip(face_i.tolist(), src_j.tolist(), strict=True):
-        covering.setdefault(face, []).append(live[src])
-    seen_count: Counter[int] = Counter()
+    xy = shapely.get_coordinates(probes)
+    parts, part_of = shapely.get_parts(
+        np.array([srcs[i] for i in live], dtype=object), return_index=True
+    )
+    owner = np.asarray(live, dtype=np.int64)[part_of]
+    faces_of, sources_of = [], []
+    for at in range(0, len(parts), _QUERY_CHUNK):
+        part_j, face_i = _points_in(parts[at : at + _QUERY_CHUNK], probe_tree, xy)
+        faces_of.append(face_i.astype(np.int64))
+        sources_of.append(owner[at + part_j])
+    face = np.concatenate(faces_of) if faces_of else np.zeros(0, np.int64)
+    source = np.concatenate(sources_of) if sources_of else np.zeros(0, np.int64)
+    if len(face):  # sorted by face then source, one pair per (face, source)
+        span = int(source.max()) + 1
+        code = np.sort(face * span + source)
+        code = code[np.concatenate([[True], code[1:] != code[:-1]])]
+        face, source = code // span, code % span
+    keys: list[Key | None] = [None] * n
+    if len(face) == 0:
+        return keys
+    cuts = np.flatnonzero(face[1:] != face[:-1]) + 1
+    starts = np.concatenate([[0], cuts]).tolist()
+    ends = [*cuts.tolist(), len(face)]
+    covered_at = face[starts]
+    # Only the covered faces need a seen count (most faces of (c) lie outside all damage):
+    # the context is queried against their probes alone.
+    seen = np.zeros(len(covered_at), dtype=np.int64)
     if ctx:
-        seen_count.update(probe_tree.query(ctx, predicate="contains")[1].tolist())
-    return [
-        (tuple(sorted(covering[i])), seen_count.get(i, 0)) if i in covering else None
-        for i in range(len(probes))
-    ]
+        covered_tree = shapely.STRtree(probes[covered_at])
+        ctx_arr = np.array(list(ctx), dtype=object)
+        for at in range(0, len(ctx), _QUERY_CHUNK):
+            hit = _points_in(ctx_arr[at : at + _QUERY_CHUNK], covered_tree, xy[covered_at])[1]
+            seen += np.bincount(hit, minlength=len(covered_at))
+    covered = covered_at.tolist()
+    seen_of = seen.tolist()
+    members = source.tolist()
+    for f, a, b, c in zip(covered, starts, ends, seen_of, strict=True):
+        keys[f] = (tuple(members[a:b]), c)
+    return keys
+
+
+#: Polygons per STRtree query of :func:`_face_keys` (its candidate pairs are held per chunk).
+_QUERY_CHUNK = 64
+#: Candidate points of one polygon under which :func:`_points_in` asks GEOS directly.
+_FILTER_MIN_POINTS = 64
+#: Most edges of the convex outline :func:`_points_in` tests the points against in numpy.
+_FILTER_MAX_EDGES = 32
+#: Simplification (metres) of the convex hull :func:`_outline` tries first.
+_FILTER_SIMPLIFY_M = 0.01
+#: Float slack (metres) of the numpy side tests: well above their rounding error at UTM
+#: coordinates (~1e-9 m), far below the partition's grid.
+_FILTER_MARGIN = 1e-6
+
+
+def _points_in(
+    polygons: np.ndarray, tree: shapely.STRtree, xy: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """``tree.query(polygons, predicate="contains")`` for a tree of points at ``xy``: the
+    same pairs (polygon, point), found with fewer GEOS tests.
+
+    The candidates (points in a polygon's bounding box) are first tested in numpy against a
+    convex outline of the polygon (:func:`_outline`): a point outside the outline pushed out
+    to hold every vertex is not contained; the points deeper inside the outline than any
+    boundary of the polygon reaches form one convex region without boundary, decided by one
+    GEOS test; only the points in between (near the boundary) go to GEOS one by one."""
+    poly_j, pt_i = tree.query(polygons)
+    if len(poly_j) == 0:
+        return poly_j, pt_i
+    order = np.argsort(poly_j, kind="stable")
+    poly_j, pt_i = poly_j[order], pt_i[order]
+    keep = np.zeros(len(poly_j), dtype=bool)
+    cuts = np.flatnonzero(poly_j[1:] != poly_j[:-1]) + 1
+    for a, b in zip([0, *cuts.tolist()], [*cuts.tolist(), len(poly_j)], strict=True):
+        keep[a:b] = _contains_points(polygons[poly_j[a]], xy[pt_i[a:b]])
+    return poly_j[keep], pt_i[keep]
+
+
+def _contains_points(poly: BaseGeometry, pts: np.ndarray) -> np.ndarray:
+    """``shapely.contains_xy(poly, x, y)`` of every point, most of them decided in numpy."""
+    outline = _outline(poly) if len(pts) >= _FILTER_MIN_POINTS else None
+    if outline is None:
+        return np.asarray(shapely.contains_xy(poly, pts[:, 0], pts[:, 1]), dtype=bool)
+    start, normal, depth, slack = outline
+    side = _outline_side(pts, start, normal)
+    deep = side > depth + _FILTER_MARGIN
+    unsure = ~deep & (side >= -(slack + _FILTER_MARGIN))
+    out = np.zeros(len(pts), dtype=bool)
+    if deep.any() or unsure.any():
+        shapely.prepare(poly)
+    if deep.any():
+        # The deep part of the outline is convex (connected) and meets no boundary of
+        # ``poly``: one of its points tells for all of them.
+        first = int(np.argmax(deep))
+        out[deep] = bool(shapely.contains_xy(poly, pts[first, 0], pts[first, 1]))
+    if unsure.any():
+        out[unsure] = shapely.contains_xy(poly, pts[unsure, 0], pts[unsure, 1])
+    return out
+
+
+def _outline_side(pts: np.ndarray, start: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """Signed distance of every point to the nearest side line of a convex outline
+    (positive inside); a 1-Lipschitz concave function of the point. Elementwise, one side
+    at a time (no BLAS call: no threads, the same bits on every machine)."""
+    x, y = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])
+    side = np.full(len(pts), np.inf)
+    for (sx, sy), (nx, ny) in zip(start.tolist(), normal.tolist(), strict=True):
+        np.minimum(side, (x - sx) * nx + (y - sy) * ny, out=side)
+    return side
+
+
+def _side_distances(pts: np.ndarray, start: np.ndarray, normal: np.ndarray) -> np.ndarray:
+    """Signed distance of every point (rows) to every side line (columns)."""
+    x, y = pts[:, :1], pts[:, 1:]
+    return np.asarray(
+        (x - start[None, :, 0]) * normal[None, :, 0] + (y - start[None, :, 1]) * normal[None, :, 1]
+    )
+
+
+def _outline(poly: BaseGeometry) -> tuple[np.ndarray, np.ndarray, float, float] | None:
+    """A convex outline of ``poly`` for :func:`_contains_points`, or None (no cheap one).
+
+    The outline is ``poly``'s convex hull, simplified (side start points and inward unit
+    normals, counter-clockwise). ``slack``: how far the farthest vertex of ``poly`` lies
+    outside it, so ``poly`` lies in the outline pushed out by ``slack`` (an intersection of
+    half-planes holding every vertex holds their hull): a point farther out is not
+    contained. ``depth``: an upper bound of how far inside the outline any boundary point
+    of ``poly`` lies (per boundary segment, the smallest over the sides of the larger end
+    value: each side's distance is linear along the segment), so the outline shrunk by
+    ``depth`` meets no boundary of ``poly`` and lies wholly inside or wholly outside it."""
+    if poly.is_empty:
+        return None
+    hull = shapely.convex_hull(poly)
+    if hull.geom_type != "Polygon" or not hull.area > 0:
+        return None
+    # Straight sides densified into many vertices simplify away at the first tolerance;
+    # an irregular hull gets the second (its slack and depth grow accordingly).
+    for tolerance in (_FILTER_SIMPLIFY_M, 0.02 * float(np.sqrt(hull.area))):
+        simple = shapely.simplify(hull, tolerance)
+        if simple.geom_type != "Polygon" or not simple.area > 0:
+            simple = hull
+        ring = shapely.get_coordinates(simple.exterior)
+        if not shapely.is_ccw(simple.exterior):
+            ring = ring[::-1]
+        step = ring[1:] - ring[:-1]
+        length = np.hypot(step[:, 0], step[:, 1])
+        real = length > 0
+        if 3 <= int(real.sum()) <= _FILTER_MAX_EDGES:
+            break
+    else:
+        return None
+    start, step, length = ring[:-1][real], step[real], length[real]
+    normal = np.column_stack([-step[:, 1], step[:, 0]]) / length[:, None]
+    rings = shapely.get_rings(shapely.get_parts(poly))
+    verts, ring_of = shapely.get_coordinates(rings, return_index=True)
+    slack = max(0.0, float(-_outline_side(verts, start, normal).min()))
+    per_side = _side_distances(verts, start, normal)
+    same_ring = ring_of[1:] == ring_of[:-1]
+    ends = np.maximum(per_side[1:], per_side[:-1])[same_ring]
+    depth = max(0.0, float(ends.min(axis=1).max())) if len(ends) else 0.0
+    return start, normal, depth, slack
 
 
 def _pieces(
@@ -158,6 +314,10 @@ def _pieces(
     split_faces: list[int] = []
     split_pieces: list[int] = []
     for key, idx in by_key.items():
+        if len(idx) == 1:  # one face (a polygon of positive area): its own piece
+            piece_of[idx[0]] = len(pieces)
+            pieces.append((faces[idx[0]], key))
+            continue
         merged = _dissolve_faces([faces[i] for i in idx], grid)
         first = len(pieces)
         parts = shapely.get_parts(merged)
@@ -227,9 +387,11 @@ def _piece_borders(pa: np.ndarray, pb: np.ndarray, length: np.ndarray) -> Border
     hi = np.maximum(pa[keep], pb[keep])
     if len(lo) == 0:
         return lo, hi, np.zeros(0, float)
-    pairs, inverse = np.unique(np.column_stack([lo, hi]), axis=0, return_inverse=True)
-    total = np.bincount(inverse.ravel(), weights=length[keep], minlength=len(pairs))
-    return pairs[:, 0], pairs[:, 1], total
+    # One code per pair, ordered as the pairs (lo, hi) are: sorted by lo, then hi.
+    span = int(hi.max()) + 1
+    codes, inverse = np.unique(lo * span + hi, return_inverse=True)
+    total = np.bincount(inverse.ravel(), weights=length[keep], minlength=len(codes))
+    return codes // span, codes % span, total
 
 
 def _dissolve_faces(parts: Sequence[BaseGeometry], grid_size: float = GRID_SIZE_M) -> BaseGeometry:
@@ -362,36 +524,39 @@ class _MergeSmall:
     def run(self) -> dict[int, list[int]]:
         """Merge; returns the members of every surviving (not dropped) group by its root."""
         adjacency, size, members = self.adjacency, self.size, self.members
+        parent, dropped, min_area, find = self.parent, self.dropped, self.min_area, self.find
         heap = [(self.areas[i], i) for i in self.small]
         heapq.heapify(heap)
+        pop, push = heapq.heappop, heapq.heappush
         while heap:
-            area, root = heapq.heappop(heap)
-            if self.find(root) != root or root in self.dropped or area != size[root]:
-                continue  # stale entry
-            if size[root] >= self.min_area:
+            area, root = pop(heap)
+            # A stale entry: merged into another group, dropped, or grown since pushed.
+            if parent[root] != root or root in dropped or area != size[root]:
+                continue
+            if area >= min_area:
                 continue
             borders: dict[int, float] = {}
             for m in members[root]:
                 for j, length in adjacency[m].items():
-                    rj = self.find(j)
-                    if rj != root and rj not in self.dropped:
+                    rj = j if parent[j] == j else find(j)
+                    if rj != root and rj not in dropped:
                         borders[rj] = borders.get(rj, 0.0) + length
             if not borders:
-                self.dropped.add(root)
+                dropped.add(root)
                 continue
             best = max(borders, key=lambda r: (borders[r], size[r], -r))
             # The larger of the two keeps its key (votes, seen) and absorbs the other.
             big, little = (best, root) if size[best] >= size[root] else (root, best)
-            self.parent[little] = big
+            parent[little] = big
             size[big] += size[little]
             members[big].extend(members[little])
             members[little] = []
-            if size[big] < self.min_area:
-                heapq.heappush(heap, (size[big], big))
+            if size[big] < min_area:
+                push(heap, (size[big], big))
         return {
             root: members[root]
             for root in range(len(self.areas))
-            if self.find(root) == root and root not in self.dropped
+            if self.find(root) == root and root not in dropped
         }
 
 
