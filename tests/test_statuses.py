@@ -26,8 +26,9 @@ WORDS = {
     statuses.STATUS_DUPLICATE,
     statuses.STATUS_NAME_CONFLICT,
 }
-#: ``module: count`` of literals still spelled out (localize is being rewritten; strike an
-#: entry when its module uses the constants). Exact: a new literal fails, so does a fixed one.
+#: ``module: count`` of string constants that spell a status word with another meaning: the
+#: name of a column or a count key, not a status value. Exact: a new literal fails, so does a
+#: removed one.
 KNOWN: dict[str, int] = {
     "demo.py": 1,  # reads the run summary's "used" count
     "localize/layers.py": 2,  # the photos layer's boolean "used" column

@@ -23,10 +23,10 @@ from damagemap.config import LocalizeSettings, Settings
 from damagemap.dem import Dem, Surface
 from damagemap.errors import ConfigError, InputError
 from damagemap.geo import LocalFrame, read_geojson
-from damagemap.ingest import STATUS_IGNORED, load_photos
+from damagemap.ingest import load_photos
 from damagemap.polygons import polygonal, repair
 from damagemap.progress import log
-from damagemap.statuses import GRID_STATUSES, STATUS_USED
+from damagemap.statuses import GRID_STATUSES, STATUS_IGNORED, STATUS_USED
 from damagemap.workdir import WorkDir
 
 #: Name of estimate (c) per detector method (``detections.json`` ``model.method``); a

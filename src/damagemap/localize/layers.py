@@ -32,6 +32,7 @@ from damagemap.localize.inputs import PhotoInput
 from damagemap.localize.votes import Region, dissolve_levels
 from damagemap.polygons import repair
 from damagemap.progress import log
+from damagemap.statuses import STATUS_OK
 from damagemap.workdir import WorkDir
 
 #: Column types of the region layers (used for the schema of an empty layer).
@@ -144,7 +145,7 @@ def point_estimate(photos: Sequence[PhotoInput], frame: LocalFrame) -> PointEsti
     chosen = [
         p
         for p in photos
-        if p.damage and p.ingest_status == "ok" and p.lon is not None and p.lat is not None
+        if p.damage and p.ingest_status == STATUS_OK and p.lon is not None and p.lat is not None
     ]
     props = [
         {
@@ -321,7 +322,7 @@ def photos_layer(
         )
     }
     for p in photos:
-        located = p.lon is not None and p.lat is not None and p.ingest_status == "ok"
+        located = p.lon is not None and p.lat is not None and p.ingest_status == STATUS_OK
         geoms.append(frame.geometry_to_local(Point(p.lon, p.lat)) if located else None)
         cols["image"].append(p.image)
         cols["status"].append(p.ingest_status)

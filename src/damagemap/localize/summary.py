@@ -20,11 +20,12 @@ from shapely.geometry.base import BaseGeometry
 from damagemap.config import LocalizeSettings
 from damagemap.errors import InputError
 from damagemap.geo import read_geojson
-from damagemap.ingest import STATUS_IGNORED, load_photos
+from damagemap.ingest import load_photos
 from damagemap.localize.inputs import LocalizeInputs, PhotoInput, photo_problems
 from damagemap.localize.layers import M2_PER_ACRE, M2_PER_HA, crs_label
 from damagemap.localize.votes import Region, dissolve_votes
 from damagemap.polygons import EMPTY
+from damagemap.statuses import STATUS_IGNORED, STATUS_OK
 from damagemap.workdir import STAGES, WorkDir
 
 #: The stages whose results report.json records (the others only through their counts).
@@ -66,7 +67,7 @@ def localize_summary(
         # Photo files (every ingest status but ignored), as ingest's summary counts them.
         "photos": len(photos),
         "ignored": len(inputs.ignored),
-        "usable": sum(1 for p in photos if p.ingest_status == "ok"),
+        "usable": sum(1 for p in photos if p.ingest_status == STATUS_OK),
         "footprint_status": dict(sorted(_footprint_counts(photos).items())),
         "detected": sum(1 for p in photos if p.is_damage is not None),
         "damage_photos": sum(1 for p in photos if p.damage),
@@ -93,7 +94,7 @@ def _footprint_counts(photos: Sequence[PhotoInput]) -> Counter[str]:
     return Counter(
         p.footprint_status or p.sfm_status or "not_registered"
         for p in photos
-        if p.ingest_status == "ok"
+        if p.ingest_status == STATUS_OK
     )
 
 
