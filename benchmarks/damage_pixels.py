@@ -162,7 +162,7 @@ def segment_runner(
     photo decided by the CAM classifier (``rule`` ``cam``: its probability >= its threshold)
     or by either model (``either``: CAM or the segment model's own decision); the returned
     probability is then 1 / 0 for flooded / not (score() thresholds it at 0.5)."""
-    from damagemap.classify.segment import photo_probability, predict_tta
+    from damagemap.classify.segmenter import photo_probability, predict_tta
 
     settings = DetectSettings()
     size = long_side or meta.input_size

@@ -57,7 +57,7 @@ sys.path.insert(0, str(ROOT / "src"))
 
 from damagemap import cam as camlib  # noqa: E402
 from damagemap.classify.modelfile import load_model  # noqa: E402
-from damagemap.classify.segment import photo_probability  # noqa: E402
+from damagemap.classify.segmenter import photo_probability  # noqa: E402
 from damagemap.classify.train import load_rgb, split_path  # noqa: E402
 from damagemap.config import DetectSettings  # noqa: E402
 from damagemap.detect import (  # noqa: E402

@@ -34,15 +34,9 @@ DOC = ROOT / "docs" / "ARCHITECTURE.md"
 
 # -- known violations (exact; strike an entry when its fix lands) ------------------------------
 #: Import cycles, each as the sorted modules of one strongly connected component.
-KNOWN_CYCLES: set[tuple[str, ...]] = {
-    # Inference (modelfile) loads the segmenter, whose training loop saves model files and
-    # reuses the classifier's training helpers (issue 13: "inference imports the training module").
-    ("classify.modelfile", "classify.segment", "classify.train"),
-}
+KNOWN_CYCLES: set[tuple[str, ...]] = set()
 #: ``importer -> owner.name`` for private names imported from another module.
-KNOWN_PRIVATE: set[str] = {
-    "classify.segment -> classify.backbones._build_features",
-}
+KNOWN_PRIVATE: set[str] = set()
 #: ``importer -> imported`` where the importer sits in a lower layer than what it imports.
 KNOWN_UPWARD: set[str] = set()
 

@@ -225,6 +225,12 @@ def test_no_option_help_repeats_a_default_that_differs_from_the_config() -> None
         ("train", "--lr", "train.lr"),
         ("train", "--time-budget", "train.time_budget_s"),
         ("train", "--device", "train.device"),
+        ("train", "--photo-rule", "train.photo_rule"),
+        ("train", "--lr-schedule", "train.lr_schedule"),
+        ("train", "--label", "data.ladi_label"),
+        ("train", "--scheme", "data.ladi_scheme"),
+        ("train", "--min-flood-fraction", "data.min_flood_fraction"),
+        ("evaluate-classifier", "--scheme", "data.ladi_scheme"),
         ("simulate", "--agl", "simulate.agl_m"),
         ("simulate", "--spacing", "simulate.spacing_m"),
         ("simulate", "--gps-sigma", "simulate.gps_sigma_h_m"),
@@ -281,6 +287,9 @@ def test_train_and_simulate_flags_set_their_fields(monkeypatch, tmp_path: Path) 
     done = _runner().invoke(cli, [*args, "--oblique"])
     assert done.exit_code == 0, done.output
     assert seen["train"] == TrainSettings(vflip=False, rotate90=False)
+    done = _runner().invoke(cli, [*args, "--photo-rule", "recall", "--lr-schedule", "time"])
+    assert done.exit_code == 0, done.output
+    assert seen["train"] == TrainSettings(photo_rule="recall", lr_schedule="time")
     sim = ["simulate", str(tmp_path / "sim")]
     done = _runner().invoke(cli, [*sim, "--agl", "300", "--tilt", "50", "40", "--side", "left"])
     assert done.exit_code == 0, done.output
@@ -369,3 +378,38 @@ def test_quiet_and_verbose_after_the_command(photo_dir: Path, tmp_path: Path) ->
     assert loud.exit_code == 0 and "ingest:" in loud.stdout
     # The verbose log format names the level and the logger.
     assert "INFO damagemap" in loud.stderr or "DEBUG damagemap" in loud.stderr, loud.stderr
+
+
+def test_data_flags_reach_the_dataset_loaders(monkeypatch, tmp_path: Path) -> None:
+    """--min-flood-fraction and --label/--scheme set the ``data`` settings the loaders get;
+    not given, the loaders get LabelledDataSettings' defaults (no default typed in the CLI)."""
+    from damagemap.classify import datasets
+    from damagemap.config import LabelledDataSettings
+
+    seen: list[tuple[object, ...]] = []
+
+    def fake_simulated(root: Path, min_flood_fraction: float) -> None:
+        seen.append((min_flood_fraction,))
+        raise click.exceptions.Exit(0)
+
+    def fake_ladi(responses: Path, images: Path, metadata: Path, label: str, scheme: str) -> None:
+        seen.append((label, scheme))
+        raise click.exceptions.Exit(0)
+
+    monkeypatch.setattr(datasets, "load_simulated", fake_simulated)
+    monkeypatch.setattr(datasets, "load_ladi", fake_ladi)
+    (tmp_path / "sim").mkdir()
+    (tmp_path / "r.tsv").write_text("img_url\tWorkerId\tAnswer\n")
+    out = ["--out", str(tmp_path / "m.safetensors")]
+    sim = ["train", "--simulated", str(tmp_path / "sim"), *out]
+    ladi = ["train", "--ladi-responses", str(tmp_path / "r.tsv"), "--images", str(tmp_path), *out]
+    for args in (sim, [*sim, "--min-flood-fraction", "0.5"], ladi, [*ladi, "--scheme", "C"]):
+        done = _runner().invoke(cli, args)
+        assert done.exit_code == 0, done.output
+    defaults = LabelledDataSettings()
+    assert seen == [
+        (defaults.min_flood_fraction,),
+        (0.5,),
+        (defaults.ladi_label, defaults.ladi_scheme),
+        (defaults.ladi_label, "C"),
+    ]

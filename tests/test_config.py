@@ -131,6 +131,7 @@ GROUPED = {
         "color_jitter",
     },
     "FlightSpec": {"tilt_max_deg", "model"},
+    "LabelledDataSettings": set(),
 }  # fmt: skip
 
 
@@ -141,12 +142,22 @@ def test_command_settings_are_documented_and_validated() -> None:
     import dataclasses
     import typing
 
-    from damagemap.classify import train
+    from damagemap.classify import labels, train
     from damagemap.classify.backbones import BACKBONES
-    from damagemap.config import COMMAND_SETTINGS, FlightSpec, TrainSettings, field_docs
+    from damagemap.config import (
+        COMMAND_SETTINGS,
+        FlightSpec,
+        LabelledDataSettings,
+        TrainSettings,
+        field_docs,
+    )
     from damagemap.simulate import flight
 
-    assert {"train": TrainSettings, "simulate": FlightSpec} == COMMAND_SETTINGS
+    assert {
+        "train": TrainSettings,
+        "data": LabelledDataSettings,
+        "simulate": FlightSpec,
+    } == COMMAND_SETTINGS
     assert train.TrainSettings is TrainSettings and flight.FlightSpec is FlightSpec
     for cls in COMMAND_SETTINGS.values():
         docs = field_docs(cls)
@@ -164,6 +175,14 @@ def test_command_settings_are_documented_and_validated() -> None:
         TrainSettings(backbone="vgg")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="--agl"):
         FlightSpec(agl_m=10.0)
+    with pytest.raises(ConfigError, match="photo_rule must be one of f1"):
+        TrainSettings(photo_rule="auc")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="ladi_scheme must be one of A, B, C"):
+        LabelledDataSettings(ladi_scheme="D")  # type: ignore[arg-type]
+    assert labels.SCHEMES == ("A", "B", "C")
+    assert LabelledDataSettings().ladi_label == labels.DEFAULT_LABEL
+    # photo_rule only re-chooses the calibration; the checkpoint key carries lr_schedule.
+    assert TrainSettings(photo_rule="recall", lr_schedule="time").key() == TrainSettings().key()
     assert FlightSpec(width=300).image_height == 200
 
 

@@ -179,13 +179,13 @@ def test_pixel_table_scores_a_segmenter_on_a_simulated_flight(
 ) -> None:
     import torch
 
-    from damagemap.classify import segment
+    from damagemap.classify import segment, segmenter
     from damagemap.classify.modelfile import save_model
     from damagemap.demo import pixel_table
     from test_segment import seg_meta
 
     torch.manual_seed(0)
-    model = segment.FloodSegmenter("efficientnet_lite0").eval()
+    model = segmenter.FloodSegmenter("efficientnet_lite0").eval()
     with torch.no_grad():  # pixel probabilities spread over (0, 1)
         model.cls_low.bias.fill_(0.0)
         model.cls_low.weight.normal_(0, 2.0)

@@ -13,7 +13,7 @@ from PIL import Image
 
 from damagemap import cam as camlib
 from damagemap import detect
-from damagemap.classify import segment
+from damagemap.classify import segment, segmenter
 from damagemap.classify.datasets import PhotoDataset, Sample
 from damagemap.classify.modelfile import ModelMeta, load_model, save_model
 from damagemap.classify.train import TrainSettings, choose_threads, split_path
@@ -46,7 +46,7 @@ def seg_meta(**kw: object) -> ModelMeta:
 @pytest.fixture(scope="module")
 def seg_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.manual_seed(0)
-    model = segment.FloodSegmenter("efficientnet_lite0").eval()
+    model = segmenter.FloodSegmenter("efficientnet_lite0").eval()
     with torch.no_grad():  # a pixel logit that is positive on part of any photo
         model.cls_low.bias.fill_(0.0)
         model.cls_low.weight.normal_(0, 2.0)
@@ -54,7 +54,7 @@ def seg_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_network_outputs_stride_8_logits_and_full_size_probabilities() -> None:
-    model = segment.FloodSegmenter("efficientnet_lite0").eval()
+    model = segmenter.FloodSegmenter("efficientnet_lite0").eval()
     x = torch.randint(0, 255, (2, 3, 96, 128), dtype=torch.uint8)
     pixel, photo = model(x)
     assert pixel.shape == (2, 1, 12, 16) and photo.shape == (2,)
@@ -65,7 +65,7 @@ def test_network_outputs_stride_8_logits_and_full_size_probabilities() -> None:
 
 def test_segment_model_file_round_trip(seg_model: Path) -> None:
     model, meta = load_model(seg_model)
-    assert isinstance(model, segment.FloodSegmenter)
+    assert isinstance(model, segmenter.FloodSegmenter)
     assert meta.method == "segment" and meta.decoder == "lraspp" and meta.pixel_threshold == 0.5
     data = json.loads(seg_model.with_suffix(".json").read_text())
     assert data["method"] == "segment" and "cam" not in data and data["photo_score"] == "head"
@@ -84,17 +84,17 @@ def test_segment_model_file_round_trip(seg_model: Path) -> None:
 def test_photo_probability_definitions() -> None:
     m = np.zeros((10, 10), np.float32)
     m[0, :5] = 0.9  # 5 % of the photo is very likely flood
-    assert segment.photo_probability(m, 0.3, "head", 0.99) == pytest.approx(0.3)
-    assert segment.photo_probability(m, 0.3, "quantile", 0.99) == pytest.approx(0.9)
-    assert segment.photo_probability(m, 0.3, "quantile", 0.9) == pytest.approx(0.0)
+    assert segmenter.photo_probability(m, 0.3, "head", 0.99) == pytest.approx(0.3)
+    assert segmenter.photo_probability(m, 0.3, "quantile", 0.99) == pytest.approx(0.9)
+    assert segmenter.photo_probability(m, 0.3, "quantile", 0.9) == pytest.approx(0.0)
     # max: head OR enough flood pixels
-    assert segment.photo_probability(m, 0.3, "max", 0.99) == pytest.approx(0.9)
-    assert segment.photo_probability(m, 0.3, "max", 0.9) == pytest.approx(0.3)
+    assert segmenter.photo_probability(m, 0.3, "max", 0.99) == pytest.approx(0.9)
+    assert segmenter.photo_probability(m, 0.3, "max", 0.9) == pytest.approx(0.3)
     # area: min(head, share of pixels >= 0.5 / scale): head AND enough of the photo is water
-    assert segment.photo_probability(m, 0.9, "area", 0.99, 0.1) == pytest.approx(0.5)
-    assert segment.photo_probability(m, 0.3, "area", 0.99, 0.1) == pytest.approx(0.3)
-    assert segment.photo_probability(m, 0.9, "area", 0.99, 0.02) == pytest.approx(0.9)
-    assert segment.photo_probability(np.zeros_like(m), 1.0, "area", 0.99) == 0.0
+    assert segmenter.photo_probability(m, 0.9, "area", 0.99, 0.1) == pytest.approx(0.5)
+    assert segmenter.photo_probability(m, 0.3, "area", 0.99, 0.1) == pytest.approx(0.3)
+    assert segmenter.photo_probability(m, 0.9, "area", 0.99, 0.02) == pytest.approx(0.9)
+    assert segmenter.photo_probability(np.zeros_like(m), 1.0, "area", 0.99) == 0.0
     cal = segment.Calibration("area", 0.99, 0.5, 0.5, {}, 0.05)
     assert cal.probability(m, 0.9) == pytest.approx(0.9)
 
@@ -289,7 +289,7 @@ def test_train_segmenter_writes_a_calibrated_model_and_keeps_renders_split(
     )
     model, meta = load_model(result.model_path)
     assert meta.method == "segment" and 0 < meta.threshold < 1 and 0 < meta.pixel_threshold < 1
-    assert meta.photo_score in segment.PHOTO_SCORES
+    assert meta.photo_score in segmenter.PHOTO_SCORES
     assert {"val_nadir", "val_oblique", "test_nadir", "test_oblique"} <= set(meta.metrics)
     split = json.loads(split_path(result.model_path).read_text())
     # Items in each part: its photos plus 2 views each, never a view of another part's photo.
@@ -419,18 +419,18 @@ def _ramp(images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 def test_tta_maps_passes_back_and_averages_them() -> None:
     x = torch.randint(0, 255, (2, 3, 24, 40), dtype=torch.uint8)
-    assert [segment.tta_passes(t) for t in segment.TTA_MODES] == [
+    assert [segmenter.tta_passes(t) for t in segmenter.TTA_MODES] == [
         [(1.0, False)],
         [(1.0, False), (1.0, True)],
         [(1.0, False), (1.0, True), (1.25, False), (1.25, True)],
     ]
     # A flip-equivariant model: the mirrored pass, mirrored back, is the plain pass exactly.
-    plain, head = segment.predict_tta(_per_pixel, x, "none")
-    flip, flip_head = segment.predict_tta(_per_pixel, x, "flip")
+    plain, head = segmenter.predict_tta(_per_pixel, x, "none")
+    flip, flip_head = segmenter.predict_tta(_per_pixel, x, "flip")
     torch.testing.assert_close(flip, plain, rtol=0, atol=1e-7)
     torch.testing.assert_close(flip_head, head, rtol=0, atol=1e-7)
     # A model that is not: the mean of the pass and the mirrored-back mirrored pass.
-    ramp, ramp_head = segment.predict_tta(_ramp, x, "flip")
+    ramp, ramp_head = segmenter.predict_tta(_ramp, x, "flip")
     torch.testing.assert_close(ramp, torch.full_like(ramp, 0.5), rtol=0, atol=1e-6)
     left = x[..., :20].float().mean(dim=(1, 2, 3)) / 255.0
     right = x[..., 20:].float().mean(dim=(1, 2, 3)) / 255.0
@@ -438,34 +438,34 @@ def test_tta_maps_passes_back_and_averages_them() -> None:
     # A constant photo: every pass (both scales) gives the same map, so does their mean.
     const = torch.full((1, 3, 24, 40), 200, dtype=torch.uint8)
     const[:, 2] = 40
-    p1, _ = segment.predict_tta(_per_pixel, const, "none")
-    p4, _ = segment.predict_tta(_per_pixel, const, "flip+scale")
+    p1, _ = segmenter.predict_tta(_per_pixel, const, "none")
+    p4, _ = segmenter.predict_tta(_per_pixel, const, "flip+scale")
     assert p4.shape == p1.shape == (1, 24, 40)
     torch.testing.assert_close(p4, p1, rtol=0, atol=1e-6)
     with pytest.raises(InputError, match="TTA"):
-        segment.predict_tta(_per_pixel, x, "rotate")
+        segmenter.predict_tta(_per_pixel, x, "rotate")
 
 
 def test_tta_of_a_network_is_the_mean_of_its_augmented_passes() -> None:
     torch.manual_seed(1)
-    model = segment.FloodSegmenter("efficientnet_lite0").eval()
+    model = segmenter.FloodSegmenter("efficientnet_lite0").eval()
     with torch.no_grad():
         model.cls_low.weight.normal_(0, 2.0)
     x = torch.randint(0, 255, (2, 3, 48, 64), dtype=torch.uint8)
     p0, h0 = model.predict(x)
     p1, h1 = model.predict(torch.flip(x, dims=(3,)))
-    got, got_head = segment.predict_tta(model.predict, x, "flip")
+    got, got_head = segmenter.predict_tta(model.predict, x, "flip")
     torch.testing.assert_close(got, (p0 + torch.flip(p1, dims=(2,))) / 2, rtol=0, atol=1e-5)
     torch.testing.assert_close(got_head, (h0 + h1) / 2, rtol=0, atol=1e-5)
     assert (got - p0).abs().max() > 1e-3  # a random network is not mirror-symmetric
-    big = segment._resized(x, (60, 80))
+    big = segmenter._resized(x, (60, 80))
     assert big.dtype == torch.uint8 and big.shape == (2, 3, 60, 80)
     p2, h2 = model.predict(big)
     p3, h3 = model.predict(torch.flip(big, dims=(3,)))
     back = torch.nn.functional.interpolate(
         (p2 + torch.flip(p3, dims=(2,)))[:, None], size=(48, 64), mode="bilinear", antialias=True
     )[:, 0]
-    got4, got4_head = segment.predict_tta(model.predict, x, "flip+scale")
+    got4, got4_head = segmenter.predict_tta(model.predict, x, "flip+scale")
     torch.testing.assert_close(got4, (p0 + torch.flip(p1, dims=(2,)) + back) / 4, rtol=0, atol=1e-5)
     torch.testing.assert_close(got4_head, (h0 + h1 + h2 + h3) / 4, rtol=0, atol=1e-5)
     # predict_items (calibration, cross-validation, benchmarks) computes the same.
@@ -482,7 +482,7 @@ def test_detect_segment_tta_setting_model_default_and_record(
     tmp_path: Path, seg_model: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     used: list[str] = []
-    real = segment.predict_tta
+    real = segmenter.predict_tta
 
     def spy(predict: Any, images: torch.Tensor, tta: str = "none") -> Any:
         used.append(tta)

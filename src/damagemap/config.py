@@ -688,6 +688,16 @@ class TrainSettings:
     #: segment: oblique renders of each training photo shown per epoch (three times as many
     #: for a flooded photo, capped at all of them).
     oblique_views_per_epoch: int = 2
+    #: segment: how validation chooses the photo decision: f1 = best photo F1; recall = the
+    #: most precise rule (head, pixel quantile, or head OR enough flood pixels) at photo
+    #: recall >= 90 %; area = the same over head AND enough water pixels; fixed = head >= 0.5;
+    #: floor = head >= 0.5 AND >= 5 % of pixels >= 0.5 (fixed and floor tune nothing). Not
+    #: part of :meth:`key`: it only changes the calibration after training.
+    photo_rule: Literal["f1", "recall", "area", "fixed", "floor"] = "f1"
+    #: segment: the cosine learning-rate decay runs over the epochs, or over whichever of the
+    #: epochs and ``time_budget_s`` ends first (time). Not part of :meth:`key`: the
+    #: checkpoint's own key records it.
+    lr_schedule: Literal["epochs", "time"] = "epochs"
 
     def __post_init__(self) -> None:
         backbones = typing.get_args(typing.get_type_hints(TrainSettings)["backbone"])
@@ -716,6 +726,10 @@ class TrainSettings:
             self.oblique_views >= 0 and self.oblique_views_per_epoch >= 1,
             "oblique_views must be >= 0, oblique_views_per_epoch >= 1",
         )
+        rules = typing.get_args(typing.get_type_hints(TrainSettings)["photo_rule"])
+        _check(self.photo_rule in rules, f"photo_rule must be one of {', '.join(rules)}")
+        schedules = typing.get_args(typing.get_type_hints(TrainSettings)["lr_schedule"])
+        _check(self.lr_schedule in schedules, f"lr_schedule must be one of {', '.join(schedules)}")
 
     def key(self) -> str:
         """Hash of the settings that change what is trained (resume refuses a mismatch)."""
@@ -727,6 +741,8 @@ class TrainSettings:
             "epochs",
             "patience",
             "cache_images",
+            "photo_rule",
+            "lr_schedule",
         }
         return hash_jsonable({k: v for k, v in dataclasses.asdict(self).items() if k not in skip})
 
@@ -918,7 +934,30 @@ class FlightSpec:
 
 #: Settings sections of the commands that are not stages, by the prefix their command's
 #: setting options use (``train.epochs``, ``simulate.agl_m``).
-COMMAND_SETTINGS: dict[str, type] = {"train": TrainSettings, "simulate": FlightSpec}
+@dataclass
+class LabelledDataSettings:
+    """How ``damagemap train`` and ``evaluate-classifier`` label the photos of their data
+    source (:mod:`damagemap.classify.datasets`)."""
+
+    #: LADI label used as the positive class.
+    ladi_label: str = "damage:flood/water"
+    #: LADI label scheme (paper appendix): A = B > 1, B = B > 2, C = B > 1 and B/w above the
+    #: median.
+    ladi_scheme: Literal["A", "B", "C"] = "A"
+    #: Simulated flights: a photo is positive when this share of its truth mask is flood.
+    min_flood_fraction: float = 0.05
+
+    def __post_init__(self) -> None:
+        schemes = typing.get_args(typing.get_type_hints(LabelledDataSettings)["ladi_scheme"])
+        _check(self.ladi_scheme in schemes, f"ladi_scheme must be one of {', '.join(schemes)}")
+        _check(0.0 <= self.min_flood_fraction <= 1.0, "min_flood_fraction must be in [0, 1]")
+
+
+COMMAND_SETTINGS: dict[str, type] = {
+    "train": TrainSettings,
+    "data": LabelledDataSettings,
+    "simulate": FlightSpec,
+}
 
 
 @dataclass

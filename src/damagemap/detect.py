@@ -645,7 +645,7 @@ def _segment_batch(
     polygons (the same tracing as CAM), masks/ and cam/ overlays (the probability map minus
     the pixel threshold as heat map: red = flood). Appends to ``entries``; returns the
     number of polygons."""
-    from damagemap.classify.segment import photo_probability, predict_tta
+    from damagemap.classify.segmenter import photo_probability, predict_tta
 
     probs, heads = predict_tta(model.predict, x, segment_tta(settings, meta))
     probs_np = probs.float().cpu().numpy()

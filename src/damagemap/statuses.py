@@ -46,3 +46,34 @@ STATUS_TOO_LARGE = "too_large"
 STATUS_TOO_ELONGATED = "too_elongated"
 #: The statuses the evaluation's gamma grid may re-admit (their geometry is kept).
 GRID_STATUSES = (STATUS_USED, STATUS_TOO_LARGE, STATUS_TOO_ELONGATED)
+
+# -- georeference.json ``sfm_status`` of photos that get no footprint (georeference) ------
+#: Fewer than 2 photos to run structure from motion on.
+NOT_ENOUGH_PHOTOS = "not_enough_photos"
+#: All GPS positions lie too close together to fix the model's scale and orientation.
+NO_GPS_BASELINE = "no_gps_baseline"
+#: Not registered, and SIFT found no keypoint (blank, blurred or unreadable photo).
+NO_FEATURES = "no_features"
+#: Not registered, and no verified pair links it to another photo.
+NO_OVERLAP = "no_overlap"
+#: Matched, but the mapper did not register it (also the status before SfM has run).
+NOT_REGISTERED = "not_registered"
+#: Registered, but its model could not be georegistered to GPS.
+NOT_GEOREGISTERED = "not_georegistered"
+#: Registered and aligned, but no image-to-ground homography could be fitted.
+NO_HOMOGRAPHY = "no_homography"
+#: ``images.geojson`` ``georeference_status`` of a photo ingest did not pass (not ``ok``).
+NOT_USABLE = "not_usable"
+#: The photo file is gone since ingest.
+MISSING_FILE = "missing_file"
+SFM_STATUSES = (
+    NOT_ENOUGH_PHOTOS,
+    NO_GPS_BASELINE,
+    NO_FEATURES,
+    NO_OVERLAP,
+    NOT_REGISTERED,
+    NOT_GEOREGISTERED,
+    NO_HOMOGRAPHY,
+    NOT_USABLE,
+    MISSING_FILE,
+)

@@ -191,7 +191,7 @@ class FloodClassifier(nn.Module):
         if backbone not in BACKBONE_INFO:
             raise InputError(f"unknown backbone {backbone!r} (known: {', '.join(BACKBONES)})")
         self.info = BACKBONE_INFO[backbone]
-        self.features: nn.Module = _build_features(backbone)
+        self.features: nn.Module = build_features(backbone)
         self.dropout = nn.Dropout(dropout)
         self.head = nn.Linear(self.info.feature_dim, num_classes)
         nn.init.normal_(self.head.weight, std=0.01)
@@ -244,7 +244,7 @@ class FloodClassifier(nn.Module):
         return blocks
 
 
-def _build_features(backbone: str) -> nn.Module:
+def build_features(backbone: str) -> nn.Module:
     if backbone == "efficientnet_lite0":
         from efficientnet_lite_pytorch import EfficientNet
 

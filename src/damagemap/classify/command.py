@@ -5,7 +5,6 @@ torch is imported inside the command functions so ``damagemap --help`` stays fas
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ _existing_file = click.Path(exists=True, dir_okay=False, path_type=Path)
 
 def data_options(func: Callable[..., Any]) -> Callable[..., Any]:
     """Options that pick one labelled photo source (LADI, class folders, FloodNet, simulated)."""
-    options = [
+    options: list[Callable[[Callable[..., Any]], Callable[..., Any]]] = [
         click.option(
             "--ladi-responses",
             type=_existing_file,
@@ -39,19 +38,8 @@ def data_options(func: Callable[..., Any]) -> Callable[..., Any]:
             type=_existing_dir,
             help="Local copy of the LADI photos (matched by S3 key or file name).",
         ),
-        click.option(
-            "--label",
-            default="damage:flood/water",
-            show_default=True,
-            help="LADI label used as the positive class.",
-        ),
-        click.option(
-            "--scheme",
-            type=click.Choice(["A", "B", "C"]),
-            default="A",
-            show_default=True,
-            help="LADI label scheme (paper appendix): A B>1, B B>2, C B>1 and B/w above the median.",
-        ),
+        setting_option("--label", setting="data.ladi_label"),
+        setting_option("--scheme", setting="data.ladi_scheme"),
         click.option(
             "--folders",
             type=_existing_dir,
@@ -63,13 +51,7 @@ def data_options(func: Callable[..., Any]) -> Callable[..., Any]:
         click.option(
             "--simulated", type=_existing_dir, help="Simulated flight (images/ + truth/masks/)."
         ),
-        click.option(
-            "--min-flood-fraction",
-            type=float,
-            default=0.05,
-            show_default=True,
-            help="Simulated: positive when this share of the truth mask is flood.",
-        ),
+        setting_option("--min-flood-fraction", setting="data.min_flood_fraction"),
     ]
     for option in reversed(options):
         func = option(func)
@@ -77,18 +59,20 @@ def data_options(func: Callable[..., Any]) -> Callable[..., Any]:
 
 
 def load_dataset(
+    ctx: click.Context,
     ladi_responses: Path | None,
     ladi_metadata: Path | None,
     images_root: Path | None,
-    label: str,
-    scheme: str,
     folders: Path | None,
     floodnet: Path | None,
     simulated: Path | None,
-    min_flood_fraction: float,
+    **_: Any,
 ) -> Any:
-    """The one data source the options name (a :class:`PhotoDataset`)."""
+    """The one data source the options name (a :class:`PhotoDataset`), labelled by the
+    ``data`` settings (:class:`damagemap.config.LabelledDataSettings`) the options give."""
     from damagemap.classify import datasets
+
+    data = command_settings(ctx, "data")
 
     given = [
         n
@@ -108,13 +92,15 @@ def load_dataset(
     if ladi_responses:
         if images_root is None:
             raise click.UsageError("--ladi-responses needs --images ROOT (the local LADI photos)")
-        return datasets.load_ladi(ladi_responses, images_root, ladi_metadata, label, scheme)
+        return datasets.load_ladi(
+            ladi_responses, images_root, ladi_metadata, data.ladi_label, data.ladi_scheme
+        )
     if folders:
         return datasets.load_folders(folders)
     if floodnet:
         return datasets.load_floodnet(floodnet)
     assert simulated is not None
-    return datasets.load_simulated(simulated, min_flood_fraction)
+    return datasets.load_simulated(simulated, data.min_flood_fraction)
 
 
 def _fmt(v: Any) -> str:
@@ -162,24 +148,8 @@ def _fmt(v: Any) -> str:
     type=click.Path(file_okay=False, path_type=Path),
     help="Folder for the cached oblique renders (default: oblique-renders/ beside --out).",
 )
-@click.option(
-    "--photo-rule",
-    type=click.Choice(["f1", "recall", "area", "fixed", "floor"]),
-    default="f1",
-    show_default=True,
-    help="segment: how validation chooses the photo decision: best photo F1; recall = the most "
-    "precise rule (head, pixel quantile, or head OR enough flood pixels) at photo recall >= 90 %; "
-    "area = the same over head AND enough water pixels; fixed = head >= 0.5; floor = head >= 0.5 "
-    "AND >= 5 % of pixels >= 0.5 (fixed and floor tune nothing).",
-)
-@click.option(
-    "--lr-schedule",
-    type=click.Choice(["epochs", "time"]),
-    default="epochs",
-    show_default=True,
-    help="segment: cosine decay over the epochs, or over whichever of the epochs and "
-    "--time-budget ends first.",
-)
+@setting_option("--photo-rule", setting="train.photo_rule")
+@setting_option("--lr-schedule", setting="train.lr_schedule")
 @setting_option("--half", setting="train.half", is_flag=True)
 @setting_option("--resume", setting="train.resume", is_flag=True)
 @setting_option("--time-budget", setting="train.time_budget_s")
@@ -199,8 +169,6 @@ def train_command(
     oblique: bool,
     oblique_views: int,
     render_cache: Path | None,
-    photo_rule: str,
-    lr_schedule: str,
     **values: Any,
 ) -> None:
     """Fine-tune a flood classifier or segmenter (seeded 80/10/10 split; metrics written with
@@ -214,7 +182,7 @@ def train_command(
     """
     from damagemap.classify.train import train_classifier
 
-    dataset = load_dataset(**{k: values[k] for k in inspect.signature(load_dataset).parameters})
+    dataset = load_dataset(ctx, **values)
     method = values["method"] or TrainSettings.method
     segment_oblique = method == "segment" and oblique
     # Oblique cam photos have a horizon: no vertical flips or 90-degree turns.
@@ -238,8 +206,6 @@ def train_command(
             settings,
             out_model,
             cache if segment_oblique else None,
-            photo_rule=photo_rule,
-            lr_schedule=lr_schedule,
         )
         _echo_segment(result)
         return
@@ -294,13 +260,19 @@ def _echo_segment(result: Any) -> None:
 @click.option(
     "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
 )
+@click.pass_context
 def evaluate_classifier_command(
-    models: tuple[Path, ...], split_name: str, json_out: Path | None, device: str, **data: Any
+    ctx: click.Context,
+    models: tuple[Path, ...],
+    split_name: str,
+    json_out: Path | None,
+    device: str,
+    **data: Any,
 ) -> None:
     """Score models on their test split: rows = train scheme, columns = test scheme (paper's Table 3)."""
     from damagemap.classify.evaluation import evaluate_models, format_table
 
-    dataset = load_dataset(**data)
+    dataset = load_dataset(ctx, **data)
     table = evaluate_models(list(models), dataset, split_name, device)
     click.echo(format_table(table))
     if json_out is not None:

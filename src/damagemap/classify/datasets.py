@@ -26,6 +26,7 @@ import numpy as np
 from PIL import Image
 
 from damagemap.classify import labels as ladi_labels
+from damagemap.config import LabelledDataSettings
 from damagemap.errors import InputError
 from damagemap.progress import log
 
@@ -195,7 +196,9 @@ def flood_fraction(mask_path: Path) -> float:
     return float((arr > 127).mean())
 
 
-def load_simulated(root: str | Path, min_flood_fraction: float = 0.05) -> PhotoDataset:
+def load_simulated(
+    root: str | Path, min_flood_fraction: float = LabelledDataSettings.min_flood_fraction
+) -> PhotoDataset:
     """A simulated flight: ``images/*.jpg`` with ``truth/masks/STEM.png`` (0/255 flood masks)."""
     root = Path(root)
     images, masks = root / "images", root / "truth" / "masks"
@@ -273,8 +276,8 @@ def load_ladi(
     responses: str | Path,
     images_root: str | Path,
     metadata: str | Path | None = None,
-    label: str = ladi_labels.DEFAULT_LABEL,
-    scheme: str = "A",
+    label: str = LabelledDataSettings.ladi_label,
+    scheme: str = LabelledDataSettings.ladi_scheme,
 ) -> PhotoDataset:
     """LADI photos labelled for ``label`` under ``scheme``; every scheme's label is kept too.
 

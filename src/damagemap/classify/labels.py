@@ -20,14 +20,19 @@ from __future__ import annotations
 import ast
 import csv
 import statistics
+import typing
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
+from damagemap.config import LabelledDataSettings
 from damagemap.errors import InputError
 
-SCHEMES = ("A", "B", "C")
-DEFAULT_LABEL = "damage:flood/water"
+#: The label schemes and the default positive label (one source: config.py).
+SCHEMES: tuple[str, ...] = typing.get_args(
+    typing.get_type_hints(LabelledDataSettings)["ladi_scheme"]
+)
+DEFAULT_LABEL = LabelledDataSettings.ladi_label
 
 
 @dataclass

@@ -62,7 +62,7 @@ class ModelMeta:
     #: segment: decoder name (see :mod:`damagemap.classify.segment`).
     decoder: str = ""
     #: segment: the test-time augmentation the thresholds were chosen with and ``detect``
-    #: uses by default (:data:`damagemap.classify.segment.TTA_MODES`).
+    #: uses by default (:data:`damagemap.classify.segmenter.TTA_MODES`).
     tta: str = "none"
 
     def to_json(self) -> dict[str, Any]:
@@ -180,7 +180,7 @@ class ModelMeta:
         decoder = data.get("decoder", "")
         photo_score = data.get("photo_score", "head")
         if method == "segment":
-            from damagemap.classify.segment import PHOTO_SCORES
+            from damagemap.classify.segmenter import PHOTO_SCORES
 
             if photo_score not in PHOTO_SCORES:
                 raise bad(
@@ -188,11 +188,11 @@ class ModelMeta:
                 )
             if len(classes) != 2:
                 raise bad("classes", "a segment model has exactly 2 classes")
-            from damagemap.classify.segment import DECODERS
+            from damagemap.classify.segmenter import DECODERS
 
             if decoder not in DECODERS:
                 raise bad("decoder", f"must be one of {', '.join(DECODERS)}, got {decoder!r}")
-            from damagemap.classify.segment import TTA_MODES
+            from damagemap.classify.segmenter import TTA_MODES
 
             if data.get("tta", "none") not in TTA_MODES:
                 raise bad("tta", f"must be one of {', '.join(TTA_MODES)}, got {data.get('tta')!r}")
@@ -262,7 +262,7 @@ def load_meta(path: str | Path) -> ModelMeta:
 
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[Any, ModelMeta]:
     """(network in eval mode, metadata) from a model file: a :class:`FloodClassifier` for
-    method ``cam``, a :class:`~damagemap.classify.segment.FloodSegmenter` for ``segment``.
+    method ``cam``, a :class:`~damagemap.classify.segmenter.FloodSegmenter` for ``segment``.
 
     The weights must match the description exactly (names and shapes) and be finite.
     """
@@ -277,7 +277,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> tuple[An
     meta = load_meta(path)
     model: Any
     if meta.method == "segment":
-        from damagemap.classify.segment import FloodSegmenter
+        from damagemap.classify.segmenter import FloodSegmenter
 
         model = FloodSegmenter(meta.backbone, decoder=meta.decoder)
     else:

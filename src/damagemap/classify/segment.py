@@ -40,6 +40,7 @@ import dataclasses
 import math
 import random
 import time
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,21 +50,23 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from damagemap.classify.backbones import BACKBONE_INFO, _build_features, build_model
+from damagemap.classify.segmenter import (
+    AREA_PIXEL_PROBABILITY,
+    FLOOR_AREA,
+    FloodSegmenter,
+    build_segmenter,
+    photo_probability,
+    predict_tta,
+    tta_passes,
+)
+from damagemap.config import TrainSettings
 from damagemap.errors import InputError
 from damagemap.progress import log, track
 
-DECODERS = ("lraspp",)
-PHOTO_SCORES = ("head", "quantile", "max", "area")
 #: Candidate quantiles for ``photo_score = quantile`` (chosen on validation).
 QUANTILES = (0.9, 0.95, 0.98, 0.99, 0.995)
-#: ``photo_score = area``: a pixel counts as water for the photo's share at this probability.
-AREA_PIXEL_PROBABILITY = 0.5
 #: Candidate ``photo_area`` scales of the ``area`` rule (chosen on validation).
 AREA_SCALES = (0.02, 0.05, 0.1, 0.2)
-#: The ``floor`` rule: ``area`` score with this scale at threshold 0.5, i.e. head >= 0.5 AND
-#: at least 5 % of the photo's pixels >= 0.5 (nothing tuned).
-FLOOR_AREA = 0.1
 PIXEL_THRESHOLDS = tuple(round(0.05 + 0.05 * i, 2) for i in range(19))  # 0.05 .. 0.95
 #: The pixel threshold is the most precise one whose pooled validation recall is at least
 #: this (the targets ask for precision at a recall >= 60 %; 70 % leaves a margin).
@@ -73,213 +76,13 @@ MIN_PIXEL_RECALL = 0.7
 #: recall is at least :data:`MIN_PHOTO_RECALL`; ties -> the lowest threshold), ``area``
 #: (``recall`` over the head and the ``area`` scores), ``fixed`` (head >= 0.5, nothing
 #: tuned) or ``floor`` (``area`` at :data:`FLOOR_AREA` and 0.5, nothing tuned).
-PHOTO_RULES = ("f1", "recall", "area", "fixed", "floor")
+PHOTO_RULES: tuple[str, ...] = typing.get_args(typing.get_type_hints(TrainSettings)["photo_rule"])
 MIN_PHOTO_RECALL = 0.9
 #: Learning-rate schedules of :func:`train_segmenter`: cosine decay over the epochs, or over
 #: whichever of the epochs and the time budget runs out first.
-LR_SCHEDULES = ("epochs", "time")
-#: Test-time augmentations (:func:`predict_tta`; ``detect.segment_tta``, a model file's
-#: ``tta``): one pass, the mean of the photo and its left-right mirror, or that mirror pair at
-#: the inference size and at :data:`TTA_SCALE` times it (4 passes).
-TTA_MODES = ("none", "flip", "flip+scale")
-#: ``flip+scale``: the second inference scale (320 -> 400 px long side).
-TTA_SCALE = 1.25
-
-
-def _conv_bn_relu(cin: int, cout: int, k: int = 1) -> nn.Sequential:
-    return nn.Sequential(
-        nn.Conv2d(cin, cout, k, padding=k // 2, bias=False),
-        nn.BatchNorm2d(cout),
-        nn.ReLU(inplace=True),
-    )
-
-
-class FloodSegmenter(nn.Module):
-    """Backbone taps at strides 8/16/32 -> LR-ASPP pixel logit (stride 8) + photo logit."""
-
-    mean: torch.Tensor
-    std: torch.Tensor
-
-    def __init__(self, backbone: str, decoder: str = "lraspp", channels: int = 128) -> None:
-        super().__init__()
-        if backbone not in BACKBONE_INFO:
-            raise InputError(f"unknown backbone {backbone!r}")
-        if decoder not in DECODERS:
-            raise InputError(f"unknown decoder {decoder!r} (known: {', '.join(DECODERS)})")
-        self.backbone_name = backbone
-        self.info = BACKBONE_INFO[backbone]
-        self.features: nn.Module = _build_features(backbone)
-        self._tap_index = self._find_taps()
-        c8, c16, c32 = self._tap_channels
-        self.high = _conv_bn_relu(c32, channels)
-        self.gate = nn.Conv2d(c32, channels, 1)
-        self.mid = _conv_bn_relu(c16, channels)
-        self.fuse = _conv_bn_relu(channels, channels, 3)
-        self.cls_high = nn.Conv2d(channels, 1, 1)
-        self.cls_low = nn.Conv2d(c8, 1, 1)
-        self.dropout = nn.Dropout(0.2)
-        self.photo = nn.Linear(c32, 1)
-        nn.init.zeros_(self.photo.bias)
-        nn.init.normal_(self.photo.weight, std=0.01)
-        self.register_buffer(
-            "mean", torch.tensor(self.info.mean).view(1, 3, 1, 1), persistent=False
-        )
-        self.register_buffer("std", torch.tensor(self.info.std).view(1, 3, 1, 1), persistent=False)
-
-    # -- backbone taps -------------------------------------------------------------------
-
-    def _stages(self) -> list[tuple[nn.Module, float]]:
-        """(module, drop-connect rate) in order; each maps the previous output to the next."""
-        f: Any = self.features
-        if self.backbone_name == "efficientnet_lite0":
-            net = f.net
-            rate = float(net._global_params.drop_connect_rate or 0.0)
-            n = len(net._blocks)
-            stem = nn.Sequential(net._conv_stem, net._bn0, net._swish)
-            stages: list[tuple[nn.Module, float]] = [(stem, 0.0)]
-            stages += [(b, rate * i / n) for i, b in enumerate(net._blocks)]
-            head = nn.Sequential(net._conv_head, net._bn1, net._swish)
-            stages.append((head, 0.0))
-            return stages
-        return [(f.stem, 0.0), (f.layer1, 0.0), (f.layer2, 0.0), (f.layer3, 0.0), (f.layer4, 0.0)]
-
-    def _find_taps(self) -> tuple[int, int, int]:
-        """Indices of the last stage at strides 8, 16 and 32 (found on a dummy input)."""
-        x = torch.zeros(1, 3, 64, 64)
-        last: dict[int, int] = {}
-        chans: dict[int, int] = {}
-        was = self.features.training
-        self.features.eval()
-        with torch.no_grad():
-            for i, (stage, _) in enumerate(self._stages()):
-                x = self._run(stage, x, 0.0)
-                stride = 64 // x.shape[-1]
-                last[stride], chans[stride] = i, int(x.shape[1])
-        self.features.train(was)
-        if not {8, 16, 32} <= set(last):
-            raise InputError(f"backbone {self.backbone_name} has no stride 8/16/32 outputs")
-        self._tap_channels = (chans[8], chans[16], chans[32])
-        return last[8], last[16], last[32]
-
-    @staticmethod
-    def _run(stage: nn.Module, x: torch.Tensor, rate: float) -> torch.Tensor:
-        if rate and stage.training:
-            out: torch.Tensor = stage(x, drop_connect_rate=rate)
-        else:
-            out = stage(x)
-        return out
-
-    def taps(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        i8, i16, i32 = self._tap_index
-        outs: dict[int, torch.Tensor] = {}
-        for i, (stage, rate) in enumerate(self._stages()):
-            x = self._run(stage, x, rate)
-            if i in (i8, i16, i32):
-                outs[i] = x
-            if i == i32:
-                break
-        return outs[i8], outs[i16], outs[i32]
-
-    # -- forward -------------------------------------------------------------------------
-
-    def normalize(self, images: torch.Tensor) -> torch.Tensor:
-        if images.dtype == torch.uint8:
-            images = images.float().div_(255.0)
-        return (images - self.mean) / self.std
-
-    def forward(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(pixel logits (N, 1, H/8, W/8), photo logits (N,)) of raw RGB images."""
-        f8, f16, f32 = self.taps(self.normalize(images))
-        gate = torch.sigmoid(self.gate(f32.mean(dim=(2, 3), keepdim=True)))
-        y = self.high(f32) * gate
-        y = F.interpolate(y, size=f16.shape[-2:], mode="bilinear", align_corners=False)
-        y = self.fuse(y + self.mid(f16))
-        y = F.interpolate(
-            self.cls_high(y), size=f8.shape[-2:], mode="bilinear", align_corners=False
-        )
-        pixel = y + self.cls_low(f8)
-        photo = self.photo(self.dropout(f32.mean(dim=(2, 3)))).squeeze(1)
-        return pixel, photo
-
-    @torch.no_grad()
-    def predict(self, images: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(pixel probabilities (N, H, W) at the input size, photo-head probabilities (N,))."""
-        pixel, photo = self(images)
-        up = F.interpolate(pixel, size=images.shape[-2:], mode="bilinear", align_corners=False)
-        return torch.sigmoid(up[:, 0].float()), torch.sigmoid(photo.float())
-
-
-def _resized(images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
-    """A batch resampled (bilinear) to ``size`` = (H, W), in its own dtype (uint8 rounded)."""
-    out = F.interpolate(images.float(), size=size, mode="bilinear", align_corners=False)
-    if images.dtype == torch.uint8:
-        out = out.round_().clamp_(0, 255).to(torch.uint8)
-    return out
-
-
-def tta_passes(tta: str) -> list[tuple[float, bool]]:
-    """The (scale, mirrored) passes of a test-time augmentation (:data:`TTA_MODES`)."""
-    if tta not in TTA_MODES:
-        raise InputError(f"segment TTA must be one of {', '.join(TTA_MODES)}, got {tta!r}")
-    scales = [1.0] + ([TTA_SCALE] if tta == "flip+scale" else [])
-    return [(s, m) for s in scales for m in ((False,) if tta == "none" else (False, True))]
-
-
-def predict_tta(
-    predict: Any, images: torch.Tensor, tta: str = "none"
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(pixel probabilities (N, H, W) at the input size, photo-head probabilities (N,)) of
-    ``predict`` (a segmenter's :meth:`FloodSegmenter.predict`, or a stand-in with its
-    contract) under test-time augmentation ``tta``: the MEAN of the passes' probabilities,
-    each mapped back to the input pixels (a mirrored pass mirrored back, a rescaled pass
-    resized back bilinearly). ``none`` is one plain pass. The mirror pair of a scale runs as
-    one batch of 2N."""
-    passes = tta_passes(tta)
-    if len(passes) == 1:
-        probs, heads = predict(images)
-        return probs.float(), heads.float()
-    n, h, w = images.shape[0], images.shape[-2], images.shape[-1]
-    prob_sum = torch.zeros((n, h, w), dtype=torch.float32)
-    head_sum = torch.zeros(n, dtype=torch.float32)
-    for scale in sorted({s for s, _ in passes}):
-        x = images if scale == 1.0 else _resized(images, (round(h * scale), round(w * scale)))
-        probs, heads = predict(torch.cat([x, torch.flip(x, dims=(3,))]))
-        probs, heads = probs.float().cpu(), heads.float().cpu()
-        pair = probs[:n] + torch.flip(probs[n:], dims=(2,))
-        if pair.shape[-2:] != (h, w):
-            pair = F.interpolate(
-                pair[:, None], size=(h, w), mode="bilinear", align_corners=False, antialias=True
-            )[:, 0]
-        prob_sum += pair
-        head_sum += heads[:n] + heads[n:]
-    return prob_sum / len(passes), head_sum / len(passes)
-
-
-def photo_probability(
-    prob_map: np.ndarray, head_prob: float, score: str, quantile: float, area: float = FLOOR_AREA
-) -> float:
-    """A photo's probability of flood damage (see the module docstring): the photo head's
-    sigmoid (``head``), the ``quantile`` quantile of the pixel probabilities (``quantile``),
-    the larger of the two (``max``: the photo is flooded when the head says so OR when at
-    least ``1 - quantile`` of its pixels are at least that likely flood), or
-    ``min(head, share / area)`` (``area``: the head says so AND enough of the photo is water;
-    ``share`` = fraction of pixels >= :data:`AREA_PIXEL_PROBABILITY`)."""
-    if score == "head":
-        return float(head_prob)
-    if score == "area":
-        share = float((prob_map >= AREA_PIXEL_PROBABILITY).mean())
-        return min(float(head_prob), min(1.0, share / area))
-    q = float(np.quantile(prob_map, quantile))
-    return max(float(head_prob), q) if score == "max" else q
-
-
-def build_segmenter(backbone: str, pretrained: str = "imagenet") -> FloodSegmenter:
-    """A segmenter whose backbone carries ImageNet (or no, or a file's) weights."""
-    model = FloodSegmenter(backbone)
-    if pretrained != "none":
-        donor = build_model(backbone, pretrained)
-        model.features.load_state_dict(donor.features.state_dict())
-    return model
+LR_SCHEDULES: tuple[str, ...] = typing.get_args(typing.get_type_hints(TrainSettings)["lr_schedule"])
+#: The training settings' defaults (one source: :class:`damagemap.config.TrainSettings`).
+_TRAIN_DEFAULTS = TrainSettings()
 
 
 def _initial_segmenter(backbone: str, pretrained: str) -> FloodSegmenter:
@@ -592,7 +395,7 @@ def item_stats(items: list[SegItem], preds: list[tuple[np.ndarray, float]]) -> l
 def calibrate(
     items: list[SegItem],
     preds: list[tuple[np.ndarray, float]],
-    photo_rule: str = "f1",
+    photo_rule: str = _TRAIN_DEFAULTS.photo_rule,
     min_photo_recall: float = MIN_PHOTO_RECALL,
 ) -> Calibration:
     """Choose the photo score, decision threshold and pixel threshold on validation items.
@@ -610,7 +413,9 @@ def calibrate(
 
 
 def calibrate_stats(
-    stats: list[ItemStats], photo_rule: str = "f1", min_photo_recall: float = MIN_PHOTO_RECALL
+    stats: list[ItemStats],
+    photo_rule: str = _TRAIN_DEFAULTS.photo_rule,
+    min_photo_recall: float = MIN_PHOTO_RECALL,
 ) -> Calibration:
     """:func:`calibrate` on precomputed :func:`item_stats`."""
     if photo_rule not in PHOTO_RULES:
@@ -778,7 +583,7 @@ def recalibrate(
     dataset: Any,
     render_root: str | Path | None = None,
     render_settings: Any = None,
-    photo_rule: str = "f1",
+    photo_rule: str = _TRAIN_DEFAULTS.photo_rule,
     score_test: bool = True,
     tta: str | None = None,
 ) -> dict[str, Any]:
@@ -887,17 +692,18 @@ def train_segmenter(
     out_model_path: str | Path,
     render_root: str | Path | None = None,
     render_settings: Any = None,
-    photo_rule: str = "f1",
-    lr_schedule: str = "epochs",
+    photo_rule: str | None = None,
+    lr_schedule: str | None = None,
 ) -> Any:
     """Train a :class:`FloodSegmenter` on ``dataset`` (+ oblique renders of its training
     photos when ``render_root`` is given) and write the model file; returns a TrainResult.
 
     ``settings.pretrained`` may also name a segment model file: training then starts from
-    all of its weights (backbone and heads). ``photo_rule`` is :func:`calibrate`'s.
-    ``lr_schedule``: ``epochs`` = cosine decay over ``settings.epochs``; ``time`` = over
-    whichever of the epochs and ``settings.time_budget_s`` runs out first (so a run the
-    budget stops still ends at a low learning rate). A checkpoint ``NAME.ckpt.pt`` is written
+    all of its weights (backbone and heads). ``photo_rule`` (:func:`calibrate`'s) and
+    ``lr_schedule`` (``epochs`` = cosine decay over ``settings.epochs``; ``time`` = over
+    whichever of the epochs and ``settings.time_budget_s`` runs out first, so a run the
+    budget stops still ends at a low learning rate) default to the settings' own and, given,
+    replace them. A checkpoint ``NAME.ckpt.pt`` is written
     after every epoch; ``settings.resume`` continues from it when the settings and split
     match (it is kept when the time budget stopped training, removed otherwise)."""
     from damagemap.classify.datasets import split_dataset
@@ -914,12 +720,15 @@ def train_segmenter(
     )
     from damagemap.workdir import write_json_atomic
 
+    photo_rule = settings.photo_rule if photo_rule is None else photo_rule
+    lr_schedule = settings.lr_schedule if lr_schedule is None else lr_schedule
     if photo_rule not in PHOTO_RULES:
         raise InputError(f"photo_rule must be one of {', '.join(PHOTO_RULES)}, got {photo_rule!r}")
     if lr_schedule not in LR_SCHEDULES:
         raise InputError(
             f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {lr_schedule!r}"
         )
+    settings = dataclasses.replace(settings, photo_rule=photo_rule, lr_schedule=lr_schedule)
     started = time.perf_counter()
     out_model_path = Path(out_model_path)
     if out_model_path.suffix != ".safetensors":

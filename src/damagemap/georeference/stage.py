@@ -42,22 +42,22 @@ from damagemap.georeference.sfm import MapperError, SfmResult, run_sfm, sfm_key,
 from damagemap.georeference.tiles import Tile, centrality, partition
 from damagemap.ingest import STATUS_IGNORED, PhotoRecord, load_photos
 from damagemap.progress import log, track
+from damagemap.statuses import (
+    MISSING_FILE,
+    NO_FEATURES,
+    NO_GPS_BASELINE,
+    NO_HOMOGRAPHY,
+    NO_OVERLAP,
+    NOT_ENOUGH_PHOTOS,
+    NOT_GEOREGISTERED,
+    NOT_REGISTERED,
+    NOT_USABLE,
+)
 from damagemap.workdir import WorkDir, atomic_path
 
 #: A model counts as level on the DEM below this residual tilt (degrees): the DEM levelling
 #: rounds stop (a convergence tolerance, far below what the footprints can show).
 DEM_TIE_LEVEL_DEG = 1e-3
-
-# Statuses of photos that get no footprint (georeference.json / images.geojson).
-NOT_ENOUGH_PHOTOS = "not_enough_photos"
-NO_GPS_BASELINE = "no_gps_baseline"
-NO_FEATURES = "no_features"
-NO_OVERLAP = "no_overlap"
-NOT_REGISTERED = "not_registered"
-NOT_GEOREGISTERED = "not_georegistered"
-NO_HOMOGRAPHY = "no_homography"
-NOT_USABLE = "not_usable"
-MISSING_FILE = "missing_file"
 
 
 @dataclass

@@ -32,6 +32,9 @@ POINT_SPREAD = 1e-9
 PARALLEL_NORM = 1e-12
 #: GPS positions spread less than this (metres) fix no scale, however small the GPS sigma.
 MIN_GPS_SPREAD_M = 1.0
+#: ... nor an RMS spread under this many GPS sigmas (a guard for direct callers: the stage's
+#: ``has_baseline`` already refuses an extent under one sigma before SfM runs).
+MIN_GPS_SPREAD_SIGMAS = 0.5
 
 
 @dataclass
@@ -277,7 +280,10 @@ def georegister(
         raise RegistrationError("fewer than 2 registered photos with GPS")
     spread_gps = float(np.sqrt(((gps - gps.mean(axis=0)) ** 2).sum(axis=1).mean()))
     spread_cam = float(np.sqrt(((cameras - cameras.mean(axis=0)) ** 2).sum(axis=1).mean()))
-    if spread_gps < max(MIN_GPS_SPREAD_M, 0.5 * gps_sigma_m) or spread_cam <= POINT_SPREAD:
+    if (
+        spread_gps < max(MIN_GPS_SPREAD_M, MIN_GPS_SPREAD_SIGMAS * gps_sigma_m)
+        or spread_cam <= POINT_SPREAD
+    ):
         raise RegistrationError(
             f"GPS positions span only {spread_gps:.1f} m (all photos at about one position): "
             "scale and orientation cannot be fixed"

@@ -25,7 +25,7 @@ from damagemap.localize.inputs import LocalizeInputs, PhotoInput, photo_problems
 from damagemap.localize.layers import M2_PER_ACRE, M2_PER_HA, crs_label
 from damagemap.localize.votes import Region, dissolve_votes
 from damagemap.polygons import EMPTY
-from damagemap.statuses import STATUS_IGNORED, STATUS_OK
+from damagemap.statuses import NOT_REGISTERED, STATUS_IGNORED, STATUS_OK
 from damagemap.workdir import STAGES, WorkDir
 
 #: The stages whose results report.json records (the others only through their counts).
@@ -92,7 +92,7 @@ def localize_summary(
 
 def _footprint_counts(photos: Sequence[PhotoInput]) -> Counter[str]:
     return Counter(
-        p.footprint_status or p.sfm_status or "not_registered"
+        p.footprint_status or p.sfm_status or NOT_REGISTERED
         for p in photos
         if p.ingest_status == STATUS_OK
     )
