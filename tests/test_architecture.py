@@ -5,6 +5,8 @@
 (b) No import cycle between damagemap modules.
 (c) No module imports a private (``_name``) of another module.
 (d) No import from a higher layer into a lower one (layers: the doc's layer table).
+(e) No function longer than :data:`MAX_FUNCTION_LINES` (the simulator's painter excepted): a
+    stage's public function reads as a page of named steps.
 
 Imports are read with ``ast`` from the source, function-level ones included, and so are
 ``importlib.import_module("damagemap.x")`` names (in a module that calls ``import_module``,
@@ -39,6 +41,13 @@ KNOWN_CYCLES: set[tuple[str, ...]] = set()
 KNOWN_PRIVATE: set[str] = set()
 #: ``importer -> imported`` where the importer sits in a lower layer than what it imports.
 KNOWN_UPWARD: set[str] = set()
+#: Longest function (``def`` to its last line, docstring included) a module may hold.
+MAX_FUNCTION_LINES = 80
+#: ``module.function`` allowed to be longer: the simulator's painter (one pass over the
+#: ground's layers; its steps share a dozen rasters) and what is still being split.
+KNOWN_LONG: set[str] = {
+    "simulate.ground._paint",
+}
 
 
 def assert_exactly_known(found: set[Any], known: set[Any], name: str, what: str) -> None:
@@ -399,3 +408,42 @@ def test_checks_find_each_kind_of_violation_in_a_small_package(tmp_path: Path) -
     assert cycles == [("loop_a", "loop_b")]  # through a function-level import
     assert private_imports(pkg) == {"high -> low.base._SECRET"}
     assert upward_imports(pkg, layers) == {"low.twin -> high"}
+
+
+# -- (e) short functions -----------------------------------------------------------------------------
+
+
+def long_functions(package: Path = PACKAGE, limit: int = MAX_FUNCTION_LINES) -> set[str]:
+    """``module.function`` (``module.Class.method``, ``module.outer.inner``) of every function
+    over ``limit`` lines."""
+    found: set[str] = set()
+
+    def visit(node: ast.AST, prefix: str) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef | ast.ClassDef):
+                name = f"{prefix}.{child.name}"
+                length = (child.end_lineno or child.lineno) - child.lineno + 1
+                if not isinstance(child, ast.ClassDef) and length > limit:
+                    found.add(name)
+                visit(child, name)
+            else:
+                visit(child, prefix)
+
+    for module, path in modules(package).items():
+        visit(ast.parse(path.read_text(encoding="utf-8"), str(path)), module)
+    return found
+
+
+def test_no_function_over_the_limit() -> None:
+    assert_exactly_known(long_functions(), KNOWN_LONG, "KNOWN_LONG", "functions too long")
+
+
+def test_length_check_sees_methods_and_nested_functions(tmp_path: Path) -> None:
+    five = "\n".join(f"    x{i} = {i}" for i in range(5))
+    seven = "\n".join(f"        x{i} = {i}" for i in range(7))
+    (tmp_path / "mod.py").write_text(
+        f"def short():\n{five}\n\n"  # 6 lines: at the limit, not over it
+        f"class C:\n    def long(self):\n{seven}\n\n"
+        f"def outer():\n    def inner():\n{seven}\n    return inner\n"
+    )
+    assert long_functions(tmp_path, limit=6) == {"mod.C.long", "mod.outer", "mod.outer.inner"}

@@ -342,7 +342,7 @@ def test_detect_cli_refuses_a_broken_model_with_one_line(tmp_path: Path, model_p
 
 @pytest.fixture(scope="module")
 def seg_model_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from damagemap.classify.segment import FloodSegmenter
+    from damagemap.classify.segmenter import FloodSegmenter
 
     torch.manual_seed(0)
     model = FloodSegmenter("efficientnet_lite0").eval()

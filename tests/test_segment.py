@@ -488,7 +488,7 @@ def test_detect_segment_tta_setting_model_default_and_record(
         used.append(tta)
         return real(predict, images, tta)
 
-    monkeypatch.setattr(segment, "predict_tta", spy)
+    monkeypatch.setattr(segmenter, "predict_tta", spy)
     common: dict[str, Any] = dict(
         model=str(seg_model), min_polygon_area_fraction=0.0, write_overlays=False
     )

@@ -256,6 +256,16 @@ class GeoreferenceSettings:
     registration: Literal["upright", "plain"] = "upright"
 
     def __post_init__(self) -> None:
+        self._check_sfm()
+        self._check_tiles()
+        self._check_registration()
+        self._check_footprints()
+        self._check_gps_and_modes()
+        self._check_pairs_and_view_range()
+        self._check_later_additions()
+
+    def _check_sfm(self) -> None:
+        """SIFT features, pair selection and the mapper's bundle adjustment."""
         _check(self.sift_max_image_size >= 200, "georeference.sift_max_image_size must be >= 200")
         _check(self.min_model_size >= 2, "georeference.min_model_size must be >= 2")
         _check(self.sift_first_octave in (-1, 0, 1), "georeference.sift_first_octave: -1, 0 or 1")
@@ -272,9 +282,15 @@ class GeoreferenceSettings:
             "georeference.mapper_ba_max_iterations must be -1 or >= 1",
         )
         _check(self.mapper_ba_max_refinements >= 1, "georeference.mapper_ba_max_refinements >= 1")
+
+    def _check_tiles(self) -> None:
+        """Tiling of large flights."""
         _check(self.tile_min_photos >= 0, "georeference.tile_min_photos must be >= 0")
         _check(self.tile_size >= 4, "georeference.tile_size must be >= 4")
         _check(0.0 <= self.tile_overlap < 1.0, "georeference.tile_overlap must be in [0, 1)")
+
+    def _check_registration(self) -> None:
+        """The registration method, the up-vector and the ground plane."""
         _check(
             self.registration in ("upright", "plain"), "georeference.registration: upright|plain"
         )
@@ -285,6 +301,9 @@ class GeoreferenceSettings:
         _check(
             self.plane_ransac_threshold_m > 0, "georeference.plane_ransac_threshold_m must be > 0"
         )
+
+    def _check_footprints(self) -> None:
+        """Per-photo homographies, horizon clipping and the footprint filters."""
         _check(self.min_correspondences >= 4, "georeference.min_correspondences must be >= 4")
         _check(
             0 < self.clip_min_depression_deg < 90,
@@ -297,11 +316,17 @@ class GeoreferenceSettings:
         _check(self.max_footprint_area_km2 > 0, "georeference.max_footprint_area_km2 must be > 0")
         _check(self.max_footprint_aspect >= 1, "georeference.max_footprint_aspect must be >= 1")
         _check(self.homography_ransac_px > 0, "georeference.homography_ransac_px must be > 0")
+
+    def _check_gps_and_modes(self) -> None:
+        """GPS noise, the mapper and horizon choices, the collinearity test."""
         _check(self.gps_sigma_horizontal_m > 0, "georeference.gps_sigma_horizontal_m must be > 0")
         _check(self.gps_sigma_vertical_m > 0, "georeference.gps_sigma_vertical_m must be > 0")
         _check(self.mapper in ("incremental", "global"), "georeference.mapper: incremental|global")
         _check(self.horizon in ("drop", "clip"), "georeference.horizon must be drop or clip")
         _check(0 < self.collinearity_ratio < 1, "georeference.collinearity_ratio must be in (0, 1)")
+
+    def _check_pairs_and_view_range(self) -> None:
+        """Pair verification, the view range, GPS blunder rounds and flight heights."""
         _check(self.pair_min_inliers >= 1, "georeference.pair_min_inliers must be >= 1")
         _check(self.view_range_max_factor >= 1, "georeference.view_range_max_factor must be >= 1")
         _check(
@@ -315,6 +340,10 @@ class GeoreferenceSettings:
         _check(self.gps_outlier_rounds >= 0, "georeference.gps_outlier_rounds must be >= 0")
         _check(self.assumed_height_m > 0, "georeference.assumed_height_m must be > 0")
         _check(self.min_height_m > 0, "georeference.min_height_m must be > 0")
+
+    def _check_later_additions(self) -> None:
+        """Settings added later: mapper initialisation, RANSAC and solver limits,
+        the assumed view geometry, tile model share and DEM levelling rounds."""
         _check(
             self.mapper_init_min_inliers >= 1 and self.mapper_init_min_inliers_few >= 1,
             "georeference.mapper_init_min_inliers(_few) must be >= 1",

@@ -40,11 +40,16 @@ from __future__ import annotations
 import dataclasses
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 
 from damagemap.errors import InputError
+
+if TYPE_CHECKING:
+    from damagemap.config import Settings
+    from damagemap.pipeline import StageResult
+    from damagemap.workdir import WorkDir
 
 #: The survey that is mapped: 24 oblique photos of 1200 x 800 px (SfM dominates the time).
 SURVEY = {"seed": 7, "images": 24, "width": 1200, "lat": 30.45, "lon": -91.19, "heading_deg": 75.0}
@@ -514,38 +519,24 @@ def _minutes(seconds: float) -> str:
     return f"{int(seconds // 60)} min {seconds % 60:.0f} s"
 
 
-def run_demo(
-    out: Path,
-    train_budget_s: float = DEMO_TRAIN_CAP_S,
-    epochs: int = 10,
-    force: bool = False,
-    base_model: str = "imagenet",
-    method: str = "segment",
-) -> dict[str, Any]:
-    """Simulate, fine-tune, run, evaluate; returns the summary that ``demo`` prints."""
+def _clear_parts(layout: DemoLayout) -> None:
+    """``--force``: remove the flights, the models and the run (so all are made afresh)."""
     import shutil
 
-    from damagemap import pipeline
-    from damagemap.config import Settings
-    from damagemap.progress import log
-    from damagemap.report import load_outputs, run_summary
-    from damagemap.workdir import WorkDir, write_json_atomic
+    for part in (
+        layout.training,
+        layout.training_2,
+        layout.calibration,
+        layout.survey,
+        layout.model.parent,
+        layout.run,
+    ):
+        shutil.rmtree(part, ignore_errors=True)
 
-    start = time.perf_counter()
-    layout = DemoLayout(out)
-    if force and out.exists():
-        for part in (
-            layout.training,
-            layout.training_2,
-            layout.calibration,
-            layout.survey,
-            layout.model.parent,
-            layout.run,
-        ):
-            shutil.rmtree(part, ignore_errors=True)
-    out.mkdir(parents=True, exist_ok=True)
-    timings: dict[str, float] = {}
 
+def _simulate_flights(layout: DemoLayout, method: str) -> dict[str, dict[str, Any]]:
+    """Simulate (or reuse) the training and survey flights, and with ``segment`` the second
+    training flight and the calibration flight."""
     sims = {
         "training": _simulate(layout.training, TRAINING, "training"),
         "survey": _simulate(layout.survey, SURVEY, "survey"),
@@ -553,8 +544,19 @@ def run_demo(
     if method == "segment":
         sims["training_2"] = _simulate(layout.training_2, TRAINING_2, "second training")
         sims["calibration"] = _simulate(layout.calibration, CALIBRATION, "calibration")
-    timings["simulate"] = sum(float(sim["seconds"]) for sim in sims.values())
+    return sims
 
+
+def _train_models(
+    layout: DemoLayout,
+    train_budget_s: float,
+    epochs: int,
+    base_model: str,
+    method: str,
+    timings: dict[str, float],
+) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """Fine-tune the CAM classifier and with ``segment`` train the segmenter (their times
+    go to ``timings``); returns their training summaries."""
     t = time.perf_counter()
     training = _train(layout, train_budget_s, epochs, base_model)
     timings["train"] = round(time.perf_counter() - t, 1)
@@ -563,27 +565,54 @@ def run_demo(
         t = time.perf_counter()
         segmenter = _train_segment(layout, train_budget_s)
         timings["train_segment"] = round(time.perf_counter() - t, 1)
+    return training, segmenter
+
+
+def _survey_settings(model: Path, extra: dict[str, Any] | None = None) -> Settings:
+    """The demo's settings for mapping the survey with ``model`` (``extra``: more overrides)."""
+    from damagemap.config import Settings
 
     # 4096 SIFT features instead of 8192: on these 1200 px photos the georeference is as
     # accurate (camera error median 1.4 vs 1.9 m, footprint IoU 0.99 both) and SfM takes
     # about a third less time.
-    settings = Settings.load(
+    return Settings.load(
         overrides={
-            "detect.model": str(layout.model),
+            "detect.model": str(model),
+            **(extra or {}),
             "georeference.sift_max_num_features": DEMO_SIFT_FEATURES,
             "detect.num_threads": DEMO_THREADS,
         }
     )
-    work = WorkDir(layout.run)
-    log.info("demo: running the pipeline on the survey photos ...")
-    t = time.perf_counter()
-    results = pipeline.run_all(
+
+
+def _run_survey(work: WorkDir, layout: DemoLayout, settings: Settings) -> list[StageResult]:
+    """``damagemap run`` on the survey photos, evaluated against the survey's truth."""
+    from damagemap import pipeline
+
+    return pipeline.run_all(
         work,
         layout.survey / "images",
         settings,
         reference=layout.survey / "truth" / "flood.geojson",
         boundary=layout.survey / "truth" / "boundary.geojson",
     )
+
+
+def _map_survey(
+    layout: DemoLayout, method: str, timings: dict[str, float]
+) -> tuple[WorkDir, dict[str, Any] | None, dict[str, Any] | None]:
+    """Run the pipeline on the survey with the CAM classifier; with ``segment`` keep its
+    metrics, calibrate the segmenter and rerun with it. Returns the run folder (WorkDir),
+    the CAM metrics and the pixel threshold choice (both None unless ``segment``)."""
+    from damagemap.progress import log
+    from damagemap.report import load_outputs, run_summary
+    from damagemap.workdir import WorkDir
+
+    settings = _survey_settings(layout.model)
+    work = WorkDir(layout.run)
+    log.info("demo: running the pipeline on the survey photos ...")
+    t = time.perf_counter()
+    results = _run_survey(work, layout, settings)
     timings["run"] = round(time.perf_counter() - t, 1)
     for r in results:
         timings[f"run.{r.stage}"] = round(r.seconds, 1)
@@ -594,32 +623,51 @@ def run_demo(
         # only detect and the stages after it rerun (the georeference is cached).
         cam_metrics = (run_summary(load_outputs(work)).get("metrics") or {}).get("cam")
         pixel_choice = _calibrate_segmenter(layout)
-        settings = Settings.load(
-            overrides={
-                "detect.model": str(layout.segment_model),
-                "detect.pixel_threshold": pixel_choice["pixel_threshold"],
-                "georeference.sift_max_num_features": DEMO_SIFT_FEATURES,
-                "detect.num_threads": DEMO_THREADS,
-            }
+        settings = _survey_settings(
+            layout.segment_model, {"detect.pixel_threshold": pixel_choice["pixel_threshold"]}
         )
         t = time.perf_counter()
-        results = pipeline.run_all(
-            work,
-            layout.survey / "images",
-            settings,
-            reference=layout.survey / "truth" / "flood.geojson",
-            boundary=layout.survey / "truth" / "boundary.geojson",
-        )
+        _run_survey(work, layout, settings)
         timings["run_segment"] = round(time.perf_counter() - t, 1)
+    return work, cam_metrics, pixel_choice
 
-    outputs = load_outputs(work)
-    summary = run_summary(outputs)
-    # Why an estimate has no precision (e.g. no GPS point inside the boundary), as evaluate says.
-    reasons = {
+
+def _evaluation_reasons(outputs: Any) -> dict[str, str]:
+    """Why an estimate has no precision (e.g. no GPS point inside the boundary), as evaluate
+    says."""
+    return {
         key: str(value["reason"])
         for key, value in (outputs.evaluation or {}).items()
         if key in ("gps", "footprints", "cam") and isinstance(value, dict) and value.get("reason")
     }
+
+
+def run_demo(
+    out: Path,
+    train_budget_s: float = DEMO_TRAIN_CAP_S,
+    epochs: int = 10,
+    force: bool = False,
+    base_model: str = "imagenet",
+    method: str = "segment",
+) -> dict[str, Any]:
+    """Simulate, fine-tune, run, evaluate; returns the summary that ``demo`` prints."""
+    from damagemap.report import load_outputs, run_summary
+    from damagemap.workdir import write_json_atomic
+
+    start = time.perf_counter()
+    layout = DemoLayout(out)
+    if force and out.exists():
+        _clear_parts(layout)
+    out.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    sims = _simulate_flights(layout, method)
+    timings["simulate"] = sum(float(sim["seconds"]) for sim in sims.values())
+    training, segmenter = _train_models(layout, train_budget_s, epochs, base_model, method, timings)
+    work, cam_metrics, pixel_choice = _map_survey(layout, method, timings)
+
+    outputs = load_outputs(work)
+    summary = run_summary(outputs)
+    reasons = _evaluation_reasons(outputs)
     georef_error = georeference_error(layout.run, layout.survey)
     total = round(time.perf_counter() - start, 1)
     result = {

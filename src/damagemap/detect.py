@@ -391,27 +391,48 @@ def inference_groups(sizes: list[tuple[int, int]], long_side: int, batch_size: i
     return counts
 
 
-def detect(
-    work: WorkDir, images_dir: Path, settings: DetectSettings, part: DetectPart | None = None
-) -> dict[str, Any]:
-    """Classify every usable photo, trace CAM polygons of the damaged ones, write the outputs.
+#: One photo to detect: its record, its path and its stored (full-resolution) width, height.
+_Job = tuple[PhotoRecord, Path, int, int]
 
-    With ``part`` (a cluster task): only its photos, with its model when given; their
-    ``masks/`` and ``cam/`` files are written and ``{"document": ...}`` (their part of
-    ``detections.json``) is returned for :func:`write_detections` to merge.
-    """
-    import torch
 
-    from damagemap.classify.modelfile import load_model
-    from damagemap.classify.train import choose_threads, load_rgb, resolve_device
+@dataclass
+class _Inference:
+    """How detect runs: the model, the engine and arithmetic it runs with, the thresholds
+    and the size photos are scaled to."""
 
-    images_dir = Path(images_dir)
+    model_path: Path
+    meta: Any
+    #: The torch module, or its :class:`OnnxNetwork` stand-in.
+    net: Any
+    device: torch.device
+    runtime: str
+    precision: str
+    channels_last: bool
+    threads: int
+    threshold: float
+    pixel_threshold: float
+    long_side: int
+
+
+def _select_photos(work: WorkDir, part: DetectPart | None) -> list[PhotoRecord]:
+    """The photos to classify (of ``part`` when given), in run order."""
     # Classifying needs no position: photos without GPS are detected too.
     photos = classifiable_photos(work)
     _check_unique_stems(photos)
     if part is not None:
         wanted = set(part.images)
         photos = [p for p in photos if p.image in wanted]
+    return photos
+
+
+def _prepare_inference(settings: DetectSettings, part: DetectPart | None) -> _Inference:
+    """Threads, device, the model (``part``'s when it has one), the engine it runs on, its
+    thresholds; raises InputError when the model's method is not ``detect.method``."""
+    import torch
+
+    from damagemap.classify.modelfile import load_model
+    from damagemap.classify.train import choose_threads, resolve_device
+
     # Float reductions (so probabilities in their last bits) depend on the thread count:
     # it is recorded in detections.json; set detect.num_threads for reproducible runs.
     threads = choose_threads(settings.num_threads)
@@ -439,10 +460,25 @@ def detect(
     pixel_threshold = (
         meta.pixel_threshold if settings.pixel_threshold is None else settings.pixel_threshold
     )
-    long_side = detect_long_side(settings, meta)
+    return _Inference(
+        model_path=model_path,
+        meta=meta,
+        net=net,
+        device=device,
+        runtime=runtime,
+        precision=precision,
+        channels_last=channels_last,
+        threads=threads,
+        threshold=threshold,
+        pixel_threshold=pixel_threshold,
+        long_side=detect_long_side(settings, meta),
+    )
 
-    # Full-resolution sizes first (cheap header reads), then batches of equal inference size.
-    jobs: list[tuple[PhotoRecord, Path, int, int]] = []
+
+def _size_jobs(work: WorkDir, images_dir: Path, photos: list[PhotoRecord]) -> list[_Job]:
+    """Every photo with its full-resolution size (cheap header reads); a size that differs
+    from ``images.geojson``'s is warned about and the file's is used."""
+    jobs: list[_Job] = []
     for p in photos:
         path = images_dir / p.image
         if not path.is_file():
@@ -458,69 +494,114 @@ def detect(
                 h,
             )
         jobs.append((p, path, w, h))
-    batches: list[list[tuple[PhotoRecord, Path, int, int]]] = []
-    for count in inference_groups([(j[2], j[3]) for j in jobs], long_side, settings.batch_size):
+    return jobs
+
+
+def _batches(jobs: list[_Job], long_side: int, batch_size: int) -> list[list[_Job]]:
+    """The jobs in inference batches of equal inference size (:func:`inference_groups`)."""
+    batches: list[list[_Job]] = []
+    for count in inference_groups([(j[2], j[3]) for j in jobs], long_side, batch_size):
         start = sum(len(b) for b in batches)
         batches.append(jobs[start : start + count])
+    return batches
 
+
+def _load_batch(batch: list[_Job], size: tuple[int, int], long_side: int) -> list[torch.Tensor]:
+    """The batch's photos as uint8 (3, H, W) tensors, all resampled to ``size`` (W, H)."""
+    import torch
+
+    from damagemap.classify.train import load_rgb
+
+    imgs = []
+    for _, path, _, _ in batch:
+        img = load_rgb(path, long_side)
+        if (img.shape[2], img.shape[1]) != size:
+            img = (
+                torch.nn.functional.interpolate(
+                    img[None].float(),
+                    size=(size[1], size[0]),
+                    mode="bilinear",
+                    align_corners=False,
+                )[0]
+                .round()
+                .clamp(0, 255)
+                .to(torch.uint8)
+            )
+        imgs.append(img)
+    return imgs
+
+
+def _cam_batch(
+    work: WorkDir,
+    inf: _Inference,
+    x: Any,
+    imgs: list[Any],
+    batch: list[_Job],
+    settings: DetectSettings,
+    entries: list[dict[str, Any]],
+) -> int:
+    """The CAM method on one batch: photo probability and CAM score map -> polygons, masks/
+    and cam/ overlays. Appends to ``entries``; returns the number of polygons."""
+    # Stride, scales, flip and refinement per detect.cam_* (defaults: the paper's CAM).
+    scores = camlib.cam_score_maps(inf.net, x, settings, inf.meta.positive_index)
+    n = 0
+    for i, (rec, _path, w, h) in enumerate(batch):
+        cam = scores[i].score_map
+        prob = scores[i].probability
+        if not math.isfinite(prob):
+            raise InputError(f"{rec.image}: the model returned a non-finite probability")
+        is_damage = prob >= inf.threshold
+        entry = _trace_and_write(
+            work,
+            rec.image,
+            imgs[i],
+            (w, h),
+            cam,
+            settings.cam_threshold,
+            prob,
+            is_damage,
+            settings,
+        )
+        n += len(entry["polygons"])
+        entries.append(
+            {
+                **entry,
+                # Extra, informative fields (not part of the contract): the CAM grid
+                # size and the logit difference the CAM decomposes.
+                "cam_grid": list(scores[i].grid),
+                "logit": round(scores[i].logit, 6),
+            }
+        )
+    return n
+
+
+def _run_batches(
+    work: WorkDir, batches: list[list[_Job]], settings: DetectSettings, inf: _Inference
+) -> tuple[list[dict[str, Any]], int]:
+    """Every batch through the network and the tracing (with progress): the
+    ``detections.json`` entries in run order and the number of polygons."""
     entries: list[dict[str, Any]] = []
     n_polygons = 0
-    with inference_context(precision, device):
+    with inference_context(inf.precision, inf.device):
         for batch in track(batches, "detect", total=len(batches), unit="batch"):
-            size = _inference_size(batch[0][2], batch[0][3], long_side)
-            imgs = []
-            for _, path, _, _ in batch:
-                img = load_rgb(path, long_side)
-                if (img.shape[2], img.shape[1]) != size:
-                    img = (
-                        torch.nn.functional.interpolate(
-                            img[None].float(),
-                            size=(size[1], size[0]),
-                            mode="bilinear",
-                            align_corners=False,
-                        )[0]
-                        .round()
-                        .clamp(0, 255)
-                        .to(torch.uint8)
-                    )
-                imgs.append(img)
-            x = inference_batch(imgs, device, channels_last)
-            if meta.method == "segment":
+            size = _inference_size(batch[0][2], batch[0][3], inf.long_side)
+            imgs = _load_batch(batch, size, inf.long_side)
+            x = inference_batch(imgs, inf.device, inf.channels_last)
+            if inf.meta.method == "segment":
                 n_polygons += _segment_batch(
-                    work, net, meta, x, imgs, batch, settings, threshold, pixel_threshold, entries
-                )
-                continue
-            # Stride, scales, flip and refinement per detect.cam_* (defaults: the paper's CAM).
-            scores = camlib.cam_score_maps(net, x, settings, meta.positive_index)
-            for i, (rec, _path, w, h) in enumerate(batch):
-                cam = scores[i].score_map
-                prob = scores[i].probability
-                if not math.isfinite(prob):
-                    raise InputError(f"{rec.image}: the model returned a non-finite probability")
-                is_damage = prob >= threshold
-                entry = _trace_and_write(
-                    work,
-                    rec.image,
-                    imgs[i],
-                    (w, h),
-                    cam,
-                    settings.cam_threshold,
-                    prob,
-                    is_damage,
-                    settings,
-                )
-                n_polygons += len(entry["polygons"])
-                entries.append(
-                    {
-                        **entry,
-                        # Extra, informative fields (not part of the contract): the CAM grid
-                        # size and the logit difference the CAM decomposes.
-                        "cam_grid": list(scores[i].grid),
-                        "logit": round(scores[i].logit, 6),
-                    }
-                )
-    export_error = net.failed if isinstance(net, OnnxNetwork) else None
-    model_info = {
+                    work, inf.net, inf.meta, x, imgs, batch, settings, inf.threshold,
+                    inf.pixel_threshold, entries,
+                )  # fmt: skip
+            else:
+                n_polygons += _cam_batch(work, inf, x, imgs, batch, settings, entries)
+    return entries, n_polygons
+
+
+def _model_info(settings: DetectSettings, inf: _Inference) -> dict[str, Any]:
+    """``detections.json``'s ``model``: the model file, its thresholds and how it ran."""
+    meta, model_path = inf.meta, inf.model_path
+    export_error = inf.net.failed if isinstance(inf.net, OnnxNetwork) else None
+    return {
         "name": model_path.name,
         "path": str(model_path),
         "sha256": file_digest(model_path),
@@ -528,7 +609,7 @@ def detect(
         "backbone": meta.backbone,
         "classes": meta.classes,
         "positive_class": meta.classes[meta.positive_index],
-        "threshold": threshold,
+        "threshold": inf.threshold,
         "cam_threshold": settings.cam_threshold,
         "cam": {
             "output_stride": settings.cam_output_stride,
@@ -538,7 +619,7 @@ def detect(
         },
         **(
             {
-                "pixel_threshold": pixel_threshold,
+                "pixel_threshold": inf.pixel_threshold,
                 "photo_score": meta.photo_score,
                 "photo_quantile": meta.photo_quantile,
                 "photo_area": meta.photo_area,
@@ -548,19 +629,37 @@ def detect(
             if meta.method == "segment"
             else {}
         ),
-        "long_side": long_side,
-        "device": str(device),
+        "long_side": inf.long_side,
+        "device": str(inf.device),
         # How the network ran: the engine (detect.runtime resolved for this machine), its
         # arithmetic ("fp32" or torch's "bf16" autocast) and torch's memory layout.
-        "runtime": runtime_version("torch" if export_error else runtime),
+        "runtime": runtime_version("torch" if export_error else inf.runtime),
         # runtime auto: why the ONNX export failed and torch ran instead (else absent).
         **({"onnx_export_error": export_error} if export_error else {}),
-        "precision": precision,
-        "channels_last": channels_last,
-        "num_threads": threads,
+        "precision": inf.precision,
+        "channels_last": inf.channels_last,
+        "num_threads": inf.threads,
         "version": meta.version,
         "training_data": meta.training.get("data", {}).get("kind"),
     }
+
+
+def detect(
+    work: WorkDir, images_dir: Path, settings: DetectSettings, part: DetectPart | None = None
+) -> dict[str, Any]:
+    """Classify every usable photo, trace CAM polygons of the damaged ones, write the outputs.
+
+    With ``part`` (a cluster task): only its photos, with its model when given; their
+    ``masks/`` and ``cam/`` files are written and ``{"document": ...}`` (their part of
+    ``detections.json``) is returned for :func:`write_detections` to merge.
+    """
+    images_dir = Path(images_dir)
+    photos = _select_photos(work, part)
+    inf = _prepare_inference(settings, part)
+    jobs = _size_jobs(work, images_dir, photos)
+    batches = _batches(jobs, inf.long_side, settings.batch_size)
+    entries, n_polygons = _run_batches(work, batches, settings, inf)
+    model_info = _model_info(settings, inf)
     document = {"model": model_info, "pixel_convention": PIXEL_CONVENTION, "images": entries}
     if part is not None:
         return {"document": document, "polygons": n_polygons}

@@ -285,6 +285,157 @@ def _is_within(path: str, folder: str) -> bool:
     return path == folder or path.startswith(folder.rstrip(os.sep) + os.sep)
 
 
+@dataclass
+class _FolderScan:
+    """The state of one :func:`scan_folder`: the entries found so far and the real paths
+    of the folders already scanned (each real folder is scanned once)."""
+
+    root: Path
+    root_real: str
+    exts: set[str]
+    recursive: bool
+    #: Real path of the run's output folder when given (left out of the scan).
+    excluded: str | None
+    #: Real path of every folder scanned or queued -> its listed name (``"."`` the root).
+    visited: dict[str, str]
+    entries: list[FolderEntry]
+
+    def walk(
+        self, folder: Path, prefix: str, folder_real: str, pending: list[tuple[Path, str, str]]
+    ) -> None:
+        """List one folder; its sub-folders to scan go to ``pending`` (no recursion, so
+        no depth limit)."""
+        children = self._list(folder, prefix)
+        if children is None:
+            return
+        for child in children:
+            self._child(child, folder, prefix, folder_real, pending)
+
+    def _list(self, folder: Path, prefix: str) -> list[os.DirEntry[str]] | None:
+        """The folder's entries by name; None (the folder listed ``unreadable``) when it
+        cannot be listed. The photo folder itself (``prefix`` empty) raises InputError."""
+        try:
+            with os.scandir(folder) as it:
+                return sorted(it, key=lambda e: e.name)
+        except OSError as exc:
+            if not prefix:
+                raise InputError(
+                    f"cannot list the photo folder {self.root}: {exc.strerror or exc}"
+                ) from None
+            self.entries.append(
+                FolderEntry(
+                    prefix,
+                    folder,
+                    STATUS_UNREADABLE,
+                    f"cannot list folder: {exc.strerror or exc}",
+                )
+            )
+            return None
+
+    def _child(
+        self,
+        child: os.DirEntry[str],
+        folder: Path,
+        prefix: str,
+        folder_real: str,
+        pending: list[tuple[Path, str, str]],
+    ) -> None:
+        """List one entry of ``folder`` (a sub-folder to scan goes to ``pending``)."""
+        name = child.name
+        path = folder / name
+        rel = prefix + _printable(name)
+        hidden = name.startswith(".")
+        try:
+            is_link = child.is_symlink()
+            st = os.stat(path)
+        except OSError as exc:
+            if not hidden:
+                self.entries.append(
+                    FolderEntry(rel, path, STATUS_UNREADABLE, _stat_problem(path, exc))
+                )
+            return
+        if stat.S_ISDIR(st.st_mode):
+            if not hidden:
+                self._subfolder(name, path, rel, folder_real, is_link, st, pending)
+            return
+        if (
+            is_link
+            and self.excluded is not None
+            and _is_within(os.path.realpath(path), self.excluded)
+        ):
+            return
+        if stat.S_ISREG(st.st_mode):
+            self._file(name, path, rel, hidden, st)
+            return
+        if hidden:
+            return
+        what = next((w for test, w in _FILE_TYPES if test(st.st_mode)), "not a regular file")
+        reason = f"not a regular file: {what}; not opened"
+        self.entries.append(FolderEntry(rel, path, STATUS_UNREADABLE, reason, st))
+
+    def _subfolder(
+        self,
+        name: str,
+        path: Path,
+        rel: str,
+        folder_real: str,
+        is_link: bool,
+        st: os.stat_result,
+        pending: list[tuple[Path, str, str]],
+    ) -> None:
+        """A (not hidden) sub-folder: queued in ``pending``, or listed with why not."""
+        # Only a link can change the real path (realpath costs a call per level).
+        real = os.path.realpath(path) if is_link else os.path.join(folder_real, name)
+        if self.excluded is not None and _is_within(real, self.excluded):
+            return  # The run's own output folder.
+        if not self.recursive:
+            reason = "sub-folder not searched (ingest.recursive = false)"
+            self.entries.append(FolderEntry(rel + "/", path, STATUS_IGNORED, reason, st))
+        elif real in self.visited:
+            reason = (
+                f"symbolic link to a folder already scanned ({self.visited[real]}): "
+                "not followed twice"
+            )
+            self.entries.append(FolderEntry(rel + "/", path, STATUS_IGNORED, reason, st))
+        elif is_link and _is_within(self.root_real, real):
+            reason = "symbolic link to a folder that contains the photo folder (a loop)"
+            self.entries.append(FolderEntry(rel + "/", path, STATUS_IGNORED, reason, st))
+        elif (problem := name_problem(name)) is not None:
+            reason = f"folder {problem}: rename the folder"
+            self.entries.append(FolderEntry(rel + "/", path, STATUS_UNREADABLE, reason, st))
+        else:
+            self.visited[real] = rel + "/"
+            pending.append((path, rel + "/", real))
+
+    def _file(self, name: str, path: Path, rel: str, hidden: bool, st: os.stat_result) -> None:
+        """A regular file: a photo, or listed ``ignored``/``unreadable`` with why (a hidden
+        file without a photo extension is left out)."""
+        suffix = os.path.splitext(name)[1].lower()
+        if hidden:
+            if suffix in self.exts:
+                reason = "hidden file (name starts with '.'): not read; rename it if it is a photo"
+                self.entries.append(FolderEntry(rel, path, STATUS_IGNORED, reason, st))
+            return
+        if suffix not in self.exts:
+            reason = f"not a photo ({suffix or 'no extension'}; see ingest.extensions)"
+            self.entries.append(FolderEntry(rel, path, STATUS_IGNORED, reason, st))
+        elif (problem := name_problem(name)) is not None:
+            reason = f"file {problem}: rename the file"
+            self.entries.append(FolderEntry(rel, path, STATUS_UNREADABLE, reason, st))
+        else:
+            self.entries.append(FolderEntry(rel, path, _KIND_PHOTO, None, st))
+
+
+def _stat_problem(path: Path, exc: OSError) -> str:
+    """Why an entry that ``os.stat`` refused is unreadable."""
+    if exc.errno == errno.ENOENT and os.path.islink(path):
+        target = _printable(os.readlink(path))
+        return f"broken symbolic link (to {target})"
+    if exc.errno == errno.ELOOP:
+        return "symbolic link loop"
+    return f"cannot read: {exc.strerror or exc}"
+
+
 def scan_folder(
     images_dir: Path, extensions: list[str], recursive: bool = True, exclude: Path | None = None
 ) -> list[FolderEntry]:
@@ -312,108 +463,13 @@ def scan_folder(
         # COLMAP, OpenCV and GDAL get the folder's path as UTF-8 text.
         raise InputError(f"the photo folder's path {_printable(root_real)!r}: {problem}; rename it")
     excluded = os.path.realpath(exclude) if exclude is not None else None
-    visited: dict[str, str] = {root_real: "."}
-    entries: list[FolderEntry] = []
-
-    def walk(
-        folder: Path, prefix: str, folder_real: str, pending: list[tuple[Path, str, str]]
-    ) -> None:
-        """List one folder; its sub-folders to scan go to ``pending`` (no recursion, so
-        no depth limit)."""
-        try:
-            with os.scandir(folder) as it:
-                children = sorted(it, key=lambda e: e.name)
-        except OSError as exc:
-            if not prefix:
-                raise InputError(
-                    f"cannot list the photo folder {root}: {exc.strerror or exc}"
-                ) from None
-            entries.append(
-                FolderEntry(
-                    prefix,
-                    folder,
-                    STATUS_UNREADABLE,
-                    f"cannot list folder: {exc.strerror or exc}",
-                )
-            )
-            return
-        for child in children:
-            name = child.name
-            path = folder / name
-            rel = prefix + _printable(name)
-            hidden = name.startswith(".")
-            try:
-                is_link = child.is_symlink()
-                st: os.stat_result | None = os.stat(path)
-            except OSError as exc:
-                if hidden:
-                    continue
-                if exc.errno == errno.ENOENT and os.path.islink(path):
-                    target = _printable(os.readlink(path))
-                    reason = f"broken symbolic link (to {target})"
-                elif exc.errno == errno.ELOOP:
-                    reason = "symbolic link loop"
-                else:
-                    reason = f"cannot read: {exc.strerror or exc}"
-                entries.append(FolderEntry(rel, path, STATUS_UNREADABLE, reason))
-                continue
-            assert st is not None
-            if stat.S_ISDIR(st.st_mode):
-                if hidden:
-                    continue
-                # Only a link can change the real path (realpath costs a call per level).
-                real = os.path.realpath(path) if is_link else os.path.join(folder_real, name)
-                if excluded is not None and _is_within(real, excluded):
-                    continue  # The run's own output folder.
-                if not recursive:
-                    reason = "sub-folder not searched (ingest.recursive = false)"
-                    entries.append(FolderEntry(rel + "/", path, STATUS_IGNORED, reason, st))
-                elif real in visited:
-                    reason = (
-                        f"symbolic link to a folder already scanned ({visited[real]}): "
-                        "not followed twice"
-                    )
-                    entries.append(FolderEntry(rel + "/", path, STATUS_IGNORED, reason, st))
-                elif is_link and _is_within(root_real, real):
-                    reason = "symbolic link to a folder that contains the photo folder (a loop)"
-                    entries.append(FolderEntry(rel + "/", path, STATUS_IGNORED, reason, st))
-                elif (problem := name_problem(name)) is not None:
-                    reason = f"folder {problem}: rename the folder"
-                    entries.append(FolderEntry(rel + "/", path, STATUS_UNREADABLE, reason, st))
-                else:
-                    visited[real] = rel + "/"
-                    pending.append((path, rel + "/", real))
-                continue
-            if is_link and excluded is not None and _is_within(os.path.realpath(path), excluded):
-                continue
-            suffix = os.path.splitext(name)[1].lower()
-            if stat.S_ISREG(st.st_mode):
-                if hidden:
-                    if suffix in exts:
-                        reason = "hidden file (name starts with '.'): not read; rename it if it is a photo"
-                        entries.append(FolderEntry(rel, path, STATUS_IGNORED, reason, st))
-                    continue
-                if suffix not in exts:
-                    reason = f"not a photo ({suffix or 'no extension'}; see ingest.extensions)"
-                    entries.append(FolderEntry(rel, path, STATUS_IGNORED, reason, st))
-                elif (problem := name_problem(name)) is not None:
-                    reason = f"file {problem}: rename the file"
-                    entries.append(FolderEntry(rel, path, STATUS_UNREADABLE, reason, st))
-                else:
-                    entries.append(FolderEntry(rel, path, _KIND_PHOTO, None, st))
-                continue
-            if hidden:
-                continue
-            what = next((w for test, w in _FILE_TYPES if test(st.st_mode)), "not a regular file")
-            reason = f"not a regular file: {what}; not opened"
-            entries.append(FolderEntry(rel, path, STATUS_UNREADABLE, reason, st))
-
+    scan = _FolderScan(root, root_real, exts, recursive, excluded, {root_real: "."}, [])
     stack: list[tuple[Path, str, str]] = [(root, "", root_real)]
     while stack:
         pending: list[tuple[Path, str, str]] = []
-        walk(*stack.pop(), pending)
+        scan.walk(*stack.pop(), pending)
         stack.extend(reversed(pending))
-    return sorted(entries, key=lambda e: e.rel)
+    return sorted(scan.entries, key=lambda e: e.rel)
 
 
 def find_photos(
@@ -953,6 +1009,122 @@ def _flag_name_conflicts(records: list[PhotoRecord]) -> None:
         owners.update(dict.fromkeys(outputs, record.image))
 
 
+def _check_listed(entries: list[FolderEntry], images_dir: Path, settings: IngestSettings) -> None:
+    """No photo files at all (only ignored entries, or none) is an InputError."""
+    listed = [e for e in entries if e.kind != STATUS_IGNORED]
+    if not listed:
+        where = "" if settings.recursive else " (sub-folders not searched)"
+        others = f"; {len(entries)} other file(s) ignored" if entries else ""
+        raise InputError(
+            f"no photos ({', '.join(settings.extensions)}) found in {images_dir}{where}{others}"
+        )
+
+
+def _read_entries(
+    entries: list[FolderEntry], settings: IngestSettings
+) -> list[tuple[PhotoRecord, _Gps]]:
+    """Read every photo (with progress); the other entries become records as listed."""
+    photos = [e for e in entries if e.kind == _KIND_PHOTO]
+    readings: list[tuple[PhotoRecord, _Gps]] = []
+    progress = iter(track(photos, desc="ingest", total=len(photos)))
+    for entry in entries:
+        if entry.kind == _KIND_PHOTO:
+            readings.append(_read_photo(entry.path, entry.rel, settings))
+            next(progress, None)
+        else:
+            # Listed, never opened: not a photo, or not something that can be read safely.
+            record = PhotoRecord(image=entry.rel, status=entry.kind, reason=entry.reason)
+            if entry.st is not None and stat.S_ISREG(entry.st.st_mode):
+                record.file_size = entry.st.st_size
+            readings.append((record, _Gps()))
+    next(progress, None)
+    return readings
+
+
+def _place_records(
+    readings: list[tuple[PhotoRecord, _Gps]], settings: IngestSettings, ladi: dict[str, _LadiRow]
+) -> list[PhotoRecord]:
+    """The records in path order with duplicates marked and positions set: EXIF GPS, then
+    the LADI metadata for photos still without one."""
+    # Missing hemisphere references default to what the rest of the flight says.
+    lat_default = _majority([g.lat_ref for _, g in readings if g.lat_ref]) or "N"
+    lon_default = _majority([g.lon_ref for _, g in readings if g.lon_ref]) or "E"
+
+    seen: dict[str, str] = {}
+    records: list[PhotoRecord] = []
+    for record, gps in readings:
+        records.append(record)
+        if record.status in (STATUS_UNREADABLE, STATUS_IGNORED):
+            continue
+        if settings.skip_duplicates and record.sha256 is not None:
+            first = seen.setdefault(record.sha256, record.image)
+            if first != record.image:
+                record.status, record.reason = STATUS_DUPLICATE, f"same content as {first}"
+                continue
+        _place_from_exif(record, gps, lat_default, lon_default)
+        if record.status == STATUS_NO_GPS and ladi:
+            row = ladi.get(PurePosixPath(record.image).name)
+            if row is None:
+                record.reason = f"{record.reason}; not listed in the LADI metadata"
+            else:
+                _apply_ladi(record, row, record.reason)
+    return records
+
+
+def _place_from_exif(record: PhotoRecord, gps: _Gps, lat_default: str, lon_default: str) -> None:
+    """The EXIF position (missing references taken from the defaults, noted in the reason),
+    or no_gps with why."""
+    if gps.problem is None and gps.lat is not None:
+        guessed = []
+        if gps.lat_ref is None:
+            guessed.append(f"GPSLatitudeRef missing, assumed {lat_default}")
+        if gps.lon_ref is None:
+            guessed.append(f"GPSLongitudeRef missing, assumed {lon_default}")
+        if gps.note:
+            guessed.append(gps.note)
+        _apply_gps(record, gps, gps.lat_ref or lat_default, gps.lon_ref or lon_default, guessed)
+    else:
+        record.status, record.reason = STATUS_NO_GPS, gps.problem or "no GPS position"
+
+
+def _note_spaces(records: list[PhotoRecord]) -> None:
+    """Usable photos with a space in the name: their reason says SfM cannot match them."""
+    for record in records:
+        if record.ok and " " in record.image:
+            note = _SPACE_NOTE if not record.reason else f"{record.reason}; {_SPACE_NOTE}"
+            record.reason = note
+
+
+def _write_images_geojson(
+    work: WorkDir, records: list[PhotoRecord], summary: dict[str, Any]
+) -> None:
+    """``images.geojson``: every record, a Point where usable, the bbox of the usable ones."""
+    features = [
+        feature(Point(r.lon, r.lat) if r.ok and r.lon is not None else None, r.properties())
+        for r in records
+    ]
+    extra: dict[str, Any] = {}
+    if summary["bbox"] is not None:
+        extra["bbox"] = summary["bbox"]
+    write_geojson(work.images_geojson, features, extra)
+
+
+def _log_outcome(records: list[PhotoRecord], summary: dict[str, Any]) -> None:
+    """Each unusable entry at debug level, then the counts on one info line."""
+    for r in records:
+        if not r.ok:
+            log.debug("%s: %s (%s)", r.image, r.status, r.reason)
+    skipped = ", ".join(f"{summary[s]} {s}" for s in PHOTO_STATUSES[1:] if summary[s])
+    ignored = summary[STATUS_IGNORED]
+    log.info(
+        "ingest: %d photos, %d usable%s%s",
+        summary["photos"],
+        summary["ok"],
+        f" ({skipped})" if skipped else "",
+        f"; {ignored} other file(s) ignored" if ignored else "",
+    )
+
+
 def ingest(
     images_dir: Path,
     work: WorkDir,
@@ -971,90 +1143,17 @@ def ingest(
     if not images_dir.is_dir():
         raise InputError(f"photo folder not found: {images_dir}")
     entries = scan_folder(images_dir, settings.extensions, settings.recursive, exclude=work.root)
-    photos = [e for e in entries if e.kind == _KIND_PHOTO]
-    listed = [e for e in entries if e.kind != STATUS_IGNORED]
-    if not listed:
-        where = "" if settings.recursive else " (sub-folders not searched)"
-        others = f"; {len(entries)} other file(s) ignored" if entries else ""
-        raise InputError(
-            f"no photos ({', '.join(settings.extensions)}) found in {images_dir}{where}{others}"
-        )
+    _check_listed(entries, images_dir, settings)
     ladi = read_ladi_metadata(Path(ladi_metadata)) if ladi_metadata is not None else {}
-
-    readings: list[tuple[PhotoRecord, _Gps]] = []
-    progress = iter(track(photos, desc="ingest", total=len(photos)))
-    for entry in entries:
-        if entry.kind == _KIND_PHOTO:
-            readings.append(_read_photo(entry.path, entry.rel, settings))
-            next(progress, None)
-        else:
-            # Listed, never opened: not a photo, or not something that can be read safely.
-            record = PhotoRecord(image=entry.rel, status=entry.kind, reason=entry.reason)
-            if entry.st is not None and stat.S_ISREG(entry.st.st_mode):
-                record.file_size = entry.st.st_size
-            readings.append((record, _Gps()))
-    next(progress, None)
-
-    # Missing hemisphere references default to what the rest of the flight says.
-    lat_default = _majority([g.lat_ref for _, g in readings if g.lat_ref]) or "N"
-    lon_default = _majority([g.lon_ref for _, g in readings if g.lon_ref]) or "E"
-
-    seen: dict[str, str] = {}
-    records: list[PhotoRecord] = []
-    for record, gps in readings:
-        records.append(record)
-        if record.status in (STATUS_UNREADABLE, STATUS_IGNORED):
-            continue
-        if settings.skip_duplicates and record.sha256 is not None:
-            first = seen.setdefault(record.sha256, record.image)
-            if first != record.image:
-                record.status, record.reason = STATUS_DUPLICATE, f"same content as {first}"
-                continue
-        if gps.problem is None and gps.lat is not None:
-            guessed = []
-            if gps.lat_ref is None:
-                guessed.append(f"GPSLatitudeRef missing, assumed {lat_default}")
-            if gps.lon_ref is None:
-                guessed.append(f"GPSLongitudeRef missing, assumed {lon_default}")
-            if gps.note:
-                guessed.append(gps.note)
-            _apply_gps(record, gps, gps.lat_ref or lat_default, gps.lon_ref or lon_default, guessed)
-        else:
-            record.status, record.reason = STATUS_NO_GPS, gps.problem or "no GPS position"
-        if record.status == STATUS_NO_GPS and ladi:
-            row = ladi.get(PurePosixPath(record.image).name)
-            if row is None:
-                record.reason = f"{record.reason}; not listed in the LADI metadata"
-            else:
-                _apply_ladi(record, row, record.reason)
+    readings = _read_entries(entries, settings)
+    records = _place_records(readings, settings, ladi)
     _flag_name_conflicts(records)
-    for record in records:
-        if record.ok and " " in record.image:
-            note = _SPACE_NOTE if not record.reason else f"{record.reason}; {_SPACE_NOTE}"
-            record.reason = note
+    _note_spaces(records)
 
     records.sort(key=_time_key)
     summary = _summary(records, ladi_metadata is not None)
-    features = [
-        feature(Point(r.lon, r.lat) if r.ok and r.lon is not None else None, r.properties())
-        for r in records
-    ]
-    extra: dict[str, Any] = {}
-    if summary["bbox"] is not None:
-        extra["bbox"] = summary["bbox"]
-    write_geojson(work.images_geojson, features, extra)
-    for r in records:
-        if not r.ok:
-            log.debug("%s: %s (%s)", r.image, r.status, r.reason)
-    skipped = ", ".join(f"{summary[s]} {s}" for s in PHOTO_STATUSES[1:] if summary[s])
-    ignored = summary[STATUS_IGNORED]
-    log.info(
-        "ingest: %d photos, %d usable%s%s",
-        summary["photos"],
-        summary["ok"],
-        f" ({skipped})" if skipped else "",
-        f"; {ignored} other file(s) ignored" if ignored else "",
-    )
+    _write_images_geojson(work, records, summary)
+    _log_outcome(records, summary)
     if summary["ok"] + (0 if require_gps else summary[STATUS_NO_GPS]) == 0:
         raise InputError(_why_none_usable(images_dir, work, summary, ladi_metadata is not None))
     return summary

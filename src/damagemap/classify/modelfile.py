@@ -114,95 +114,27 @@ class ModelMeta:
     def from_json(cls, data: Any, where: str) -> ModelMeta:
         """Validate a model description; every problem is an :class:`InputError` naming
         ``where`` and the field (never a traceback, never a silently useless model)."""
-        from damagemap.classify.backbones import BACKBONES
-
-        if not isinstance(data, dict):
-            raise InputError(
-                f"{where}: a model description must be a JSON object, not {type(data).__name__}"
-            )
-        if data.get("format") != FORMAT:
-            raise InputError(
-                f"{where} is not a damagemap classifier description (format {data.get('format')!r})"
-            )
-
-        def bad(name: str, why: str) -> InputError:
-            return InputError(f"{where}: field {name!r} {why}")
-
-        for name in ("backbone", "classes", "positive_index", "input_size", "normalization"):
-            if name not in data:
-                raise bad(name, "is missing")
-        method = data.get("method", "cam")
-        if method not in METHODS:
-            raise bad("method", f"must be one of {', '.join(METHODS)}, got {method!r}")
-        backbone = data["backbone"]
-        if backbone not in BACKBONES:
-            raise bad("backbone", f"must be one of {', '.join(BACKBONES)}, got {backbone!r}")
-        classes = data["classes"]
-        if (
-            not isinstance(classes, list)
-            or len(classes) < 2
-            or not all(isinstance(c, str) and c for c in classes)
-            or len(set(classes)) != len(classes)
-        ):
-            raise bad("classes", "must be a list of at least 2 distinct class names")
-        pos = data["positive_index"]
-        if not isinstance(pos, int) or isinstance(pos, bool) or not 0 <= pos < len(classes):
-            raise bad("positive_index", f"must be an index into classes (0..{len(classes) - 1})")
-        size = data["input_size"]
-        if not isinstance(size, int) or isinstance(size, bool) or size < 32:
-            raise bad("input_size", "must be an integer >= 32")
-        norm = data["normalization"]
-        if not isinstance(norm, dict):
-            raise bad("normalization", "must be an object with mean and std")
-        for name in ("mean", "std"):
-            v = norm.get(name)
-            if not (isinstance(v, list) and len(v) == 3 and all(_num(x) for x in v)):
-                raise bad(f"normalization.{name}", "must be a list of 3 finite numbers (R, G, B)")
-        if not all(x > 0 for x in norm["std"]):
-            raise bad("normalization.std", "must be > 0")
-
-        def prob_field(name: str, default: float, lo_open: bool = False) -> float:
-            v = data.get(name, default)
-            ok = _num(v) and (v > 0.0 if lo_open else v >= 0.0) and v <= 1.0
-            if not ok:
-                raise bad(
-                    name, f"must be a finite number in {'(0' if lo_open else '[0'}, 1], got {v!r}"
-                )
-            return float(v)
-
-        threshold = prob_field("threshold", 0.5)
-        pixel_threshold = prob_field("pixel_threshold", 0.5)
-        quantile = prob_field("photo_quantile", 0.99, lo_open=True)
-        area = prob_field("photo_area", 0.1, lo_open=True)
+        _check_header(data, where)
+        method, backbone, classes, pos, size = _check_network(data, where)
+        mean, std = _check_normalization(data["normalization"], where)
+        threshold = _prob_field(data, where, "threshold", 0.5)
+        pixel_threshold = _prob_field(data, where, "pixel_threshold", 0.5)
+        quantile = _prob_field(data, where, "photo_quantile", 0.99, lo_open=True)
+        area = _prob_field(data, where, "photo_area", 0.1, lo_open=True)
         for name in ("training", "metrics"):
             if not isinstance(data.get(name, {}), dict):
-                raise bad(name, "must be an object")
+                raise _bad(where, name, "must be an object")
         decoder = data.get("decoder", "")
         photo_score = data.get("photo_score", "head")
         if method == "segment":
-            from damagemap.classify.segmenter import PHOTO_SCORES
-
-            if photo_score not in PHOTO_SCORES:
-                raise bad(
-                    "photo_score", f"must be one of {', '.join(PHOTO_SCORES)}, got {photo_score!r}"
-                )
-            if len(classes) != 2:
-                raise bad("classes", "a segment model has exactly 2 classes")
-            from damagemap.classify.segmenter import DECODERS
-
-            if decoder not in DECODERS:
-                raise bad("decoder", f"must be one of {', '.join(DECODERS)}, got {decoder!r}")
-            from damagemap.classify.segmenter import TTA_MODES
-
-            if data.get("tta", "none") not in TTA_MODES:
-                raise bad("tta", f"must be one of {', '.join(TTA_MODES)}, got {data.get('tta')!r}")
+            _check_segment(data, where, classes, photo_score, decoder)
         return cls(
             backbone=str(backbone),
             classes=[str(c) for c in classes],
             positive_index=int(pos),
             input_size=int(size),
-            mean=[float(v) for v in norm["mean"]],
-            std=[float(v) for v in norm["std"]],
+            mean=mean,
+            std=std,
             threshold=threshold,
             training=dict(data.get("training", {})),
             metrics=dict(data.get("metrics", {})),
@@ -215,6 +147,102 @@ class ModelMeta:
             decoder=str(decoder),
             tta=str(data.get("tta", "none")) if method == "segment" else "none",
         )
+
+
+def _bad(where: str, name: str, why: str) -> InputError:
+    return InputError(f"{where}: field {name!r} {why}")
+
+
+def _check_header(data: Any, where: str) -> None:
+    """A JSON object whose ``format`` is :data:`FORMAT`."""
+    if not isinstance(data, dict):
+        raise InputError(
+            f"{where}: a model description must be a JSON object, not {type(data).__name__}"
+        )
+    if data.get("format") != FORMAT:
+        raise InputError(
+            f"{where} is not a damagemap classifier description (format {data.get('format')!r})"
+        )
+
+
+def _check_network(data: dict[str, Any], where: str) -> tuple[Any, Any, Any, Any, Any]:
+    """(method, backbone, classes, positive_index, input_size), each present and valid."""
+    from damagemap.classify.backbones import BACKBONES
+
+    for name in ("backbone", "classes", "positive_index", "input_size", "normalization"):
+        if name not in data:
+            raise _bad(where, name, "is missing")
+    method = data.get("method", "cam")
+    if method not in METHODS:
+        raise _bad(where, "method", f"must be one of {', '.join(METHODS)}, got {method!r}")
+    backbone = data["backbone"]
+    if backbone not in BACKBONES:
+        raise _bad(where, "backbone", f"must be one of {', '.join(BACKBONES)}, got {backbone!r}")
+    classes = data["classes"]
+    if (
+        not isinstance(classes, list)
+        or len(classes) < 2
+        or not all(isinstance(c, str) and c for c in classes)
+        or len(set(classes)) != len(classes)
+    ):
+        raise _bad(where, "classes", "must be a list of at least 2 distinct class names")
+    pos = data["positive_index"]
+    if not isinstance(pos, int) or isinstance(pos, bool) or not 0 <= pos < len(classes):
+        raise _bad(
+            where, "positive_index", f"must be an index into classes (0..{len(classes) - 1})"
+        )
+    size = data["input_size"]
+    if not isinstance(size, int) or isinstance(size, bool) or size < 32:
+        raise _bad(where, "input_size", "must be an integer >= 32")
+    return method, backbone, classes, pos, size
+
+
+def _check_normalization(norm: Any, where: str) -> tuple[list[float], list[float]]:
+    """(mean, std): 3 finite numbers each, std > 0."""
+    if not isinstance(norm, dict):
+        raise _bad(where, "normalization", "must be an object with mean and std")
+    for name in ("mean", "std"):
+        v = norm.get(name)
+        if not (isinstance(v, list) and len(v) == 3 and all(_num(x) for x in v)):
+            raise _bad(
+                where, f"normalization.{name}", "must be a list of 3 finite numbers (R, G, B)"
+            )
+    if not all(x > 0 for x in norm["std"]):
+        raise _bad(where, "normalization.std", "must be > 0")
+    return [float(v) for v in norm["mean"]], [float(v) for v in norm["std"]]
+
+
+def _prob_field(
+    data: dict[str, Any], where: str, name: str, default: float, lo_open: bool = False
+) -> float:
+    """``data[name]`` (``default`` when absent): a number in [0, 1], or (0, 1] if ``lo_open``."""
+    v = data.get(name, default)
+    ok = _num(v) and (v > 0.0 if lo_open else v >= 0.0) and v <= 1.0
+    if not ok:
+        raise _bad(
+            where, name, f"must be a finite number in {'(0' if lo_open else '[0'}, 1], got {v!r}"
+        )
+    return float(v)
+
+
+def _check_segment(
+    data: dict[str, Any], where: str, classes: list[Any], photo_score: Any, decoder: Any
+) -> None:
+    """The fields only a segment model has: photo score, 2 classes, decoder, tta."""
+    from damagemap.classify.segmenter import DECODERS, PHOTO_SCORES, TTA_MODES
+
+    if photo_score not in PHOTO_SCORES:
+        raise _bad(
+            where,
+            "photo_score",
+            f"must be one of {', '.join(PHOTO_SCORES)}, got {photo_score!r}",
+        )
+    if len(classes) != 2:
+        raise _bad(where, "classes", "a segment model has exactly 2 classes")
+    if decoder not in DECODERS:
+        raise _bad(where, "decoder", f"must be one of {', '.join(DECODERS)}, got {decoder!r}")
+    if data.get("tta", "none") not in TTA_MODES:
+        raise _bad(where, "tta", f"must be one of {', '.join(TTA_MODES)}, got {data.get('tta')!r}")
 
 
 def meta_path(weights_path: Path) -> Path:

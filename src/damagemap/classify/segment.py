@@ -35,7 +35,6 @@ epoch on the validation loss kept.
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 import random
@@ -43,7 +42,7 @@ import time
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -62,6 +61,9 @@ from damagemap.classify.segmenter import (
 from damagemap.config import TrainSettings
 from damagemap.errors import InputError
 from damagemap.progress import log, track
+
+if TYPE_CHECKING:
+    from damagemap.classify.train import LoopState
 
 #: Candidate quantiles for ``photo_score = quantile`` (chosen on validation).
 QUANTILES = (0.9, 0.95, 0.98, 0.99, 0.995)
@@ -420,62 +422,11 @@ def calibrate_stats(
     """:func:`calibrate` on precomputed :func:`item_stats`."""
     if photo_rule not in PHOTO_RULES:
         raise InputError(f"photo_rule must be one of {', '.join(PHOTO_RULES)}, got {photo_rule!r}")
-    labels = np.array([st.label for st in stats])
-    if photo_rule in ("fixed", "floor"):
-        options: list[tuple[str, float]] = (
-            [("head", 0.0)] if photo_rule == "fixed" else [("area", FLOOR_AREA)]
-        )
-    elif photo_rule == "area":
-        options = [("head", 0.0)] + [("area", a) for a in AREA_SCALES]
-    else:
-        options = [("head", 0.0)] + [("quantile", q) for q in QUANTILES]
-        if photo_rule == "recall":
-            options += [("max", q) for q in QUANTILES]
-    best: tuple[float, ...] = (-1.0,)
-    score, param, thr = "head", 0.0, 0.5
-    table: dict[str, Any] = {}
-    for rank, (sc, qq) in enumerate(options):
-        s = np.array([st.score(sc, qq) for st in stats])
-        name = f"{sc}{'' if sc == 'head' else f'@{qq}'}"
-        if photo_rule == "f1":
-            t, f1 = _best_threshold(labels, s)
-            table[name] = round(f1, 4)
-            key: tuple[float, ...] = (f1,)
-        else:
-            if photo_rule in ("fixed", "floor"):
-                t = 0.5
-                pred = s >= t
-                tp = int((pred & (labels == 1)).sum())
-                prec = tp / max(1, int(pred.sum()))
-                rec = tp / max(1, int((labels == 1).sum()))
-            else:
-                t, prec, rec = _recall_threshold(labels, s, min_photo_recall)
-            table[name] = {
-                "threshold": round(t, 4),
-                "precision": round(prec, 4),
-                "recall": round(rec, 4),
-            }
-            key = (float(rec >= min_photo_recall), prec, rec, -rank)
-        if key > best:
-            best = key
-            score, param, thr = sc, qq, t
+    score, param, thr, table = _choose_photo_score(stats, photo_rule, min_photo_recall)
     quantile = param if score in ("quantile", "max") else 0.99
     area = param if score == "area" else FLOOR_AREA
     gate = [st.score(score, param) >= thr for st in stats]
-    iou_by_t: dict[float, float] = {}
-    prec_by_t: dict[float, float] = {}
-    rec_by_t: dict[float, float] = {}
-    for pt in PIXEL_THRESHOLDS:
-        tp = fp = fn = 0
-        for st, g in zip(stats, gate, strict=True):
-            if g:
-                a, b, c = st.counts[pt]
-                tp, fp, fn = tp + a, fp + b, fn + c
-            else:
-                fn += st.truth_pixels
-        iou_by_t[pt] = tp / (tp + fp + fn) if tp + fp + fn else 0.0
-        prec_by_t[pt] = tp / (tp + fp) if tp + fp else 0.0
-        rec_by_t[pt] = tp / (tp + fn) if tp + fn else 0.0
+    prec_by_t, rec_by_t, iou_by_t = _gated_pixel_scores(stats, gate)
     ok = [t for t in PIXEL_THRESHOLDS if rec_by_t[t] >= MIN_PIXEL_RECALL]
     if ok:
         pixel_t = max(ok, key=lambda k: (prec_by_t[k], iou_by_t[k], -k))
@@ -509,6 +460,77 @@ def calibrate_stats(
         },
         area,
     )
+
+
+def _photo_options(photo_rule: str) -> list[tuple[str, float]]:
+    """The (photo score, parameter) candidates of ``photo_rule``, in order of preference."""
+    if photo_rule in ("fixed", "floor"):
+        return [("head", 0.0)] if photo_rule == "fixed" else [("area", FLOOR_AREA)]
+    if photo_rule == "area":
+        return [("head", 0.0)] + [("area", a) for a in AREA_SCALES]
+    options = [("head", 0.0)] + [("quantile", q) for q in QUANTILES]
+    if photo_rule == "recall":
+        options += [("max", q) for q in QUANTILES]
+    return options
+
+
+def _choose_photo_score(
+    stats: list[ItemStats], photo_rule: str, min_photo_recall: float
+) -> tuple[str, float, float, dict[str, Any]]:
+    """(photo score, its parameter, threshold, what each candidate scored) by
+    ``photo_rule`` (see :func:`calibrate`)."""
+    labels = np.array([st.label for st in stats])
+    best: tuple[float, ...] = (-1.0,)
+    score, param, thr = "head", 0.0, 0.5
+    table: dict[str, Any] = {}
+    for rank, (sc, qq) in enumerate(_photo_options(photo_rule)):
+        s = np.array([st.score(sc, qq) for st in stats])
+        name = f"{sc}{'' if sc == 'head' else f'@{qq}'}"
+        if photo_rule == "f1":
+            t, f1 = _best_threshold(labels, s)
+            table[name] = round(f1, 4)
+            key: tuple[float, ...] = (f1,)
+        else:
+            if photo_rule in ("fixed", "floor"):
+                t = 0.5
+                pred = s >= t
+                tp = int((pred & (labels == 1)).sum())
+                prec = tp / max(1, int(pred.sum()))
+                rec = tp / max(1, int((labels == 1).sum()))
+            else:
+                t, prec, rec = _recall_threshold(labels, s, min_photo_recall)
+            table[name] = {
+                "threshold": round(t, 4),
+                "precision": round(prec, 4),
+                "recall": round(rec, 4),
+            }
+            key = (float(rec >= min_photo_recall), prec, rec, -rank)
+        if key > best:
+            best = key
+            score, param, thr = sc, qq, t
+    return score, param, thr, table
+
+
+def _gated_pixel_scores(
+    stats: list[ItemStats], gate: list[bool]
+) -> tuple[dict[float, float], dict[float, float], dict[float, float]]:
+    """Pooled pixel (precision, recall, IoU) per :data:`PIXEL_THRESHOLDS` of the masks of
+    the photos ``gate`` judges flooded (the others' flood truth counts as missed)."""
+    iou_by_t: dict[float, float] = {}
+    prec_by_t: dict[float, float] = {}
+    rec_by_t: dict[float, float] = {}
+    for pt in PIXEL_THRESHOLDS:
+        tp = fp = fn = 0
+        for st, g in zip(stats, gate, strict=True):
+            if g:
+                a, b, c = st.counts[pt]
+                tp, fp, fn = tp + a, fp + b, fn + c
+            else:
+                fn += st.truth_pixels
+        iou_by_t[pt] = tp / (tp + fp + fn) if tp + fp + fn else 0.0
+        prec_by_t[pt] = tp / (tp + fp) if tp + fp else 0.0
+        rec_by_t[pt] = tp / (tp + fn) if tp + fn else 0.0
+    return prec_by_t, rec_by_t, iou_by_t
 
 
 def cross_validate(
@@ -707,28 +729,17 @@ def train_segmenter(
     after every epoch; ``settings.resume`` continues from it when the settings and split
     match (it is kept when the time budget stopped training, removed otherwise)."""
     from damagemap.classify.datasets import split_dataset
-    from damagemap.classify.modelfile import ModelMeta, save_model
+    from damagemap.classify.modelfile import save_model
     from damagemap.classify.train import (
         TrainResult,
-        checkpoint_path,
         choose_threads,
         finish_checkpoint,
-        load_checkpoint,
         resolve_device,
-        save_checkpoint,
         split_path,
     )
     from damagemap.workdir import write_json_atomic
 
-    photo_rule = settings.photo_rule if photo_rule is None else photo_rule
-    lr_schedule = settings.lr_schedule if lr_schedule is None else lr_schedule
-    if photo_rule not in PHOTO_RULES:
-        raise InputError(f"photo_rule must be one of {', '.join(PHOTO_RULES)}, got {photo_rule!r}")
-    if lr_schedule not in LR_SCHEDULES:
-        raise InputError(
-            f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {lr_schedule!r}"
-        )
-    settings = dataclasses.replace(settings, photo_rule=photo_rule, lr_schedule=lr_schedule)
+    settings = _segment_settings(settings, photo_rule, lr_schedule)
     started = time.perf_counter()
     out_model_path = Path(out_model_path)
     if out_model_path.suffix != ".safetensors":
@@ -750,227 +761,336 @@ def train_segmenter(
             dataset.samples, settings.seed, settings.val_fraction, settings.test_fraction
         )
         write_json_atomic(split_path(out_model_path), {"seed": settings.seed, **split})
-        by_key = {s.key: s for s in dataset.samples}
-        long_side = settings.input_size
-        out_hw = (round(long_side * 3 / 4) // 8 * 8, long_side // 8 * 8)
-        cache_side = round(long_side * 1.25)
-        items: dict[str, list[SegItem]] = {}
-        for part in ("train", "val", "test"):
-            cache = cache_side if part == "train" else long_side
-            items[part] = [
-                nadir_item(by_key[k], cache)
-                for k in track(split[part], f"load {part}", total=len(split[part]), unit="photo")
-            ]
-        renders: list[Any] = []
-        rs = None
-        if render_root is not None:
-            from damagemap.classify.oblique import RenderSettings, render_set, split_renders
-
-            rs = render_settings or RenderSettings(
-                views_per_photo=max(1, settings.oblique_views), seed=settings.seed
-            )
-            renders = render_set(dataset.samples, render_root, rs)
-            by_part = split_renders(renders, split)
-            for part in ("train", "val", "test"):
-                cache = cache_side if part == "train" else long_side
-                for r in by_part[part]:
-                    items[part].append(render_item(r, by_key[r.source], cache))
-        train_items = items["train"]
-        if len({it.label for it in train_items}) < 2:
-            raise InputError("training split needs photos of both classes")
-        n_pos = sum(it.label for it in train_items)
-        photo_pos_weight = (len(train_items) - n_pos) / max(1, n_pos)
-        model = _initial_segmenter(settings.backbone, settings.pretrained).to(device)
-        stages = model._stages()
-        frozen = min(settings.frozen_blocks, len(stages))
-        for i, (stage, _) in enumerate(stages):
-            for p in stage.parameters():
-                p.requires_grad = i >= frozen
-        backbone_params = [p for s, _ in stages[frozen:] for p in s.parameters()]
-        backbone_ids = {id(p) for s, _ in stages for p in s.parameters()}
-        head_params = [p for p in model.parameters() if id(p) not in backbone_ids]
-        opt = torch.optim.AdamW(
-            [
-                {"params": head_params, "lr": settings.lr},
-                {"params": backbone_params, "lr": settings.lr * settings.backbone_lr_factor},
-            ],
-            weight_decay=settings.weight_decay,
-        )
-        base = [g["lr"] for g in opt.param_groups]
-        # Flooded photos are rare (FloodNet: 1 in 8): show each flooded item 3x per epoch.
-        weights = [3 if it.label == 1 else 1 for it in train_items]
-        best_loss, best_epoch = math.inf, -1
-        best_state = copy.deepcopy(model.state_dict())
-        history: list[dict[str, float]] = []
-        stopped_by = "epochs"
-        start_epoch = 0
-        ckpt = checkpoint_path(out_model_path)
-        ckpt_key = {"settings": settings.key(), "split": split, "lr_schedule": lr_schedule}
-        if settings.resume and ckpt.is_file():
-            state = load_checkpoint(ckpt, {"key": ckpt_key}, model, opt, device)
-            best_state = state["best_state"]
-            best_loss, best_epoch = float(state["best_loss"]), int(state["best_epoch"])
-            history = list(state["history"])
-            start_epoch = int(state["epoch"]) + 1
-            rng.setstate(_as_rng_state(state["rng"]))
-        epoch = start_epoch - 1
-        epoch_started = time.perf_counter()
-        for epoch in range(start_epoch, settings.epochs):
-            prog = epoch / max(1, settings.epochs)
-            if lr_schedule == "time" and settings.time_budget_s is not None and epoch > start_epoch:
-                # Progress by time: the budget spent so far plus the next epoch (estimated by
-                # the mean epoch of this run) over the budget.
-                per_epoch = (time.perf_counter() - epoch_started) / (epoch - start_epoch)
-                spent = time.perf_counter() - started
-                prog = max(prog, min(1.0, (spent + 0.5 * per_epoch) / settings.time_budget_s))
-            for g, lr0 in zip(opt.param_groups, base, strict=True):
-                g["lr"] = lr0 * 0.5 * (1 + math.cos(math.pi * prog))
-            model.train()
-            for m in model.modules():
-                if isinstance(m, nn.BatchNorm2d) and not any(
-                    p.requires_grad for p in m.parameters()
-                ):
-                    m.eval()
-            order = [
-                i for i, w in enumerate(weights) if not train_items[i].oblique for _ in range(w)
-            ]
-            # Oblique renders: a few views of each training photo per epoch (3x for flooded).
-            by_source: dict[str, list[int]] = {}
-            for i, it in enumerate(train_items):
-                if it.oblique:
-                    by_source.setdefault(it.source, []).append(i)
-            for views in by_source.values():
-                k = settings.oblique_views_per_epoch * (3 if train_items[views[0]].label else 1)
-                order += rng.sample(views, min(k, len(views)))
-            rng.shuffle(order)
-            total, seen, out_of_time = 0.0, 0, False
-            n_batches = math.ceil(len(order) / settings.batch_size)
-            for b in track(
-                range(n_batches), f"epoch {epoch + 1}/{settings.epochs}", total=n_batches
-            ):
-                idx = order[b * settings.batch_size : (b + 1) * settings.batch_size]
-                pairs = [
-                    _augment(train_items[i], out_hw, rng, settings.vflip, settings.color_jitter)
-                    for i in idx
-                ]
-                x = torch.stack([p[0] for p in pairs]).to(device)
-                water = torch.stack([p[1] for p in pairs]).to(device)
-                has = torch.tensor([train_items[i].has_mask for i in idx], device=device)
-                lab = torch.tensor([train_items[i].label for i in idx], device=device)
-                pixel, photo = model(x)
-                loss = _loss(pixel, photo, water, has, lab, photo_pos_weight)
-                opt.zero_grad(set_to_none=True)
-                loss.backward()
-                opt.step()
-                total += float(loss.detach()) * len(idx)
-                seen += len(idx)
-                if (
-                    settings.time_budget_s is not None
-                    and time.perf_counter() - started > settings.time_budget_s
-                ):
-                    out_of_time = True
-                    break
-            val_loss = _eval_loss(model, items["val"] or train_items, photo_pos_weight)
-            history.append(
-                {"epoch": epoch + 1, "train_loss": total / max(1, seen), "val_loss": val_loss}
-            )
-            log.info(
-                "epoch %d: train loss %.4f, val loss %.4f",
-                epoch + 1,
-                total / max(1, seen),
-                val_loss,
-            )
-            if val_loss < best_loss:
-                best_loss, best_epoch = val_loss, epoch
-                best_state = copy.deepcopy(model.state_dict())
-            save_checkpoint(
-                ckpt,
-                model,
-                opt,
-                best_state,
-                best_loss,
-                best_epoch,
-                epoch,
-                history,
-                rng=rng.getstate(),
-                key=ckpt_key,
-            )
-            if out_of_time:
-                stopped_by = "time_budget"
-                break
-            if epoch - best_epoch >= settings.patience:
-                stopped_by = "early_stopping"
-                break
-        model.load_state_dict(best_state)
-        model.eval()
-        val_items = items["val"] or train_items
-        val_preds = predict_items(model, val_items)
-        cal = calibrate(val_items, val_preds, photo_rule=photo_rule)
-        metrics: dict[str, Any] = {"calibration": cal.scores}
-        for part in ("val", "test"):
-            if not items[part]:
-                continue
-            preds = val_preds if part == "val" else predict_items(model, items[part])
-            for kind, sel in (("nadir", False), ("oblique", True)):
-                chosen = [i for i, it in enumerate(items[part]) if it.oblique == sel]
-                if chosen:
-                    metrics[f"{part}_{kind}"] = score_items(
-                        [items[part][i] for i in chosen], [preds[i] for i in chosen], cal
-                    )
+        items, renders = _load_seg_items(dataset, settings, split, render_root, render_settings)
+        run = _segment_run(settings, items, out_model_path, split, device, threads, rng, started)
+        loop = _resume_segment(run)
+        _segment_epochs(run, loop)
+        run.model.load_state_dict(loop.best_state)
+        run.model.eval()
+        cal, metrics = _calibrate_and_score(run.model, items, settings.photo_rule)
         seconds = time.perf_counter() - started
-        meta = ModelMeta(
-            backbone=settings.backbone,
-            classes=list(dataset.classes),
-            positive_index=1,
-            input_size=settings.input_size,
-            mean=list(model.info.mean),
-            std=list(model.info.std),
-            threshold=cal.threshold,
-            method="segment",
-            pixel_threshold=cal.pixel_threshold,
-            photo_score=cal.photo_score,
-            photo_quantile=cal.photo_quantile,
-            photo_area=cal.photo_area,
-            decoder="lraspp",
-            training={
-                "data": dataset.source,
-                "oblique_renders": (
-                    {
-                        "settings": dataclasses.asdict(rs) if rs is not None else None,
-                        "count": len(renders),
-                    }
-                    if render_root is not None
-                    else None
-                ),
-                "settings": dataclasses.asdict(settings),
-                "split": {k: len(v) for k, v in split.items()},
-                "split_file": split_path(out_model_path).name,
-                "items": {k: len(v) for k, v in items.items()},
-                "best_epoch": best_epoch + 1,
-                "epochs_run": epoch + 1,
-                "stopped_by": stopped_by,
-                "seconds": round(seconds, 1),
-                "device": str(device),
-                "num_threads": threads,
-                "history": history,
-                "lr_schedule": lr_schedule,
-                "photo_rule": photo_rule,
-            },
-            metrics=metrics,
+        meta = _segment_meta(
+            run, loop, dataset, renders, cal, metrics, seconds, split_path(out_model_path).name
         )
-        save_model(model, meta, out_model_path, half=settings.half)
-        finish_checkpoint(ckpt, stopped_by, epoch)
+        save_model(run.model, meta, out_model_path, half=settings.half)
+        finish_checkpoint(run.ckpt, loop.stopped_by, loop.epoch)
     finally:
         torch.use_deterministic_algorithms(was_det)
     return TrainResult(
         model_path=out_model_path,
         metrics=metrics,
-        epochs_run=epoch + 1,
-        best_epoch=best_epoch + 1,
+        epochs_run=loop.epoch + 1,
+        best_epoch=loop.best_epoch + 1,
         seconds=seconds,
         split_counts={k: len(v) for k, v in split.items()},
-        history=history,
-        stopped_by=stopped_by,
+        history=loop.history,
+        stopped_by=loop.stopped_by,
+    )
+
+
+def _segment_settings(settings: Any, photo_rule: str | None, lr_schedule: str | None) -> Any:
+    """``settings`` with ``photo_rule`` and ``lr_schedule`` (the settings' own when None),
+    both checked."""
+    photo_rule = settings.photo_rule if photo_rule is None else photo_rule
+    lr_schedule = settings.lr_schedule if lr_schedule is None else lr_schedule
+    if photo_rule not in PHOTO_RULES:
+        raise InputError(f"photo_rule must be one of {', '.join(PHOTO_RULES)}, got {photo_rule!r}")
+    if lr_schedule not in LR_SCHEDULES:
+        raise InputError(
+            f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, got {lr_schedule!r}"
+        )
+    return dataclasses.replace(settings, photo_rule=photo_rule, lr_schedule=lr_schedule)
+
+
+def _load_seg_items(
+    dataset: Any,
+    settings: Any,
+    split: dict[str, list[str]],
+    render_root: str | Path | None,
+    render_settings: Any,
+) -> tuple[dict[str, list[SegItem]], tuple[Any, int] | None]:
+    """The items of each split part in memory (training ones at 1.25x the input size, for
+    the random crops): its nadir photos, then the oblique renders of those photos when
+    ``render_root`` is given; and (render settings, number of renders), None without."""
+    by_key = {s.key: s for s in dataset.samples}
+    long_side = settings.input_size
+    cache_side = round(long_side * 1.25)
+    items: dict[str, list[SegItem]] = {}
+    for part in ("train", "val", "test"):
+        cache = cache_side if part == "train" else long_side
+        items[part] = [
+            nadir_item(by_key[k], cache)
+            for k in track(split[part], f"load {part}", total=len(split[part]), unit="photo")
+        ]
+    if render_root is None:
+        return items, None
+    from damagemap.classify.oblique import RenderSettings, render_set, split_renders
+
+    rs = render_settings or RenderSettings(
+        views_per_photo=max(1, settings.oblique_views), seed=settings.seed
+    )
+    renders = render_set(dataset.samples, render_root, rs)
+    by_part = split_renders(renders, split)
+    for part in ("train", "val", "test"):
+        cache = cache_side if part == "train" else long_side
+        for r in by_part[part]:
+            items[part].append(render_item(r, by_key[r.source], cache))
+    return items, (rs, len(renders))
+
+
+@dataclass
+class _SegmentRun:
+    """What one segmenter training run holds fixed while its epochs go by."""
+
+    settings: Any
+    split: dict[str, list[str]]
+    items: dict[str, list[SegItem]]
+    model: FloodSegmenter
+    opt: torch.optim.Optimizer
+    base_lrs: list[float]
+    train_items: list[SegItem]
+    #: The items early stopping watches: validation, or training when there are none.
+    val_items: list[SegItem]
+    #: Times each training item is shown per epoch (3 for flooded, 1 otherwise).
+    weights: list[int]
+    photo_pos_weight: float
+    #: (height, width) of the training crops.
+    out_hw: tuple[int, int]
+    device: torch.device
+    threads: int
+    rng: random.Random
+    started: float
+    ckpt: Path
+    ckpt_key: dict[str, Any]
+
+
+def _segment_run(
+    settings: Any,
+    items: dict[str, list[SegItem]],
+    out_model_path: Path,
+    split: dict[str, list[str]],
+    device: torch.device,
+    threads: int,
+    rng: random.Random,
+    started: float,
+) -> _SegmentRun:
+    """The class balance, the network (early stages frozen) and its AdamW optimizer (heads
+    at ``lr``, unfrozen stages at ``lr * backbone_lr_factor``)."""
+    from damagemap.classify.train import checkpoint_path
+
+    train_items = items["train"]
+    if len({it.label for it in train_items}) < 2:
+        raise InputError("training split needs photos of both classes")
+    n_pos = sum(it.label for it in train_items)
+    model = _initial_segmenter(settings.backbone, settings.pretrained).to(device)
+    stages = model._stages()
+    frozen = min(settings.frozen_blocks, len(stages))
+    for i, (stage, _) in enumerate(stages):
+        for p in stage.parameters():
+            p.requires_grad = i >= frozen
+    backbone_params = [p for s, _ in stages[frozen:] for p in s.parameters()]
+    backbone_ids = {id(p) for s, _ in stages for p in s.parameters()}
+    head_params = [p for p in model.parameters() if id(p) not in backbone_ids]
+    opt = torch.optim.AdamW(
+        [
+            {"params": head_params, "lr": settings.lr},
+            {"params": backbone_params, "lr": settings.lr * settings.backbone_lr_factor},
+        ],
+        weight_decay=settings.weight_decay,
+    )
+    long_side = settings.input_size
+    return _SegmentRun(
+        settings=settings,
+        split=split,
+        items=items,
+        model=model,
+        opt=opt,
+        base_lrs=[g["lr"] for g in opt.param_groups],
+        train_items=train_items,
+        val_items=items["val"] or train_items,
+        # Flooded photos are rare (FloodNet: 1 in 8): show each flooded item 3x per epoch.
+        weights=[3 if it.label == 1 else 1 for it in train_items],
+        photo_pos_weight=(len(train_items) - n_pos) / max(1, n_pos),
+        out_hw=(round(long_side * 3 / 4) // 8 * 8, long_side // 8 * 8),
+        device=device,
+        threads=threads,
+        rng=rng,
+        started=started,
+        ckpt=checkpoint_path(out_model_path),
+        ckpt_key={"settings": settings.key(), "split": split, "lr_schedule": settings.lr_schedule},
+    )
+
+
+def _resume_segment(run: _SegmentRun) -> LoopState:
+    """The loop state (:func:`damagemap.classify.train.start_loop`), with the batch-order
+    generator's state restored too when resuming."""
+    from damagemap.classify.train import start_loop
+
+    loop, state = start_loop(
+        run.ckpt, {"key": run.ckpt_key}, run.model, run.opt, run.device, run.settings.resume
+    )
+    if state is not None:
+        run.rng.setstate(_as_rng_state(state["rng"]))
+    return loop
+
+
+def _segment_epochs(run: _SegmentRun, loop: LoopState) -> None:
+    """Train from ``loop.start_epoch`` until the epochs, the time budget or the patience run
+    out: cosine decay (by epochs or by time), a validation loss and a checkpoint per epoch."""
+    settings = run.settings
+    epoch_started = time.perf_counter()
+    for epoch in range(loop.start_epoch, settings.epochs):
+        loop.epoch = epoch
+        prog = epoch / max(1, settings.epochs)
+        if (
+            settings.lr_schedule == "time"
+            and settings.time_budget_s is not None
+            and epoch > loop.start_epoch
+        ):
+            # Progress by time: the budget spent so far plus the next epoch (estimated by
+            # the mean epoch of this run) over the budget.
+            per_epoch = (time.perf_counter() - epoch_started) / (epoch - loop.start_epoch)
+            spent = time.perf_counter() - run.started
+            prog = max(prog, min(1.0, (spent + 0.5 * per_epoch) / settings.time_budget_s))
+        for g, lr0 in zip(run.opt.param_groups, run.base_lrs, strict=True):
+            g["lr"] = lr0 * 0.5 * (1 + math.cos(math.pi * prog))
+        run.model.train()
+        for m in run.model.modules():
+            if isinstance(m, nn.BatchNorm2d) and not any(p.requires_grad for p in m.parameters()):
+                m.eval()
+        train_loss, out_of_time = _segment_epoch(run, epoch, _epoch_order(run))
+        val_loss = _eval_loss(run.model, run.val_items, run.photo_pos_weight)
+        loop.history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss})
+        log.info("epoch %d: train loss %.4f, val loss %.4f", epoch + 1, train_loss, val_loss)
+        loop.keep_if_best(epoch, val_loss, run.model)
+        loop.save(run.ckpt, run.model, run.opt, rng=run.rng.getstate(), key=run.ckpt_key)
+        if out_of_time:
+            loop.stopped_by = "time_budget"
+            break
+        if epoch - loop.best_epoch >= settings.patience:
+            loop.stopped_by = "early_stopping"
+            break
+
+
+def _epoch_order(run: _SegmentRun) -> list[int]:
+    """The shuffled training item indices of one epoch: every nadir photo (3x flooded) and
+    ``oblique_views_per_epoch`` random views of each photo's renders (3x for flooded)."""
+    items, rng = run.train_items, run.rng
+    order = [i for i, w in enumerate(run.weights) if not items[i].oblique for _ in range(w)]
+    by_source: dict[str, list[int]] = {}
+    for i, it in enumerate(items):
+        if it.oblique:
+            by_source.setdefault(it.source, []).append(i)
+    for views in by_source.values():
+        k = run.settings.oblique_views_per_epoch * (3 if items[views[0]].label else 1)
+        order += rng.sample(views, min(k, len(views)))
+    rng.shuffle(order)
+    return order
+
+
+def _segment_epoch(run: _SegmentRun, epoch: int, order: list[int]) -> tuple[float, bool]:
+    """One pass over ``order`` in augmented batches: (mean training loss, whether the time
+    budget ran out, which ends the pass early)."""
+    settings, items, device = run.settings, run.train_items, run.device
+    total, seen = 0.0, 0
+    n_batches = math.ceil(len(order) / settings.batch_size)
+    for b in track(range(n_batches), f"epoch {epoch + 1}/{settings.epochs}", total=n_batches):
+        idx = order[b * settings.batch_size : (b + 1) * settings.batch_size]
+        pairs = [
+            _augment(items[i], run.out_hw, run.rng, settings.vflip, settings.color_jitter)
+            for i in idx
+        ]
+        x = torch.stack([p[0] for p in pairs]).to(device)
+        water = torch.stack([p[1] for p in pairs]).to(device)
+        has = torch.tensor([items[i].has_mask for i in idx], device=device)
+        lab = torch.tensor([items[i].label for i in idx], device=device)
+        pixel, photo = run.model(x)
+        loss = _loss(pixel, photo, water, has, lab, run.photo_pos_weight)
+        run.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        run.opt.step()
+        total += float(loss.detach()) * len(idx)
+        seen += len(idx)
+        if (
+            settings.time_budget_s is not None
+            and time.perf_counter() - run.started > settings.time_budget_s
+        ):
+            return total / max(1, seen), True
+    return total / max(1, seen), False
+
+
+def _calibrate_and_score(
+    model: FloodSegmenter, items: dict[str, list[SegItem]], photo_rule: str
+) -> tuple[Calibration, dict[str, Any]]:
+    """:func:`calibrate` on the validation items (the training ones when there are none),
+    then :func:`score_items` of the val and test nadir and oblique items."""
+    val_items = items["val"] or items["train"]
+    val_preds = predict_items(model, val_items)
+    cal = calibrate(val_items, val_preds, photo_rule=photo_rule)
+    metrics: dict[str, Any] = {"calibration": cal.scores}
+    for part in ("val", "test"):
+        if not items[part]:
+            continue
+        preds = val_preds if part == "val" else predict_items(model, items[part])
+        for kind, sel in (("nadir", False), ("oblique", True)):
+            chosen = [i for i, it in enumerate(items[part]) if it.oblique == sel]
+            if chosen:
+                metrics[f"{part}_{kind}"] = score_items(
+                    [items[part][i] for i in chosen], [preds[i] for i in chosen], cal
+                )
+    return cal, metrics
+
+
+def _segment_meta(
+    run: _SegmentRun,
+    loop: LoopState,
+    dataset: Any,
+    renders: tuple[Any, int] | None,
+    cal: Calibration,
+    metrics: dict[str, Any],
+    seconds: float,
+    split_file: str,
+) -> Any:
+    """The model file description of a trained segmenter, its calibration and its run."""
+    from damagemap.classify.modelfile import ModelMeta
+
+    settings, model = run.settings, run.model
+    return ModelMeta(
+        backbone=settings.backbone,
+        classes=list(dataset.classes),
+        positive_index=1,
+        input_size=settings.input_size,
+        mean=list(model.info.mean),
+        std=list(model.info.std),
+        threshold=cal.threshold,
+        method="segment",
+        pixel_threshold=cal.pixel_threshold,
+        photo_score=cal.photo_score,
+        photo_quantile=cal.photo_quantile,
+        photo_area=cal.photo_area,
+        decoder="lraspp",
+        training={
+            "data": dataset.source,
+            "oblique_renders": (
+                None
+                if renders is None
+                else {"settings": dataclasses.asdict(renders[0]), "count": renders[1]}
+            ),
+            "settings": dataclasses.asdict(settings),
+            "split": {k: len(v) for k, v in run.split.items()},
+            "split_file": split_file,
+            "items": {k: len(v) for k, v in run.items.items()},
+            "best_epoch": loop.best_epoch + 1,
+            "epochs_run": loop.epoch + 1,
+            "stopped_by": loop.stopped_by,
+            "seconds": round(seconds, 1),
+            "device": str(run.device),
+            "num_threads": run.threads,
+            "history": loop.history,
+            "lr_schedule": settings.lr_schedule,
+            "photo_rule": settings.photo_rule,
+        },
+        metrics=metrics,
     )
 
 

@@ -348,6 +348,65 @@ def split_path(model_path: Path) -> Path:
     return Path(model_path).with_suffix(".split.json")
 
 
+@dataclass
+class LoopState:
+    """What the epoch loop of both trainers carries from epoch to epoch: the best epoch so
+    far (weights, loss, index), the history, and how and where the loop ended."""
+
+    best_state: dict[str, torch.Tensor]
+    best_loss: float = math.inf
+    best_epoch: int = -1
+    history: list[dict[str, float]] = field(default_factory=list)
+    start_epoch: int = 0
+    #: The last epoch run (``start_epoch - 1`` before the first).
+    epoch: int = -1
+    stopped_by: str = "epochs"
+
+    def keep_if_best(self, epoch: int, val_loss: float, model: nn.Module) -> None:
+        if val_loss < self.best_loss:
+            self.best_loss, self.best_epoch = val_loss, epoch
+            self.best_state = copy.deepcopy(model.state_dict())
+
+    def save(
+        self, ckpt: Path, model: nn.Module, optimizer: torch.optim.Optimizer, **extra: Any
+    ) -> None:
+        """:func:`save_checkpoint` of this state after epoch :attr:`epoch`."""
+        save_checkpoint(
+            ckpt,
+            model,
+            optimizer,
+            self.best_state,
+            self.best_loss,
+            self.best_epoch,
+            self.epoch,
+            self.history,
+            **extra,
+        )
+
+
+def start_loop(
+    ckpt: Path,
+    match: dict[str, Any],
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    device: torch.device,
+    resume: bool,
+) -> tuple[LoopState, dict[str, Any] | None]:
+    """The loop state of a fresh run or (``resume`` and ``ckpt`` exists) the checkpointed
+    one, restored by :func:`load_checkpoint`; also returns the checkpoint's whole state (None
+    when not resuming) for the trainer's own fields."""
+    loop = LoopState(best_state=copy.deepcopy(model.state_dict()))
+    state = None
+    if resume and ckpt.is_file():
+        state = load_checkpoint(ckpt, match, model, optimizer, device)
+        loop.best_state = state["best_state"]
+        loop.best_loss, loop.best_epoch = float(state["best_loss"]), int(state["best_epoch"])
+        loop.history = list(state["history"])
+        loop.start_epoch = int(state["epoch"]) + 1
+    loop.epoch = loop.start_epoch - 1
+    return loop, state
+
+
 # -- training --------------------------------------------------------------------------------
 
 
@@ -369,6 +428,32 @@ def train_classifier(
         torch.use_deterministic_algorithms(was_deterministic)
 
 
+@dataclass
+class _ClassifierRun:
+    """What one classifier training run holds fixed while its epochs go by."""
+
+    settings: TrainSettings
+    model: FloodClassifier
+    optimizer: torch.optim.Optimizer
+    base_lrs: list[float]
+    criterion: nn.Module
+    #: Class weights of the loss (inverse frequency or ones), on ``device``.
+    weights: torch.Tensor
+    #: The number of feature blocks, and how many of the first stay frozen after warm-up.
+    n_blocks: int
+    frozen: int
+    train_s: list[Sample]
+    #: The photos early stopping watches: validation, or training when there is none.
+    monitor: list[Sample]
+    cache: PhotoCache
+    eval_cache: PhotoCache
+    device: torch.device
+    rng: random.Random
+    started: float
+    ckpt: Path
+    ckpt_match: dict[str, Any]
+
+
 def _train_classifier(
     dataset: PhotoDataset, settings: TrainSettings, out_model_path: Path
 ) -> TrainResult:
@@ -382,7 +467,59 @@ def _train_classifier(
     torch.manual_seed(settings.seed)
     rng = random.Random(settings.seed)
     device = resolve_device(settings.device)
+    split, (train_s, val_s, test_s) = _split_photos(dataset, settings)
+    run = _classifier_run(settings, out_model_path, split, train_s, val_s, device, rng, started)
+    loop, _ = start_loop(
+        run.ckpt, run.ckpt_match, run.model, run.optimizer, device, settings.resume
+    )
+    _classifier_epochs(run, loop)
+    model = run.model
+    model.load_state_dict(loop.best_state)
+    model.eval()
+    metrics = _classifier_metrics(run, val_s, test_s)
+    seconds = time.perf_counter() - started
+    meta = ModelMeta(
+        backbone=settings.backbone,
+        classes=list(dataset.classes),
+        positive_index=1,
+        input_size=settings.input_size,
+        mean=list(model.info.mean),
+        std=list(model.info.std),
+        threshold=settings.threshold,
+        training={
+            "data": dataset.source,
+            "settings": dataclasses.asdict(settings),
+            "split": {k: len(v) for k, v in split.items()},
+            "split_file": split_path(out_model_path).name,
+            "best_epoch": loop.best_epoch + 1,
+            "epochs_run": loop.epoch + 1,
+            "stopped_by": loop.stopped_by,
+            "seconds": round(seconds, 1),
+            "device": str(device),
+            "num_threads": threads,
+            "deterministic": settings.deterministic,
+            "history": loop.history,
+        },
+        metrics=metrics,
+    )
+    save_model(model, meta, out_model_path, half=settings.half)
+    finish_checkpoint(run.ckpt, loop.stopped_by, loop.epoch)
+    return TrainResult(
+        model_path=out_model_path,
+        metrics=metrics,
+        epochs_run=loop.epoch + 1,
+        best_epoch=loop.best_epoch + 1,
+        seconds=seconds,
+        split_counts={k: len(v) for k, v in split.items()},
+        history=loop.history,
+        stopped_by=loop.stopped_by,
+    )
 
+
+def _split_photos(
+    dataset: PhotoDataset, settings: TrainSettings
+) -> tuple[dict[str, list[str]], tuple[list[Sample], list[Sample], list[Sample]]]:
+    """The seeded split (photo keys per part) and its (train, val, test) samples."""
     split = split_dataset(
         dataset.samples, settings.seed, settings.val_fraction, settings.test_fraction
     )
@@ -392,8 +529,21 @@ def _train_classifier(
     test_s = [by_key[k] for k in split["test"]]
     if not train_s or len({s.label for s in train_s}) < 2:
         raise InputError(f"training split needs photos of both classes (have {dataset.counts()})")
-    # Early stopping on the training loss when there is no validation set (tiny datasets).
-    monitor = val_s or train_s
+    return split, (train_s, val_s, test_s)
+
+
+def _classifier_run(
+    settings: TrainSettings,
+    out_model_path: Path,
+    split: dict[str, list[str]],
+    train_s: list[Sample],
+    val_s: list[Sample],
+    device: torch.device,
+    rng: random.Random,
+    started: float,
+) -> _ClassifierRun:
+    """Build the network (the split file is written once it is), the weighted loss, the
+    optimizer (head at ``lr``, unfrozen blocks at ``lr * backbone_lr_factor``) and caches."""
     model = build_model(settings.backbone, settings.pretrained, num_classes=2).to(device)
     write_json_atomic(split_path(out_model_path), {"seed": settings.seed, **split})
     n_pos = sum(s.label for s in train_s)
@@ -417,67 +567,53 @@ def _train_classifier(
         ],
         weight_decay=settings.weight_decay,
     )
-    base_lrs = [g["lr"] for g in optimizer.param_groups]
-    cache = PhotoCache(round(settings.input_size * 1.25), settings.cache_images)
-    eval_cache = PhotoCache(settings.input_size, settings.cache_images)
+    return _ClassifierRun(
+        settings=settings,
+        model=model,
+        optimizer=optimizer,
+        base_lrs=[g["lr"] for g in optimizer.param_groups],
+        criterion=criterion,
+        weights=weights,
+        n_blocks=len(blocks),
+        frozen=frozen,
+        train_s=train_s,
+        # Early stopping on the training loss when there is no validation set (tiny datasets).
+        monitor=val_s or train_s,
+        cache=PhotoCache(round(settings.input_size * 1.25), settings.cache_images),
+        eval_cache=PhotoCache(settings.input_size, settings.cache_images),
+        device=device,
+        rng=rng,
+        started=started,
+        ckpt=checkpoint_path(out_model_path),
+        ckpt_match={"settings_key": settings.key(), "split": split},
+    )
 
-    start_epoch = 0
-    best_loss = math.inf
-    best_epoch = -1
-    best_state: dict[str, torch.Tensor] = copy.deepcopy(model.state_dict())
-    history: list[dict[str, float]] = []
-    ckpt = checkpoint_path(out_model_path)
-    ckpt_match = {"settings_key": settings.key(), "split": split}
-    if settings.resume and ckpt.is_file():
-        state = load_checkpoint(ckpt, ckpt_match, model, optimizer, device)
-        best_state = state["best_state"]
-        best_loss, best_epoch = float(state["best_loss"]), int(state["best_epoch"])
-        history = list(state["history"])
-        start_epoch = int(state["epoch"]) + 1
 
-    stopped_by = "epochs"
-    epoch = start_epoch - 1
-    for epoch in range(start_epoch, settings.epochs):
+def _classifier_epochs(run: _ClassifierRun, loop: LoopState) -> None:
+    """Train from ``loop.start_epoch`` until the epochs, the time budget or the patience run
+    out: warm-up (head only), cosine decay, a validation pass and a checkpoint per epoch."""
+    settings, model, optimizer = run.settings, run.model, run.optimizer
+    for epoch in range(loop.start_epoch, settings.epochs):
+        loop.epoch = epoch
         warm = epoch < settings.warmup_epochs
-        set_trainable(model, len(blocks) if warm else frozen)
+        set_trainable(model, run.n_blocks if warm else run.frozen)
         # Cosine decay after warm-up.
         progress = max(0, epoch - settings.warmup_epochs) / max(
             1, settings.epochs - settings.warmup_epochs
         )
-        for g, lr0 in zip(optimizer.param_groups, base_lrs, strict=True):
+        for g, lr0 in zip(optimizer.param_groups, run.base_lrs, strict=True):
             g["lr"] = lr0 * 0.5 * (1 + math.cos(math.pi * progress))
         model.train()
         freeze_batchnorm_of_frozen(model)
-        total, seen = 0.0, 0
-        n_batches = math.ceil(len(train_s) / settings.batch_size)
-        out_of_time = False
-        for images, labels in track(
-            _train_batches(train_s, cache, settings, rng),
-            f"epoch {epoch + 1}/{settings.epochs}",
-            total=n_batches,
-            unit="batch",
-        ):
-            images, labels = images.to(device), labels.to(device)
-            optimizer.zero_grad(set_to_none=True)
-            loss = criterion(model(images), labels)
-            loss.backward()
-            optimizer.step()
-            total += float(loss.detach()) * len(labels)
-            seen += len(labels)
-            if (
-                settings.time_budget_s is not None
-                and time.perf_counter() - started > settings.time_budget_s
-            ):
-                out_of_time = True
-                break
+        train_loss, out_of_time = _classifier_epoch(run, epoch)
         val_loss, val_probs = _loss_on(
-            model, monitor, eval_cache, device, weights, settings.batch_size
+            model, run.monitor, run.eval_cache, run.device, run.weights, settings.batch_size
         )
-        val_m = binary_metrics([s.label for s in monitor], val_probs, settings.threshold)
-        history.append(
+        val_m = binary_metrics([s.label for s in run.monitor], val_probs, settings.threshold)
+        loop.history.append(
             {
                 "epoch": epoch + 1,
-                "train_loss": total / max(1, seen),
+                "train_loss": train_loss,
                 "val_loss": val_loss,
                 "val_accuracy": val_m["accuracy"] or 0.0,
                 "val_f1": val_m["f1"] or 0.0,
@@ -486,73 +622,64 @@ def _train_classifier(
         log.info(
             "epoch %d: train loss %.4f, val loss %.4f, val acc %.3f, val F1 %s",
             epoch + 1,
-            total / max(1, seen),
+            train_loss,
             val_loss,
             val_m["accuracy"],
             val_m["f1"],
         )
-        if val_loss < best_loss:
-            best_loss, best_epoch = val_loss, epoch
-            best_state = copy.deepcopy(model.state_dict())
-        save_checkpoint(
-            ckpt, model, optimizer, best_state, best_loss, best_epoch, epoch, history, **ckpt_match
-        )
+        loop.keep_if_best(epoch, val_loss, model)
+        loop.save(run.ckpt, model, optimizer, **run.ckpt_match)
         if out_of_time:
-            stopped_by = "time_budget"
+            loop.stopped_by = "time_budget"
             break
-        if epoch - best_epoch >= settings.patience and not warm:
-            stopped_by = "early_stopping"
+        if epoch - loop.best_epoch >= settings.patience and not warm:
+            loop.stopped_by = "early_stopping"
             break
 
-    model.load_state_dict(best_state)
-    model.eval()
+
+def _classifier_epoch(run: _ClassifierRun, epoch: int) -> tuple[float, bool]:
+    """One pass over the shuffled, augmented training photos: (mean training loss, whether
+    the time budget ran out, which ends the pass early)."""
+    settings = run.settings
+    total, seen = 0.0, 0
+    n_batches = math.ceil(len(run.train_s) / settings.batch_size)
+    for images, labels in track(
+        _train_batches(run.train_s, run.cache, settings, run.rng),
+        f"epoch {epoch + 1}/{settings.epochs}",
+        total=n_batches,
+        unit="batch",
+    ):
+        images, labels = images.to(run.device), labels.to(run.device)
+        run.optimizer.zero_grad(set_to_none=True)
+        loss = run.criterion(run.model(images), labels)
+        loss.backward()
+        run.optimizer.step()
+        total += float(loss.detach()) * len(labels)
+        seen += len(labels)
+        if (
+            settings.time_budget_s is not None
+            and time.perf_counter() - run.started > settings.time_budget_s
+        ):
+            return total / max(1, seen), True
+    return total / max(1, seen), False
+
+
+def _classifier_metrics(
+    run: _ClassifierRun, val_s: list[Sample], test_s: list[Sample]
+) -> dict[str, Any]:
+    """:func:`binary_metrics` of the val and test photos (LADI: also per label scheme)."""
     metrics: dict[str, Any] = {}
+    threshold = run.settings.threshold
     for name, part in (("val", val_s), ("test", test_s)):
         if not part:
             continue
         probs = predict_probabilities(
-            model, part, eval_cache, device, batch_size=settings.batch_size
+            run.model, part, run.eval_cache, run.device, batch_size=run.settings.batch_size
         )
-        metrics[name] = binary_metrics([s.label for s in part], probs, settings.threshold)
+        metrics[name] = binary_metrics([s.label for s in part], probs, threshold)
         if part[0].labels:  # LADI: also score against the other label schemes (Table 3)
             metrics[f"{name}_by_scheme"] = {
-                sch: binary_metrics([s.labels[sch] for s in part], probs, settings.threshold)
+                sch: binary_metrics([s.labels[sch] for s in part], probs, threshold)
                 for sch in part[0].labels
             }
-    seconds = time.perf_counter() - started
-    meta = ModelMeta(
-        backbone=settings.backbone,
-        classes=list(dataset.classes),
-        positive_index=1,
-        input_size=settings.input_size,
-        mean=list(model.info.mean),
-        std=list(model.info.std),
-        threshold=settings.threshold,
-        training={
-            "data": dataset.source,
-            "settings": dataclasses.asdict(settings),
-            "split": {k: len(v) for k, v in split.items()},
-            "split_file": split_path(out_model_path).name,
-            "best_epoch": best_epoch + 1,
-            "epochs_run": epoch + 1,
-            "stopped_by": stopped_by,
-            "seconds": round(seconds, 1),
-            "device": str(device),
-            "num_threads": threads,
-            "deterministic": settings.deterministic,
-            "history": history,
-        },
-        metrics=metrics,
-    )
-    save_model(model, meta, out_model_path, half=settings.half)
-    finish_checkpoint(ckpt, stopped_by, epoch)
-    return TrainResult(
-        model_path=out_model_path,
-        metrics=metrics,
-        epochs_run=epoch + 1,
-        best_epoch=best_epoch + 1,
-        seconds=seconds,
-        split_counts={k: len(v) for k, v in split.items()},
-        history=history,
-        stopped_by=stopped_by,
-    )
+    return metrics

@@ -249,6 +249,88 @@ def run_on_cluster(
         )  # fmt: skip
 
 
+def _check_reference_early(reference: Path, boundary: Path | None) -> None:
+    """As run_all: a reference evaluate cannot use fails now, not after the cluster's work."""
+    from damagemap.evaluate import load_extent
+    from damagemap.geo import LocalFrame
+
+    for path, what in ((reference, "reference"), (boundary, "boundary")):
+        if path is not None:
+            load_extent(path, LocalFrame(4326), what)
+
+
+class _Submission:
+    """What one cluster run submits: the SfM and registration of every tile not cached
+    (:meth:`submit_tiles`) and the detect parts (:meth:`detect`, the detect stage's
+    function)."""
+
+    def __init__(self, work: WorkDir, images_dir: Path, settings: Settings, tasks: _Tasks) -> None:
+        self.work = work
+        self.images_dir = images_dir
+        self.settings = settings
+        self.tasks = tasks
+        self.root, self.photos_dir = str(work.root.resolve()), str(images_dir)
+        self.remote = for_workers(settings)
+        self.geo = settings.georeference
+        self.tiles: list[Future] = []
+        self.submitted = False
+
+    def submit_tiles(self) -> None:
+        """Submit the SfM (unless cached) and the registration of every tile not yet
+        registered under its key."""
+        from damagemap.cluster.plan import (
+            register_is_cached,
+            register_task,
+            sfm_is_cached,
+            sfm_task,
+        )
+        from damagemap.georeference.stage import dem_digest, plan_flight
+
+        # Only once the detect stage swept stale temporaries (never while tasks write).
+        self.submitted = True
+        work, geo, tasks = self.work, self.geo, self.tasks
+        root, photos_dir = self.root, self.photos_dir
+        frame, plans = plan_flight(work, self.images_dir, geo)
+        if frame is None:
+            return
+        dem_id = dem_digest(geo.dem)  # once here, not on every worker
+        for plan in plans:
+            if register_is_cached(work, plan, geo, dem_id):
+                continue  # registered under its key: nothing to submit for this tile
+            name = "flight" if plan.tile is None else f"tile {plan.tile.index}"
+            sfm = None
+            if not sfm_is_cached(work, plan, geo):
+                sfm = tasks.submit(f"sfm {name}", sfm_task, root, photos_dir, geo, frame.epsg, plan)
+                self.tiles.append(sfm)
+            # The SfM future as an argument: Dask runs the registration after it, on a worker.
+            self.tiles.append(
+                tasks.submit(f"register {name}", register_task, root, photos_dir,
+                             self.remote.georeference, frame.epsg, plan, dem_id, sfm)
+            )  # fmt: skip
+
+    def detect(self) -> dict[str, Any]:
+        """The detect stage on the workers: the tiles first, then the detect parts; waits
+        for all of them and writes ``detections.json`` from the parts."""
+        from damagemap.cluster.plan import detect_parts, detect_task
+        from damagemap.detect import write_detections
+
+        work, tasks = self.work, self.tasks
+        self.submit_tiles()
+        parts = [
+            tasks.submit(f"detect part {k} ({len(images)} photos)", detect_task, self.root,
+                         self.photos_dir, self.remote, images)
+            for k, images in enumerate(detect_parts(work, self.settings))
+        ]  # fmt: skip
+        if not parts:  # no photo to classify: what one process writes then
+            from damagemap.detect import detect
+
+            return detect(work, self.images_dir, self.settings.detect)
+        tasks.wait(parts + self.tiles)  # all of them: progress counts every task
+        done = tasks.results_of(parts)
+        summary = write_detections(work, _merge_parts(done), self.settings.detect)
+        return summary
+
+
 def _run(
     work: WorkDir,
     client: Client,
@@ -261,85 +343,26 @@ def _run(
     force: set[str],
 ) -> list[StageResult]:
     from damagemap import pipeline
-    from damagemap.cluster.plan import (
-        detect_parts,
-        detect_task,
-        register_is_cached,
-        register_task,
-        sfm_is_cached,
-        sfm_task,
-    )
-    from damagemap.detect import write_detections
-    from damagemap.georeference.stage import dem_digest, plan_flight
 
     start = time.perf_counter()
     if reference is not None:
-        # As run_all: a reference evaluate cannot use fails now, not after the cluster's work.
-        from damagemap.evaluate import load_extent
-        from damagemap.geo import LocalFrame
-
-        for path, what in ((reference, "reference"), (boundary, "boundary")):
-            if path is not None:
-                load_extent(path, LocalFrame(4326), what)
+        _check_reference_early(reference, boundary)
     ingest = pipeline.stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)
     workers = check_workers(client, work, images_dir)
     log.info("cluster: %d workers, dashboard %s", workers, dashboard_note(client))
     tasks = _Tasks(client, settings.cluster.retries)
-    root, photos_dir = str(work.root.resolve()), str(images_dir)
-    remote = for_workers(settings)
-    geo = settings.georeference
-    tiles: list[Future] = []
-    submitted = False
-
-    def submit_tiles() -> None:
-        # Only once the detect stage swept stale temporaries (never while tasks write).
-        nonlocal submitted
-        submitted = True
-        frame, plans = plan_flight(work, images_dir, geo)
-        if frame is None:
-            return
-        dem_id = dem_digest(geo.dem)  # once here, not on every worker
-        for plan in plans:
-            if register_is_cached(work, plan, geo, dem_id):
-                continue  # registered under its key: nothing to submit for this tile
-            name = "flight" if plan.tile is None else f"tile {plan.tile.index}"
-            sfm = None
-            if not sfm_is_cached(work, plan, geo):
-                sfm = tasks.submit(f"sfm {name}", sfm_task, root, photos_dir, geo, frame.epsg, plan)
-                tiles.append(sfm)
-            # The SfM future as an argument: Dask runs the registration after it, on a worker.
-            tiles.append(
-                tasks.submit(f"register {name}", register_task, root, photos_dir,
-                             remote.georeference, frame.epsg, plan, dem_id, sfm)
-            )  # fmt: skip
-
-    def cluster_detect() -> dict[str, Any]:
-        submit_tiles()
-        parts = [
-            tasks.submit(f"detect part {k} ({len(images)} photos)", detect_task, root,
-                         photos_dir, remote, images)
-            for k, images in enumerate(detect_parts(work, settings))
-        ]  # fmt: skip
-        if not parts:  # no photo to classify: what one process writes then
-            from damagemap.detect import detect
-
-            return detect(work, images_dir, settings.detect)
-        tasks.wait(parts + tiles)  # all of them: progress counts every task
-        done = tasks.results_of(parts)
-        summary = write_detections(work, _merge_parts(done), settings.detect)
-        return summary
-
+    submission = _Submission(work, images_dir, settings, tasks)
     detect = pipeline.stage_detect(
         work,
         images_dir,
         settings,
         detections,
         "detect" in force,
-        detector=cluster_detect if detections is None else None,
+        detector=submission.detect if detections is None else None,
     )
-    if not submitted:  # detect was up to date (or imported): the tiles alone
-        submit_tiles()
-    tasks.results_of(tiles)
+    if not submission.submitted:  # detect was up to date (or imported): the tiles alone
+        submission.submit_tiles()
+    tasks.results_of(submission.tiles)
     results = pipeline.run_all(
         work,
         images_dir,

@@ -270,54 +270,12 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
     start = time.perf_counter()
     all_records = load_photos(work)
     candidates, photos = sfm_photos(all_records, images_dir)
-    results: dict[str, dict[str, Any]] = {p.image: _outcome(NOT_REGISTERED) for p in candidates}
-    # A photo listed by ingest but gone from the folder (moved, renamed) is reported, not fatal.
-    present = {p.image for p in photos}
-    for p in candidates:
-        if p.image not in present:
-            results[p.image] = _outcome(MISSING_FILE, f"file not found in {images_dir}")
-    models: list[dict[str, Any]] = []
-    regs: list[UnitRegistration] = []
-    mapper_error: str | None = None
+    results = _initial_outcomes(candidates, photos, images_dir)
     frame = flight_frame(photos)
-    # Loaded up front so that a missing, unreadable or CRS-less DEM fails before the SfM.
-    dem = Dem(settings.dem, frame.epsg) if (settings.dem and frame is not None) else None
-    if dem is not None and dem.units_assumed_metres:
-        log.warning(
-            "georeference: DEM %s says its vertical unit is %r; heights are used as metres",
-            dem.path,
-            dem.units,
-        )
-
-    if frame is not None and len(photos) < 2:
-        for r in results.values():
-            if r["status"] == MISSING_FILE:
-                continue
-            r["status"], r["reason"] = (
-                NOT_ENOUGH_PHOTOS,
-                "structure from motion needs at least 2 overlapping photos",
-            )
-    elif frame is not None:
-        baseline, spread = has_baseline(photos, frame, settings)
-        if not baseline:
-            for r in results.values():
-                if r["status"] == MISSING_FILE:
-                    continue
-                r["status"] = NO_GPS_BASELINE
-                r["reason"] = (
-                    f"all photos within {spread:.1f} m of each other: GPS cannot fix scale and orientation"
-                )
-        else:
-            try:
-                regs = _register_units(work, Path(images_dir), photos, frame, settings, dem)
-            except MapperError as exc:
-                mapper_error = str(exc)
-                for r in results.values():
-                    if r["status"] == NOT_REGISTERED:
-                        r["reason"] = mapper_error
-            else:
-                models = _merge_units(regs, photos, results, settings.tile_min_model_share)
-
+    dem = _load_dem(settings, frame)
+    regs, models, mapper_error = _georegister_flight(
+        work, images_dir, photos, frame, settings, dem, results
+    )
     # Each unit's SfM steps and registration (its task's cost on a cluster).
     timings = _sum_timings(regs)
     _write_outputs(
@@ -339,6 +297,92 @@ def georeference(work: WorkDir, images_dir: Path, settings: GeoreferenceSettings
             f"georeference: {mapper_error} (recorded in {work.georeference_json}; features and "
             "matches stay cached, rerun the same command to retry the mapping)"
         )
+    return _summary(photos, results, regs, timings)
+
+
+def _initial_outcomes(
+    candidates: list[PhotoRecord], photos: list[PhotoRecord], images_dir: Path
+) -> dict[str, dict[str, Any]]:
+    """Every candidate photo not registered yet, or its file missing from ``images_dir``."""
+    results: dict[str, dict[str, Any]] = {p.image: _outcome(NOT_REGISTERED) for p in candidates}
+    # A photo listed by ingest but gone from the folder (moved, renamed) is reported, not fatal.
+    present = {p.image for p in photos}
+    for p in candidates:
+        if p.image not in present:
+            results[p.image] = _outcome(MISSING_FILE, f"file not found in {images_dir}")
+    return results
+
+
+def _load_dem(settings: GeoreferenceSettings, frame: LocalFrame | None) -> Dem | None:
+    """The configured DEM in the flight's frame (None without one, or without photos)."""
+    # Loaded up front so that a missing, unreadable or CRS-less DEM fails before the SfM.
+    dem = Dem(settings.dem, frame.epsg) if (settings.dem and frame is not None) else None
+    if dem is not None and dem.units_assumed_metres:
+        log.warning(
+            "georeference: DEM %s says its vertical unit is %r; heights are used as metres",
+            dem.path,
+            dem.units,
+        )
+    return dem
+
+
+def _georegister_flight(
+    work: WorkDir,
+    images_dir: Path,
+    photos: list[PhotoRecord],
+    frame: LocalFrame | None,
+    settings: GeoreferenceSettings,
+    dem: Dem | None,
+    results: dict[str, dict[str, Any]],
+) -> tuple[list[UnitRegistration], list[dict[str, Any]], str | None]:
+    """SfM and georegistration of every unit, merged into ``results`` (in place); or every
+    photo's reason why none ran (too few photos, no GPS baseline, a failed mapper). Returns
+    the units' registrations, the flight's model reports and the mapper's error."""
+    models: list[dict[str, Any]] = []
+    regs: list[UnitRegistration] = []
+    mapper_error: str | None = None
+    if frame is not None and len(photos) < 2:
+        _set_all(
+            results,
+            NOT_ENOUGH_PHOTOS,
+            "structure from motion needs at least 2 overlapping photos",
+        )
+    elif frame is not None:
+        baseline, spread = has_baseline(photos, frame, settings)
+        if not baseline:
+            _set_all(
+                results,
+                NO_GPS_BASELINE,
+                f"all photos within {spread:.1f} m of each other: GPS cannot fix scale and orientation",
+            )
+        else:
+            try:
+                regs = _register_units(work, Path(images_dir), photos, frame, settings, dem)
+            except MapperError as exc:
+                mapper_error = str(exc)
+                for r in results.values():
+                    if r["status"] == NOT_REGISTERED:
+                        r["reason"] = mapper_error
+            else:
+                models = _merge_units(regs, photos, results, settings.tile_min_model_share)
+    return regs, models, mapper_error
+
+
+def _set_all(results: dict[str, dict[str, Any]], status: str, reason: str) -> None:
+    """Give every photo whose file is there ``status`` and ``reason`` (in place)."""
+    for r in results.values():
+        if r["status"] == MISSING_FILE:
+            continue
+        r["status"], r["reason"] = status, reason
+
+
+def _summary(
+    photos: list[PhotoRecord],
+    results: dict[str, dict[str, Any]],
+    regs: list[UnitRegistration],
+    timings: dict[str, dict[str, Any]],
+) -> dict[str, Any]:
+    """The stage's summary (its marker and report.json): counts, GPS residual, cache, timings."""
     counts: dict[str, int] = {}
     for r in results.values():
         counts[r["status"]] = counts.get(r["status"], 0) + 1
@@ -820,14 +864,10 @@ def _process_models(
     dem: Dem | None = None,
     tile: Tile | None = None,
 ) -> None:
-    frame = LocalFrame(sfm.epsg)
-    x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
-    alts = np.array([np.nan if p.alt is None else p.alt for p in photos], float)
-    alts = np.where(np.isnan(alts), np.nanmedian(alts) if np.isfinite(alts).any() else 0.0, alts)
-    gps = {
-        p.image: np.array([xi, yi, zi]) - sfm.origin
-        for p, xi, yi, zi in zip(photos, np.atleast_1d(x), np.atleast_1d(y), alts, strict=True)
-    }
+    """Georegister each of the unit's models (largest first), then every registered photo's
+    homography and footprint, into ``results`` and ``models`` (in place); then explain the
+    photos no model registered."""
+    gps = _gps_positions(sfm, photos)
     filters = _filters(settings)
     shift = np.array([[1.0, 0.0, sfm.origin[0]], [0.0, 1.0, sfm.origin[1]], [0.0, 0.0, 1.0]])
 
@@ -856,58 +896,109 @@ def _process_models(
         surface = _dem_surface(rec, names, gps, sfm.origin, dem, report, settings) if dem else None
         by_name = {im.name: im for im in rec.images.values()}
         for name in track(names, desc=f"homographies (model {k})"):
-            im = by_name[name]
-            r = results[name]
-            r.model = k
-            centre = np.asarray(im.projection_center())
-            r.camera_local = centre + sfm.origin
-            d = centre - gps[name]
-            r.gps_residual_m = float(np.linalg.norm(d))
-            r.gps_residual_horizontal_m = float(np.linalg.norm(d[:2]))
-            r.camera = _camera_model(im, sfm.origin)
-            r.dem_offset_m = report.extra.get("dem_offset_m") if surface else None
-            pix, xyz = _photo_correspondences(rec, im)
-            fit = fit_homography(
-                pix,
-                xyz[:, :2],
-                settings.homography_ransac_px,
-                settings.min_correspondences,
-                settings.seed,
-                settings.homography_ransac_iterations,
-                settings.homography_ransac_confidence,
-            )
-            r.fit = fit
-            if fit.homography is None:
-                r.status, r.reason = NO_HOMOGRAPHY, fit.reason
-                continue
-            fit.homography = shift @ fit.homography
-            cam = im.camera
-            height = float(centre[2] - plane.z_at(float(centre[0]), float(centre[1])))
-            if surface is not None:
-                # The homography stays (file contract), but the DEM gives the footprint.
-                cx, cy, cz = r.camera_local
-                ground = float(surface.height(np.array([cx]), np.array([cy]))[0])
-                fp = assess_dem(
-                    r.camera,
-                    surface,
-                    fit.inlier_ratio,
-                    filters,
-                    camera_height_m=float(cz - ground) if np.isfinite(ground) else height,
-                )
-            else:
-                fp = assess(
-                    fit.homography,
-                    int(cam.width),
-                    int(cam.height),
-                    fit.inlier_ratio,
-                    filters,
-                    nadir_xy=r.camera_local[:2],
-                    camera_height_m=height,
-                )
-            r.footprint = fp
-            r.status, r.reason = fp.status, fp.reason
+            im, r = by_name[name], results[name]
+            centre = _place_photo(r, k, im, gps[name], sfm.origin, report, surface)
+            _photo_footprint(r, rec, im, centre, plane, surface, shift, filters, settings)
 
-    info = sfm.photo_info
+    _explain_unregistered(results, sfm.photo_info)
+
+
+def _gps_positions(sfm: SfmResult, photos: list[PhotoRecord]) -> dict[str, np.ndarray]:
+    """Each photo's GPS position in the model frame (local minus the SfM origin); a missing
+    altitude is the median of the others (0 when none has one)."""
+    frame = LocalFrame(sfm.epsg)
+    x, y = frame.to_local([p.lon for p in photos], [p.lat for p in photos])
+    alts = np.array([np.nan if p.alt is None else p.alt for p in photos], float)
+    alts = np.where(np.isnan(alts), np.nanmedian(alts) if np.isfinite(alts).any() else 0.0, alts)
+    return {
+        p.image: np.array([xi, yi, zi]) - sfm.origin
+        for p, xi, yi, zi in zip(photos, np.atleast_1d(x), np.atleast_1d(y), alts, strict=True)
+    }
+
+
+def _place_photo(
+    r: PhotoResult,
+    k: int,
+    im: pycolmap.Image,
+    gps: np.ndarray,
+    origin: np.ndarray,
+    report: ModelReport,
+    surface: Surface | None,
+) -> np.ndarray:
+    """A registered photo's model, camera (local frame) and GPS residuals, into ``r``;
+    returns its camera centre (model frame)."""
+    r.model = k
+    centre = np.asarray(im.projection_center())
+    r.camera_local = centre + origin
+    d = centre - gps
+    r.gps_residual_m = float(np.linalg.norm(d))
+    r.gps_residual_horizontal_m = float(np.linalg.norm(d[:2]))
+    r.camera = _camera_model(im, origin)
+    r.dem_offset_m = report.extra.get("dem_offset_m") if surface else None
+    return centre
+
+
+def _photo_footprint(
+    r: PhotoResult,
+    rec: pycolmap.Reconstruction,
+    im: pycolmap.Image,
+    centre: np.ndarray,
+    plane: upright.Plane,
+    surface: Surface | None,
+    shift: np.ndarray,
+    filters: FootprintFilters,
+    settings: GeoreferenceSettings,
+) -> None:
+    """The photo's RANSAC homography to the ground (``shift``: model -> local frame), its
+    footprint (on the DEM ``surface`` when there is one, else by the homography) and the
+    filters' verdict, into ``r`` (placed by :func:`_place_photo`)."""
+    pix, xyz = _photo_correspondences(rec, im)
+    fit = fit_homography(
+        pix,
+        xyz[:, :2],
+        settings.homography_ransac_px,
+        settings.min_correspondences,
+        settings.seed,
+        settings.homography_ransac_iterations,
+        settings.homography_ransac_confidence,
+    )
+    r.fit = fit
+    if fit.homography is None:
+        r.status, r.reason = NO_HOMOGRAPHY, fit.reason
+        return
+    fit.homography = shift @ fit.homography
+    cam = im.camera
+    height = float(centre[2] - plane.z_at(float(centre[0]), float(centre[1])))
+    # Narrowing for the type checker: a registered image has a camera, _place_photo set these.
+    assert cam is not None and r.camera_local is not None and r.camera is not None
+    if surface is not None:
+        # The homography stays (file contract), but the DEM gives the footprint.
+        cx, cy, cz = r.camera_local
+        ground = float(surface.height(np.array([cx]), np.array([cy]))[0])
+        fp = assess_dem(
+            r.camera,
+            surface,
+            fit.inlier_ratio,
+            filters,
+            camera_height_m=float(cz - ground) if np.isfinite(ground) else height,
+        )
+    else:
+        fp = assess(
+            fit.homography,
+            int(cam.width),
+            int(cam.height),
+            fit.inlier_ratio,
+            filters,
+            nadir_xy=r.camera_local[:2],
+            camera_height_m=height,
+        )
+    r.footprint = fp
+    r.status, r.reason = fp.status, fp.reason
+
+
+def _explain_unregistered(results: dict[str, PhotoResult], info: dict[str, dict[str, Any]]) -> None:
+    """Why no model registered a photo: no features, no verified pair, or the mapper's
+    choice (from the SfM's per-photo diagnostics ``info``)."""
     for r in results.values():
         if r.model is not None or r.status != NOT_REGISTERED:
             continue
@@ -1027,35 +1118,11 @@ def _write_outputs(
     timings: dict[str, dict[str, Any]] | None = None,
     mapper_error: str | None = None,
 ) -> None:
+    """The stage's files: the georegistered models, footprints.geojson, georeference.json
+    and the statuses in images.geojson."""
     # 1. Georegistered COLMAP models (a new folder replaces the old one atomically), linked
     #    from the units' registration folders (one inode: no copy of the models).
-    offsets = _model_offsets(regs)
-    written = [
-        (u, m["index"], off + m["index"])
-        for u, off in zip(regs, offsets, strict=True)
-        for m in u.doc["models"]
-        if m["error"] is None
-    ]
-    if written:
-        origins: dict[str, list[float]] = {}
-        with atomic_path(work.sfm_model_dir) as tmp:
-            tmp.mkdir(parents=True)
-            for u, index, flight_index in written:
-                _link_tree(u.model_dir(index), tmp / str(flight_index))
-                origins[str(flight_index)] = u.doc["sfm"]["origin"]
-            first = next(iter(origins.values()))
-            (tmp / work.sfm_frame_json.name).write_text(
-                json.dumps(
-                    {
-                        "crs": f"EPSG:{regs[0].epsg}",
-                        "origin": first,
-                        # Tiles each have their own origin (equal to "origin" without tiles).
-                        "origins": origins,
-                        "note": "model coordinates = local - origin (of that model)",
-                    }
-                ),
-                encoding="utf-8",
-            )
+    _write_models(work, regs)
 
     # 2. footprints.geojson: every photo with a homography (features made by the units).
     crs = frame.crs_name if frame else None
@@ -1063,6 +1130,61 @@ def _write_outputs(
     write_geojson(work.footprints_geojson, features, extra={"local_crs": crs})
 
     # 3. georeference.json
+    doc = _georeference_doc(
+        crs, regs, results, models, len(features), seconds, dem, timings, mapper_error
+    )
+    work.write_json(work.georeference_json, doc)
+
+    # 4. Statuses into images.geojson (ingest's own status is kept).
+    _update_images_geojson(work, all_records, results)
+
+
+def _write_models(work: WorkDir, regs: list[UnitRegistration]) -> None:
+    """The units' georegistered models as ``OUT/sfm/model/I`` (I: the flight's model index),
+    hard-linked, with the frame file giving each model's origin; nothing without models."""
+    offsets = _model_offsets(regs)
+    written = [
+        (u, m["index"], off + m["index"])
+        for u, off in zip(regs, offsets, strict=True)
+        for m in u.doc["models"]
+        if m["error"] is None
+    ]
+    if not written:
+        return
+    origins: dict[str, list[float]] = {}
+    with atomic_path(work.sfm_model_dir) as tmp:
+        tmp.mkdir(parents=True)
+        for u, index, flight_index in written:
+            _link_tree(u.model_dir(index), tmp / str(flight_index))
+            origins[str(flight_index)] = u.doc["sfm"]["origin"]
+        first = next(iter(origins.values()))
+        (tmp / work.sfm_frame_json.name).write_text(
+            json.dumps(
+                {
+                    "crs": f"EPSG:{regs[0].epsg}",
+                    "origin": first,
+                    # Tiles each have their own origin (equal to "origin" without tiles).
+                    "origins": origins,
+                    "note": "model coordinates = local - origin (of that model)",
+                }
+            ),
+            encoding="utf-8",
+        )
+
+
+def _georeference_doc(
+    crs: str | None,
+    regs: list[UnitRegistration],
+    results: dict[str, dict[str, Any]],
+    models: list[dict[str, Any]],
+    with_homography: int,
+    seconds: float,
+    dem: Dem | None,
+    timings: dict[str, dict[str, Any]] | None,
+    mapper_error: str | None,
+) -> dict[str, Any]:
+    """georeference.json: counts, GPS residuals, plane tilts, the model reports, the SfM and
+    its tiles, timings, the ground (plane or DEM) and every photo's status."""
     registered = [r for r in results.values() if r["model"] is not None]
     tilts_b = [m["tilt_before_deg"] for m in models if m["tilt_before_deg"] is not None]
     tilts_a = [m["tilt_after_deg"] for m in models if m["tilt_after_deg"] is not None]
@@ -1070,15 +1192,11 @@ def _write_outputs(
     for r in results.values():
         status_counts[r["status"]] = status_counts.get(r["status"], 0) + 1
     main = next((m for m in models if m["error"] is None), None)
-    focal: dict[str, Any] = {}
-    for u in regs:
-        for name, v in u.doc["focal_source"].items():
-            focal.setdefault(name, v)
-    doc = {
+    return {
         "crs": crs,
         "total": len(results),
         "registered": len(registered),
-        "with_homography": len(features),
+        "with_homography": with_homography,
         "statuses": status_counts,
         "gps_residual_m": _stats(
             [r["gps_residual_m"] for r in registered if r["gps_residual_m"] is not None]
@@ -1107,31 +1225,43 @@ def _write_outputs(
         "ground": "plane fitted to the 3D points (RANSAC)"
         if dem is None
         else "DEM (footprints ray-cast onto it; up-vector from the fitted plane)",
-        "dem": None
-        if dem is None
-        else {
-            **dem.describe(),
-            "vertical_offset_m": {
-                str(m["index"]): m["extra"].get("dem_offset_m")
-                for m in models
-                if m["extra"].get("dem_offset_m") is not None
-            },
-        },
-        "images": [
-            {
-                "image": name,
-                "status": r["status"],
-                "reason": r["reason"],
-                "model": r["model"],
-                "focal_source": focal.get(name),
-            }
-            for name, r in results.items()
-        ],
+        "dem": _dem_doc(dem, models),
+        "images": _images_doc(regs, results),
     }
-    work.write_json(work.georeference_json, doc)
 
-    # 4. Statuses into images.geojson (ingest's own status is kept).
-    _update_images_geojson(work, all_records, results)
+
+def _dem_doc(dem: Dem | None, models: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """The DEM's description and each model's vertical offset to it (None without a DEM)."""
+    if dem is None:
+        return None
+    return {
+        **dem.describe(),
+        "vertical_offset_m": {
+            str(m["index"]): m["extra"].get("dem_offset_m")
+            for m in models
+            if m["extra"].get("dem_offset_m") is not None
+        },
+    }
+
+
+def _images_doc(
+    regs: list[UnitRegistration], results: dict[str, dict[str, Any]]
+) -> list[dict[str, Any]]:
+    """Every photo's status, reason, model and focal-length source (the first unit's)."""
+    focal: dict[str, Any] = {}
+    for u in regs:
+        for name, v in u.doc["focal_source"].items():
+            focal.setdefault(name, v)
+    return [
+        {
+            "image": name,
+            "status": r["status"],
+            "reason": r["reason"],
+            "model": r["model"],
+            "focal_source": focal.get(name),
+        }
+        for name, r in results.items()
+    ]
 
 
 def _link_tree(src: Path, dst: Path) -> None:

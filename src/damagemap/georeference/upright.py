@@ -276,26 +276,9 @@ def georegister(
     """
     cameras = np.asarray(cameras, float)
     gps = np.asarray(gps, float)
-    if len(cameras) < 2:
-        raise RegistrationError("fewer than 2 registered photos with GPS")
-    spread_gps = float(np.sqrt(((gps - gps.mean(axis=0)) ** 2).sum(axis=1).mean()))
-    spread_cam = float(np.sqrt(((cameras - cameras.mean(axis=0)) ** 2).sum(axis=1).mean()))
-    if (
-        spread_gps < max(MIN_GPS_SPREAD_M, MIN_GPS_SPREAD_SIGMAS * gps_sigma_m)
-        or spread_cam <= POINT_SPREAD
-    ):
-        raise RegistrationError(
-            f"GPS positions span only {spread_gps:.1f} m (all photos at about one position): "
-            "scale and orientation cannot be fixed"
-        )
+    scale = _gps_scale(cameras, gps, gps_sigma_m)
     ratio = principal_axis_ratio(gps)
-    if len(points) < 3:
-        raise RegistrationError("too few 3D points to fit the ground plane")
-    s0 = spread_gps / spread_cam  # Model units -> metres, for the plane threshold.
-    plane = fit_plane_ransac(points, plane_threshold_m / s0, rng, plane_iterations)
-    if plane is None:
-        raise RegistrationError("no ground plane found among the 3D points")
-    plane = orient_toward(plane, cameras)
+    plane = _model_plane(points, cameras, plane_threshold_m / scale, rng, plane_iterations)
 
     plain, plain_keep = robust_fit(cameras, gps, 3, gps_sigma_m, outlier_rounds, outlier_sigmas)
     tilt_before = tilt_deg(plain.rotation @ plane.normal)
@@ -304,11 +287,9 @@ def georegister(
     transform, keep = plain, plain_keep
     if always_upright or ratio < collinearity_ratio or tilt_before > max_tilt_deg:
         method = "upright"
-        up = Similarity(1.0, rotation_between(plane.normal, np.array([0.0, 0.0, 1.0])), np.zeros(3))
-        yaw, keep = robust_fit(
-            up.apply(cameras), gps, 2, gps_sigma_m, outlier_rounds, outlier_sigmas
+        transform, keep = _upright_fit(
+            cameras, gps, plane, gps_sigma_m, outlier_rounds, outlier_sigmas
         )
-        transform = yaw.compose(up)
 
     pts_after = transform.apply(points[plane.inliers])
     refit = fit_plane_ransac(pts_after, plane_threshold_m, rng, plane_iterations)
@@ -321,18 +302,68 @@ def georegister(
         tilt_before_deg=tilt_before,
         tilt_after_deg=tilt_after,
         gps_inliers=keep,
-        info={
-            "upright_reason": (
-                "collinear"
-                if ratio < collinearity_ratio
-                else "always"
-                if always_upright
-                else "tilt"
-                if method == "upright"
-                else None
-            )
-        },
+        info={"upright_reason": _upright_reason(method, ratio, collinearity_ratio, always_upright)},
     )
+
+
+def _gps_scale(cameras: np.ndarray, gps: np.ndarray, gps_sigma_m: float) -> float:
+    """Model units -> metres (RMS spreads of GPS over cameras); raises when the GPS positions
+    cannot fix scale and orientation (fewer than 2, or all at about one position)."""
+    if len(cameras) < 2:
+        raise RegistrationError("fewer than 2 registered photos with GPS")
+    spread_gps = float(np.sqrt(((gps - gps.mean(axis=0)) ** 2).sum(axis=1).mean()))
+    spread_cam = float(np.sqrt(((cameras - cameras.mean(axis=0)) ** 2).sum(axis=1).mean()))
+    if (
+        spread_gps < max(MIN_GPS_SPREAD_M, MIN_GPS_SPREAD_SIGMAS * gps_sigma_m)
+        or spread_cam <= POINT_SPREAD
+    ):
+        raise RegistrationError(
+            f"GPS positions span only {spread_gps:.1f} m (all photos at about one position): "
+            "scale and orientation cannot be fixed"
+        )
+    return spread_gps / spread_cam
+
+
+def _model_plane(
+    points: np.ndarray,
+    cameras: np.ndarray,
+    threshold: float,
+    rng: np.random.Generator | None,
+    iterations: int,
+) -> Plane:
+    """The ground plane in model units (``threshold`` too), normal toward the cameras."""
+    if len(points) < 3:
+        raise RegistrationError("too few 3D points to fit the ground plane")
+    plane = fit_plane_ransac(points, threshold, rng, iterations)
+    if plane is None:
+        raise RegistrationError("no ground plane found among the 3D points")
+    return orient_toward(plane, cameras)
+
+
+def _upright_fit(
+    cameras: np.ndarray,
+    gps: np.ndarray,
+    plane: Plane,
+    gps_sigma_m: float,
+    outlier_rounds: int,
+    outlier_sigmas: float,
+) -> tuple[Similarity, np.ndarray]:
+    """The plane's normal rotated to vertical, then only yaw, scale and translation fitted to
+    GPS; the similarity and the GPS inliers."""
+    up = Similarity(1.0, rotation_between(plane.normal, np.array([0.0, 0.0, 1.0])), np.zeros(3))
+    yaw, keep = robust_fit(up.apply(cameras), gps, 2, gps_sigma_m, outlier_rounds, outlier_sigmas)
+    return yaw.compose(up), keep
+
+
+def _upright_reason(
+    method: str, ratio: float, collinearity_ratio: float, always_upright: bool
+) -> str | None:
+    """Why the plane gave "up" (None: the full similarity was kept)."""
+    if ratio < collinearity_ratio:
+        return "collinear"
+    if always_upright:
+        return "always"
+    return "tilt" if method == "upright" else None
 
 
 def ground_plane(

@@ -439,6 +439,140 @@ class _Landscape:
         return cx * self.ct + cy * self.st, -cx * self.st + cy * self.ct
 
 
+@dataclass
+class _Grids:
+    """Texture and flood grid sizes of a ground covering given bounds (see :func:`_grids`)."""
+
+    x0: float
+    y1: float
+    #: Texture texel size and texture size (w, h); the flood grid is (wf, hf) cells of
+    #: flood_res = res x an integer.
+    res: float
+    w: int
+    h: int
+    wf: int
+    hf: int
+    flood_res: float
+
+    @property
+    def full(self) -> tuple[float, float, float, float]:
+        """(xmin, ymin, xmax, ymax) of the texture (the bounds rounded up to flood cells)."""
+        return (self.x0, self.y1 - self.h * self.res, self.x0 + self.w * self.res, self.y1)
+
+
+def _grids(spec: GroundSpec, bounds: tuple[float, float, float, float]) -> _Grids:
+    """Texel size (coarsened to the texel budget) and grid sizes; ValueError when too large."""
+    xmin, ymin, xmax, ymax = bounds
+    k = max(1, int(spec.flood_cell_texels))
+    res = float(spec.resolution_m)
+    area = (xmax - xmin) * (ymax - ymin)
+    if area / (res * res) > spec.max_texels:
+        res = math.sqrt(area / spec.max_texels)
+    # Texture size is a multiple of the flood cell so both grids share their outer edges.
+    wf = int(math.ceil((xmax - xmin) / (res * k)))
+    hf = int(math.ceil((ymax - ymin) / (res * k)))
+    w, h = wf * k, hf * k
+    if max(w, h) >= 32767:  # OpenCV's remap indexes sources with 16-bit coordinates.
+        raise ValueError(f"ground raster {w} x {h} too large: raise resolution_m")
+    return _Grids(x0=xmin, y1=ymax, res=res, w=w, h=h, wf=wf, hf=hf, flood_res=res * k)
+
+
+def _river(
+    rng: np.random.Generator,
+    g: _Grids,
+    bounds: tuple[float, float, float, float],
+    boundary: shapely.Geometry,
+    river_hint: tuple[tuple[float, float], float] | None,
+) -> tuple[NDArray[np.float64], float, NDArray[np.uint8]]:
+    """The river's centre line, its width and its channel (1) on the flood grid."""
+    xmin, ymin, xmax, ymax = bounds
+    if river_hint is None:
+        c = boundary.centroid
+        bx0, by0, bx1, by1 = boundary.bounds
+        direction = 90.0 if (bx1 - bx0) >= (by1 - by0) else 0.0
+        river_hint = ((c.x, c.y), direction + rng.uniform(-25, 25))
+    (rx, ry), rdir = river_hint
+    river_pts = _river_polyline(rng, (rx, ry), rdir, max(xmax - xmin, ymax - ymin) * 1.6)
+    river_width = rng.uniform(25.0, 45.0)
+    river_grid = np.zeros((g.hf, g.wf), np.uint8)
+    rp = np.column_stack(
+        [(river_pts[:, 0] - g.x0) / g.flood_res - 0.5, (g.y1 - river_pts[:, 1]) / g.flood_res - 0.5]
+    )
+    cv2.polylines(
+        river_grid,
+        [np.round(rp * 16).astype(np.int32)],
+        False,
+        1,
+        max(1, int(round(river_width / g.flood_res))),
+        cv2.LINE_8,
+        shift=4,
+    )
+    return river_pts, river_width, river_grid
+
+
+def _flood_field(
+    rng: np.random.Generator,
+    spec: GroundSpec,
+    g: _Grids,
+    boundary: shapely.Geometry,
+    river_grid: NDArray[np.uint8],
+) -> tuple[F32, F32 | None, NDArray[np.bool_]]:
+    """Flood field, DEM (or None) and boundary mask, all on the flood grid."""
+    hf, wf, flood_res = g.hf, g.wf, g.flood_res
+    dist = (
+        cv2.distanceTransform((1 - river_grid).astype(np.uint8), cv2.DIST_L2, 5) * flood_res
+    )  # metres
+    noise = fractal_noise(rng, (hf, wf), 400.0 / flood_res, 5, 0.55)
+    base = -dist / 350.0 + 0.9 * noise
+    dem = None
+    if spec.dem_relief_m > 0:
+        relief = fractal_noise(rng, (hf, wf), 900.0 / flood_res, 3, 0.5)
+        # Lower ground near the river (gentle: slopes of a few %), and the water rises over
+        # this terrain, so the flood fills the valley and the low ground.
+        dem = (spec.dem_relief_m * (0.6 * relief + 0.4 * np.tanh(dist / 600.0))).astype(np.float32)
+        base = -dem / np.float32(spec.dem_relief_m) * np.float32(2.0) + 0.25 * noise
+    inside = _rasterize(boundary, g.x0, g.y1, flood_res, (hf, wf))
+    target = float(np.clip(spec.flood_fraction, 0.0, 0.95))
+    f = _rising_water(base, river_grid.astype(bool), inside, target)
+    return f, dem, inside
+
+
+def _fine_raster(
+    land: _Landscape,
+    spec: GroundSpec,
+    g: _Grids,
+    fine_bounds: tuple[float, float, float, float] | None,
+    cameras: list[Any] | None,
+    max_range_m: float,
+    workers: int | None,
+) -> Raster | None:
+    """The finer raster where the cameras see closer than a coarse texel, if worth it."""
+    res, full = g.res, g.full
+    min_gsd = 0.0
+    if fine_bounds is None and cameras:
+        window = fine_window(cameras, spec.ground_elevation_m, res, max_range_m)
+        if window is not None:
+            fine_bounds, min_gsd = window
+    if fine_bounds is None or spec.max_fine_texels <= 0:
+        return None
+    fx0, fy0 = max(fine_bounds[0], full[0]), max(fine_bounds[1], full[1])
+    fx1, fy1 = min(fine_bounds[2], full[2]), min(fine_bounds[3], full[3])
+    if not (fx1 > fx0 and fy1 > fy0):
+        return None
+    # No finer than the photos resolve (min_gsd) nor than the texel budget allows.
+    fres = max(
+        spec.fine_resolution_m,
+        min_gsd,
+        math.sqrt((fx1 - fx0) * (fy1 - fy0) / spec.max_fine_texels),
+    )
+    fw, fh = int(math.ceil((fx1 - fx0) / fres)), int(math.ceil((fy1 - fy0) / fres))
+    # Worth it only when clearly finer than the coarse raster.
+    if not (fres < 0.75 * res and max(fw, fh) < 32767):
+        return None
+    tex = paint_raster(land, fx0, fy1, fres, (fh, fw), raster_id=1, workers=workers)
+    return Raster(x0=fx0, y1=fy1, res=fres, texture=tex)
+
+
 def generate_ground(
     spec: GroundSpec,
     bounds: tuple[float, float, float, float],
@@ -459,98 +593,28 @@ def generate_ground(
     ``workers``: threads painting bands of rows (default up to 2); the result does not depend
     on it.
     """
+    # One generator, drawn in this order: river, flood terrain, pond, landscape.
     rng = np.random.default_rng([spec.seed, 0x6D0])
-    xmin, ymin, xmax, ymax = bounds
-    k = max(1, int(spec.flood_cell_texels))
-    res = float(spec.resolution_m)
-    area = (xmax - xmin) * (ymax - ymin)
-    if area / (res * res) > spec.max_texels:
-        res = math.sqrt(area / spec.max_texels)
-    # Texture size is a multiple of the flood cell so both grids share their outer edges.
-    wf = int(math.ceil((xmax - xmin) / (res * k)))
-    hf = int(math.ceil((ymax - ymin) / (res * k)))
-    w, h = wf * k, hf * k
-    if max(w, h) >= 32767:  # OpenCV's remap indexes sources with 16-bit coordinates.
-        raise ValueError(f"ground raster {w} x {h} too large: raise resolution_m")
-    flood_res = res * k
-    x0, y1 = xmin, ymax
-    full = (x0, y1 - h * res, x0 + w * res, y1)
-
-    # -- flood field on its grid ---------------------------------------------------------
-    if river_hint is None:
-        c = boundary.centroid
-        bx0, by0, bx1, by1 = boundary.bounds
-        direction = 90.0 if (bx1 - bx0) >= (by1 - by0) else 0.0
-        river_hint = ((c.x, c.y), direction + rng.uniform(-25, 25))
-    (rx, ry), rdir = river_hint
-    river_pts = _river_polyline(rng, (rx, ry), rdir, max(xmax - xmin, ymax - ymin) * 1.6)
-    river_width = rng.uniform(25.0, 45.0)
-    river_grid = np.zeros((hf, wf), np.uint8)
-    rp = np.column_stack(
-        [(river_pts[:, 0] - x0) / flood_res - 0.5, (y1 - river_pts[:, 1]) / flood_res - 0.5]
-    )
-    cv2.polylines(
-        river_grid,
-        [np.round(rp * 16).astype(np.int32)],
-        False,
-        1,
-        max(1, int(round(river_width / flood_res))),
-        cv2.LINE_8,
-        shift=4,
-    )
-    dist = (
-        cv2.distanceTransform((1 - river_grid).astype(np.uint8), cv2.DIST_L2, 5) * flood_res
-    )  # metres
-    noise = fractal_noise(rng, (hf, wf), 400.0 / flood_res, 5, 0.55)
-    base = -dist / 350.0 + 0.9 * noise
-    dem = None
-    if spec.dem_relief_m > 0:
-        relief = fractal_noise(rng, (hf, wf), 900.0 / flood_res, 3, 0.5)
-        # Lower ground near the river (gentle: slopes of a few %), and the water rises over
-        # this terrain, so the flood fills the valley and the low ground.
-        dem = (spec.dem_relief_m * (0.6 * relief + 0.4 * np.tanh(dist / 600.0))).astype(np.float32)
-        base = -dem / np.float32(spec.dem_relief_m) * np.float32(2.0) + 0.25 * noise
-    inside = _rasterize(boundary, x0, y1, flood_res, (hf, wf))
-    target = float(np.clip(spec.flood_fraction, 0.0, 0.95))
-    f = _rising_water(base, river_grid.astype(bool), inside, target)
-
-    # -- pond: standing water away from the flood ----------------------------------------
-    pond_geom, pond_grid = _place_pond(rng, f, inside, x0, y1, flood_res)
+    g = _grids(spec, bounds)
+    river_pts, river_width, river_grid = _river(rng, g, bounds, boundary, river_hint)
+    f, dem, inside = _flood_field(rng, spec, g, boundary, river_grid)
+    # Pond: standing water away from the flood.
+    pond_geom, pond_grid = _place_pond(rng, f, inside, g.x0, g.y1, g.flood_res)
     # Keep the flood off the pond (the pond is water but not damage).
     f = np.where(pond_grid, np.minimum(f, -0.5), f).astype(np.float32)
 
     land = _build_landscape(
-        rng, spec, full, x0, y1, f, flood_res, river_pts, river_width, pond_geom
+        rng, spec, g.full, g.x0, g.y1, f, g.flood_res, river_pts, river_width, pond_geom
     )
-    texture = paint_raster(land, x0, y1, res, (h, w), raster_id=0, workers=workers)
-    fine = None
-    min_gsd = 0.0
-    if fine_bounds is None and cameras:
-        window = fine_window(cameras, spec.ground_elevation_m, res, max_range_m)
-        if window is not None:
-            fine_bounds, min_gsd = window
-    if fine_bounds is not None and spec.max_fine_texels > 0:
-        fx0, fy0 = max(fine_bounds[0], full[0]), max(fine_bounds[1], full[1])
-        fx1, fy1 = min(fine_bounds[2], full[2]), min(fine_bounds[3], full[3])
-        if fx1 > fx0 and fy1 > fy0:
-            # No finer than the photos resolve (min_gsd) nor than the texel budget allows.
-            fres = max(
-                spec.fine_resolution_m,
-                min_gsd,
-                math.sqrt((fx1 - fx0) * (fy1 - fy0) / spec.max_fine_texels),
-            )
-            fw, fh = int(math.ceil((fx1 - fx0) / fres)), int(math.ceil((fy1 - fy0) / fres))
-            # Worth it only when clearly finer than the coarse raster.
-            if fres < 0.75 * res and max(fw, fh) < 32767:
-                tex = paint_raster(land, fx0, fy1, fres, (fh, fw), raster_id=1, workers=workers)
-                fine = Raster(x0=fx0, y1=fy1, res=fres, texture=tex)
+    texture = paint_raster(land, g.x0, g.y1, g.res, (g.h, g.w), raster_id=0, workers=workers)
+    fine = _fine_raster(land, spec, g, fine_bounds, cameras, max_range_m, workers)
     return Ground(
-        x0=x0,
-        y1=y1,
-        res=res,
+        x0=g.x0,
+        y1=g.y1,
+        res=g.res,
         texture=texture,
         flood_field=f,
-        flood_res=flood_res,
+        flood_res=g.flood_res,
         ground_elevation_m=spec.ground_elevation_m,
         dem=dem,
         standing_water=pond_geom,
@@ -688,23 +752,38 @@ def _build_landscape(
     return land
 
 
-def _place_objects(
-    rng: np.random.Generator,
-    land: _Landscape,
-    spec: GroundSpec,
-    bounds: tuple[float, float, float, float],
-) -> None:
-    """Houses on a lattice of lots aligned with the road grid (a subdivision), some lots
-    empty, none on a road; the odd farm building in the fields; tree clusters and singles."""
+#: Roof colours (RGB) of houses; barns are metal grey.
+_ROOFS = np.array(
+    [[70, 70, 74], [105, 100, 98], [120, 80, 62], [150, 145, 140], [60, 85, 150], [90, 70, 55]],
+    np.float32,
+)
+
+
+@dataclass
+class _Sun:
+    """Shadow offset per metre of object height, and the unit vector towards the sun."""
+
+    off: NDArray[np.float64]
+    to_sun: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, spec: GroundSpec) -> _Sun:
+        sun_az = math.radians(spec.sun_azimuth_deg)
+        # Shadows fall away from the sun: offset per metre of object height.
+        shadow_len = 1.0 / math.tan(math.radians(spec.sun_elevation_deg))
+        return cls(
+            off=np.array([-math.sin(sun_az), -math.cos(sun_az)]) * shadow_len,
+            to_sun=np.array([math.sin(sun_az), math.cos(sun_az)]),
+        )
+
+
+def _lots(
+    rng: np.random.Generator, land: _Landscape, bounds: tuple[float, float, float, float]
+) -> tuple[float, float, NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_], NDArray[Any]]:
+    """Lot size (su, sv), lot centres (xs, ys) inside the bounds, whether each is clear of
+    the roads, and its parcel type: a lattice aligned with the road grid."""
     xmin, ymin, xmax, ymax = bounds
     ct, st = land.ct, land.st
-    sun_az = math.radians(spec.sun_azimuth_deg)
-    # Shadows fall away from the sun: offset per metre of object height.
-    shadow_len = 1.0 / math.tan(math.radians(spec.sun_elevation_deg))
-    sun_off = np.array([-math.sin(sun_az), -math.cos(sun_az)]) * shadow_len
-    to_sun = np.array([math.sin(sun_az), math.cos(sun_az)])
-    ex = np.array([ct, st])  # Grid axis u in (east, north).
-    ey = np.array([-st, ct])  # Grid axis v.
     su, sv = rng.uniform(24.0, 30.0), rng.uniform(28.0, 36.0)
     cu = [(cx - land.x0) * ct + (cy - land.y1) * st for cx in (xmin, xmax) for cy in (ymin, ymax)]
     cvv = [-(cx - land.x0) * st + (cy - land.y1) * ct for cx in (xmin, xmax) for cy in (ymin, ymax)]
@@ -724,50 +803,59 @@ def _place_objects(
 
     clear = np.minimum(road_distance(uu, land.road_u), road_distance(vv, land.road_v)) > 11.0
     kind = land.ptype[land.parcel_index(uu, vv)]
-    draw = rng.random(len(xs))
-    house = clear & (kind == PARCEL_RESIDENTIAL) & (draw < 0.72)
-    barn = clear & ((kind == PARCEL_CROP) | (kind == PARCEL_PASTURE)) & (draw < 0.012)
-    roofs = np.array(
-        [[70, 70, 74], [105, 100, 98], [120, 80, 62], [150, 145, 140], [60, 85, 150], [90, 70, 55]],
-        np.float32,
-    )
-    # Nothing is built in the river channel or the pond.
-    water = shapely.union(
-        shapely.LineString(land.river_pts).buffer(land.river_width / 2 + 8.0), land.pond.buffer(8.0)
-    )
-    shapely.prepare(water)
-    dry = ~shapely.contains_xy(water, xs, ys)
-    sel = (house | barn) & dry
-    for x, y, is_barn in zip(xs[sel], ys[sel], barn[sel], strict=True):
-        if is_barn:
-            L, W, height = rng.uniform(20, 32), rng.uniform(12, 18), rng.uniform(6.0, 9.0)
-            color = np.array([168, 170, 172], np.float32) * rng.uniform(0.85, 1.1)
-        else:
-            L, W = rng.uniform(10, min(su, sv) - 5), rng.uniform(8, min(su, sv) - 12)
-            height = rng.uniform(3.5, 7.0)
-            color = roofs[rng.integers(len(roofs))] * rng.uniform(0.85, 1.15)
-        a, b = (ex, ey) if rng.random() < 0.5 else (ey, ex)
-        c = np.array([x, y]) + rng.uniform(-1.5, 1.5, 2)
-        corners = np.array(
-            [c + sa * L / 2 * a + sb * W / 2 * b for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
-        )
-        # Two roof planes split at the ridge (along the long axis a), one lit, one shaded.
-        half1 = np.array(
-            [c - L / 2 * a - W / 2 * b, c + L / 2 * a - W / 2 * b, c + L / 2 * a, c - L / 2 * a]
-        )
-        half2 = np.array(
-            [c - L / 2 * a, c + L / 2 * a, c + L / 2 * a + W / 2 * b, c - L / 2 * a + W / 2 * b]
-        )
-        shadow = np.vstack([corners, corners[::-1] + sun_off * height])
-        land.houses.append(
-            _House(
-                corners=corners,
-                halves=(half1, half2),
-                shadow=shadow,
-                color=color.astype(np.float32),
-            )
-        )
+    return su, sv, xs, ys, clear, kind
 
+
+def _house(
+    rng: np.random.Generator,
+    land: _Landscape,
+    x: float,
+    y: float,
+    is_barn: bool,
+    lot: tuple[float, float],
+    sun: _Sun,
+) -> _House:
+    """A house (or barn) on the lot centred at (x, y): size, roof colour, orientation."""
+    su, sv = lot
+    ex = np.array([land.ct, land.st])  # Grid axis u in (east, north).
+    ey = np.array([-land.st, land.ct])  # Grid axis v.
+    if is_barn:
+        L, W, height = rng.uniform(20, 32), rng.uniform(12, 18), rng.uniform(6.0, 9.0)
+        color = np.array([168, 170, 172], np.float32) * rng.uniform(0.85, 1.1)
+    else:
+        L, W = rng.uniform(10, min(su, sv) - 5), rng.uniform(8, min(su, sv) - 12)
+        height = rng.uniform(3.5, 7.0)
+        color = _ROOFS[rng.integers(len(_ROOFS))] * rng.uniform(0.85, 1.15)
+    a, b = (ex, ey) if rng.random() < 0.5 else (ey, ex)
+    c = np.array([x, y]) + rng.uniform(-1.5, 1.5, 2)
+    corners = np.array(
+        [c + sa * L / 2 * a + sb * W / 2 * b for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    )
+    # Two roof planes split at the ridge (along the long axis a), one lit, one shaded.
+    half1 = np.array(
+        [c - L / 2 * a - W / 2 * b, c + L / 2 * a - W / 2 * b, c + L / 2 * a, c - L / 2 * a]
+    )
+    half2 = np.array(
+        [c - L / 2 * a, c + L / 2 * a, c + L / 2 * a + W / 2 * b, c - L / 2 * a + W / 2 * b]
+    )
+    shadow = np.vstack([corners, corners[::-1] + sun.off * height])
+    return _House(
+        corners=corners,
+        halves=(half1, half2),
+        shadow=shadow,
+        color=color.astype(np.float32),
+    )
+
+
+def _place_trees(
+    rng: np.random.Generator,
+    land: _Landscape,
+    bounds: tuple[float, float, float, float],
+    water: shapely.Geometry,
+    sun: _Sun,
+) -> None:
+    """Tree clusters and single trees, none in the water."""
+    xmin, ymin, xmax, ymax = bounds
     n_clusters = int((xmax - xmin) * (ymax - ymin) / 40000.0)
     centres = np.column_stack(
         [rng.uniform(xmin, xmax, n_clusters), rng.uniform(ymin, ymax, n_clusters)]
@@ -787,18 +875,43 @@ def _place_objects(
         else []
     )
     for (p, r), wet in zip(spots, in_water, strict=True):
-        th = rng.uniform(6, 15)
+        th = rng.uniform(6, 15)  # Drawn for wet spots too: the draws stay in step.
         if wet:
             continue  # No trees standing in the river channel or the pond.
         land.trees.append(
             _Tree(
                 centre=p,
                 radius=r,
-                shadow_centre=p + sun_off * th * 0.6,
-                highlight=p + to_sun * r * 0.35,
+                shadow_centre=p + sun.off * th * 0.6,
+                highlight=p + sun.to_sun * r * 0.35,
                 tone=float(rng.uniform(0.75, 1.2)),
             )
         )
+
+
+def _place_objects(
+    rng: np.random.Generator,
+    land: _Landscape,
+    spec: GroundSpec,
+    bounds: tuple[float, float, float, float],
+) -> None:
+    """Houses on a lattice of lots aligned with the road grid (a subdivision), some lots
+    empty, none on a road; the odd farm building in the fields; tree clusters and singles."""
+    sun = _Sun.of(spec)
+    su, sv, xs, ys, clear, kind = _lots(rng, land, bounds)
+    draw = rng.random(len(xs))
+    house = clear & (kind == PARCEL_RESIDENTIAL) & (draw < 0.72)
+    barn = clear & ((kind == PARCEL_CROP) | (kind == PARCEL_PASTURE)) & (draw < 0.012)
+    # Nothing is built in the river channel or the pond.
+    water = shapely.union(
+        shapely.LineString(land.river_pts).buffer(land.river_width / 2 + 8.0), land.pond.buffer(8.0)
+    )
+    shapely.prepare(water)
+    dry = ~shapely.contains_xy(water, xs, ys)
+    sel = (house | barn) & dry
+    for x, y, is_barn in zip(xs[sel], ys[sel], barn[sel], strict=True):
+        land.houses.append(_house(rng, land, x, y, is_barn, (su, sv), sun))
+    _place_trees(rng, land, bounds, water, sun)
 
 
 def paint_raster(
