@@ -731,7 +731,6 @@ def train_segmenter(
     from damagemap.classify.datasets import split_dataset
     from damagemap.classify.modelfile import save_model
     from damagemap.classify.train import (
-        TrainResult,
         choose_threads,
         finish_checkpoint,
         resolve_device,
@@ -776,16 +775,7 @@ def train_segmenter(
         finish_checkpoint(run.ckpt, loop.stopped_by, loop.epoch)
     finally:
         torch.use_deterministic_algorithms(was_det)
-    return TrainResult(
-        model_path=out_model_path,
-        metrics=metrics,
-        epochs_run=loop.epoch + 1,
-        best_epoch=loop.best_epoch + 1,
-        seconds=seconds,
-        split_counts={k: len(v) for k, v in split.items()},
-        history=loop.history,
-        stopped_by=loop.stopped_by,
-    )
+    return loop.result(out_model_path, metrics, seconds, split)
 
 
 def _segment_settings(settings: Any, photo_rule: str | None, lr_schedule: str | None) -> Any:
@@ -991,6 +981,8 @@ def _epoch_order(run: _SegmentRun) -> list[int]:
 def _segment_epoch(run: _SegmentRun, epoch: int, order: list[int]) -> tuple[float, bool]:
     """One pass over ``order`` in augmented batches: (mean training loss, whether the time
     budget ran out, which ends the pass early)."""
+    from damagemap.classify.train import budget_spent
+
     settings, items, device = run.settings, run.train_items, run.device
     total, seen = 0.0, 0
     n_batches = math.ceil(len(order) / settings.batch_size)
@@ -1011,10 +1003,7 @@ def _segment_epoch(run: _SegmentRun, epoch: int, order: list[int]) -> tuple[floa
         run.opt.step()
         total += float(loss.detach()) * len(idx)
         seen += len(idx)
-        if (
-            settings.time_budget_s is not None
-            and time.perf_counter() - run.started > settings.time_budget_s
-        ):
+        if budget_spent(settings, run.started):
             return total / max(1, seen), True
     return total / max(1, seen), False
 

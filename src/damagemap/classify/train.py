@@ -348,6 +348,15 @@ def split_path(model_path: Path) -> Path:
     return Path(model_path).with_suffix(".split.json")
 
 
+def budget_spent(settings: TrainSettings, started: float) -> bool:
+    """Whether a run that began at ``started`` (``time.perf_counter()``) has used up
+    ``settings.time_budget_s`` (never, without one)."""
+    return (
+        settings.time_budget_s is not None
+        and time.perf_counter() - started > settings.time_budget_s
+    )
+
+
 @dataclass
 class LoopState:
     """What the epoch loop of both trainers carries from epoch to epoch: the best epoch so
@@ -366,6 +375,21 @@ class LoopState:
         if val_loss < self.best_loss:
             self.best_loss, self.best_epoch = val_loss, epoch
             self.best_state = copy.deepcopy(model.state_dict())
+
+    def result(
+        self, model_path: Path, metrics: dict[str, Any], seconds: float, split: dict[str, Any]
+    ) -> TrainResult:
+        """The :class:`TrainResult` of a finished loop (epochs counted from 1)."""
+        return TrainResult(
+            model_path=model_path,
+            metrics=metrics,
+            epochs_run=self.epoch + 1,
+            best_epoch=self.best_epoch + 1,
+            seconds=seconds,
+            split_counts={k: len(v) for k, v in split.items()},
+            history=self.history,
+            stopped_by=self.stopped_by,
+        )
 
     def save(
         self, ckpt: Path, model: nn.Module, optimizer: torch.optim.Optimizer, **extra: Any
@@ -504,16 +528,7 @@ def _train_classifier(
     )
     save_model(model, meta, out_model_path, half=settings.half)
     finish_checkpoint(run.ckpt, loop.stopped_by, loop.epoch)
-    return TrainResult(
-        model_path=out_model_path,
-        metrics=metrics,
-        epochs_run=loop.epoch + 1,
-        best_epoch=loop.best_epoch + 1,
-        seconds=seconds,
-        split_counts={k: len(v) for k, v in split.items()},
-        history=loop.history,
-        stopped_by=loop.stopped_by,
-    )
+    return loop.result(out_model_path, metrics, seconds, split)
 
 
 def _split_photos(
@@ -656,10 +671,7 @@ def _classifier_epoch(run: _ClassifierRun, epoch: int) -> tuple[float, bool]:
         run.optimizer.step()
         total += float(loss.detach()) * len(labels)
         seen += len(labels)
-        if (
-            settings.time_budget_s is not None
-            and time.perf_counter() - run.started > settings.time_budget_s
-        ):
+        if budget_spent(settings, run.started):
             return total / max(1, seen), True
     return total / max(1, seen), False
 

@@ -6,6 +6,8 @@ by exactly what it depends on, so a change redoes only the levels below it:
 
 1. ``features-KEY/``  SIFT keypoints + descriptors and the cameras (``database.db``). KEY = the
    photos' bytes and optics + the SIFT settings (:data:`FEATURE_FIELDS`). GPS is not in it.
+   The image ids follow the extraction order whatever the threads' timing (renumbered after
+   extraction, :func:`_canonical_ids`): the same photos give the same database.
 2. ``matches-KEY/``   the features database plus the matched, verified pairs (``pairs.txt``).
    KEY = the features key + the photos' GPS positions + the pairing settings
    (:data:`PAIR_FIELDS`): a pairing change re-matches but never re-extracts.
@@ -577,7 +579,11 @@ def _cached_level(
 def _extract(
     db_path: Path, images_dir: Path, photos: list[PhotoRecord], settings: GeoreferenceSettings
 ) -> dict[str, Any]:
-    """SIFT per camera group, in batches (progress), every batch on the group's one camera."""
+    """SIFT per camera group, in batches (progress), every batch on the group's one camera.
+
+    The photos get their database ids in this extraction order (:func:`_canonical_ids`),
+    whatever order the extractor's threads finish them in.
+    """
     groups: dict[tuple[Any, ...], list[PhotoRecord]] = {}
     for p in photos:
         groups.setdefault(camera_group_key(p), []).append(p)
@@ -630,6 +636,20 @@ def _extract(
                     finally:
                         db.close()
                 bar.update(len(batch))
+    _canonical_ids(db_path, [m.image for members in groups.values() for m in members])
+    keypoints = _finish_database(db_path, photos, default_focal)
+    return {
+        "camera_groups": len(groups),
+        "intrinsics": intrinsics,
+        "keypoints": {p.image: int(keypoints.get(p.image, 0)) for p in photos},
+    }
+
+
+def _finish_database(
+    db_path: Path, photos: list[PhotoRecord], default_focal: set[str]
+) -> dict[str, int]:
+    """Free the guessed focal lengths and rename the photos to their aliases; the keypoints
+    per (real) name."""
     db = pycolmap.Database.open(db_path)
     try:
         images = {im.name: im for im in db.read_all_images()}
@@ -649,11 +669,103 @@ def _extract(
                 db.update_image(im)
     finally:
         db.close()
-    return {
-        "camera_groups": len(groups),
-        "intrinsics": intrinsics,
-        "keypoints": {p.image: int(keypoints.get(p.image, 0)) for p in photos},
-    }
+    return keypoints
+
+
+def _canonical_ids(db_path: Path, names: list[str]) -> bool:
+    """Renumber the extracted database so ``names[i]`` has image id (and frame id) ``i + 1``.
+
+    COLMAP's extractor threads write each photo when it is done, so with two or more threads
+    the ids follow completion order and change from run to run; the pairs, the view ranges
+    and the mapper all follow the ids, so two runs on the same photos would differ. A
+    database already in order is kept; otherwise a copy with the same cameras and rigs and
+    the images, frames, keypoints, descriptors and pose priors written in order replaces it
+    (atomically). Only for a database without matches yet. Returns whether it rewrote.
+    """
+    db = pycolmap.Database.open(db_path)
+    try:
+        images = {im.name: im for im in db.read_all_images()}
+    finally:
+        db.close()
+    # A photo COLMAP could not read has no row; a row not in ``names`` (none expected) goes last.
+    order = [n for n in names if n in images] + sorted(set(images) - set(names))
+    new_ids = {images[n].image_id: i for i, n in enumerate(order, start=1)}
+    if all(old == new for old, new in new_ids.items()):
+        return False
+    with atomic_path(db_path) as tmp:
+        old = pycolmap.Database.open(db_path)
+        try:
+            new = pycolmap.Database.open(tmp)
+            try:
+                with pycolmap.DatabaseTransaction(new):
+                    _copy_renumbered(old, new, [images[n] for n in order], new_ids)
+                counts = [_table_counts(db) for db in (old, new)]
+            finally:
+                new.close()
+        finally:
+            old.close()
+        if counts[0] != counts[1]:
+            raise RuntimeError(f"renumbering {db_path} lost rows: {counts[0]} -> {counts[1]}")
+    return True
+
+
+def _copy_renumbered(
+    old: pycolmap.Database,
+    new: pycolmap.Database,
+    images: list[pycolmap.Image],
+    new_ids: dict[int, int],
+) -> None:
+    """Write ``old`` into the empty ``new``: cameras and rigs as they are, then the frames,
+    ``images`` (in order, under ``new_ids``) with their features, and their pose priors."""
+    for cam in sorted(old.read_all_cameras(), key=lambda c: c.camera_id):
+        new.write_camera(cam, use_camera_id=True)
+    for rig in sorted(old.read_all_rigs(), key=lambda r: r.rig_id):
+        new.write_rig(rig, use_rig_id=True)
+
+    def renumbered(data: pycolmap.data_t) -> pycolmap.data_t:
+        if data.sensor_id.type != pycolmap.SensorType.CAMERA or data.id not in new_ids:
+            return data
+        return pycolmap.data_t(data.sensor_id, new_ids[data.id])
+
+    def first_image(frame: pycolmap.Frame) -> tuple[int, int]:
+        return (min((renumbered(d).id for d in frame.data_ids), default=0), frame.frame_id)
+
+    # Frames first (COLMAP checks an image's frame holds it), numbered like their images.
+    frame_ids: dict[int, int] = {}
+    for frame_id, frame in enumerate(sorted(old.read_all_frames(), key=first_image), start=1):
+        data = [renumbered(d) for d in frame.data_ids]
+        frame.clear_data_ids()
+        for d in data:
+            frame.add_data_id(d)
+        frame_ids[frame.frame_id] = frame_id
+        frame.frame_id = frame_id
+        new.write_frame(frame, use_frame_id=True)
+    for im in images:
+        old_id = im.image_id
+        im.image_id = new_ids[old_id]
+        im.frame_id = frame_ids[im.frame_id]
+        new.write_image(im, use_image_id=True)
+        if old.exists_keypoints(old_id):
+            new.write_keypoints(im.image_id, old.read_keypoints(old_id))
+        if old.exists_descriptors(old_id):
+            new.write_descriptors(im.image_id, old.read_descriptors(old_id))
+    priors = [(renumbered(p.corr_data_id), p) for p in old.read_all_pose_priors()]
+    for corr, prior in sorted(priors, key=lambda cp: (cp[0].id, cp[1].pose_prior_id)):
+        prior.corr_data_id = corr
+        new.write_pose_prior(prior)
+
+
+def _table_counts(db: pycolmap.Database) -> list[int]:
+    return [
+        db.num_cameras(),
+        db.num_rigs(),
+        db.num_frames(),
+        db.num_images(),
+        db.num_keypoints(),
+        db.num_descriptors(),
+        db.num_pose_priors(),
+        db.num_matched_image_pairs(),
+    ]
 
 
 # -- level 2: pairs + matches -----------------------------------------------------------------
@@ -736,6 +848,37 @@ def view_ranges(
     above ``ground_elevation_m`` (or 150 m). This is the robust ground estimate: the GPS
     altitude is above sea level and says nothing about the ground.
     """
+    per_photo, used = _pair_view_ranges(db, photos, positions, intrinsics, ids, settings)
+    measured = np.array([np.median(v) if v else np.nan for v in per_photo])
+    source = "pairs"
+    if np.isfinite(measured).any():
+        flight = float(np.nanmedian(measured))
+        # A single bad pair should not make a photo see 10x farther than its flight.
+        factor = settings.view_range_max_factor
+        measured = np.clip(measured, flight / factor, flight * factor)
+        ranges = np.where(np.isfinite(measured), measured, flight)
+    else:
+        ranges, source = _altitude_ranges(photos, positions, intrinsics, settings)
+    info = {
+        "range_source": source,
+        "range_pairs": used,
+        "range_median_m": round(float(np.median(ranges)), 2),
+        "range_min_m": round(float(np.min(ranges)), 2),
+        "range_max_m": round(float(np.max(ranges)), 2),
+    }
+    return ranges, info
+
+
+def _pair_view_ranges(
+    db: pycolmap.Database,
+    photos: list[PhotoRecord],
+    positions: np.ndarray,
+    intrinsics: dict[str, Intrinsics],
+    ids: dict[str, int],
+    settings: GeoreferenceSettings,
+) -> tuple[list[list[float]], int]:
+    """Per photo, the far distances measured on its verified pairs with relative poses (the
+    ``view_range_percentile`` of each pair's triangulated depths), and how many pairs gave one."""
     n = len(photos)
     per_photo: list[list[float]] = [[] for _ in range(n)]
     index = {p.image: i for i, p in enumerate(photos)}
@@ -772,41 +915,35 @@ def view_ranges(
         per_photo[ia].append(far)
         per_photo[ib].append(far)
         used += 1
-    measured = np.array([np.median(v) if v else np.nan for v in per_photo])
-    source = "pairs"
-    if np.isfinite(measured).any():
-        flight = float(np.nanmedian(measured))
-        # A single bad pair should not make a photo see 10x farther than its flight.
-        factor = settings.view_range_max_factor
-        measured = np.clip(measured, flight / factor, flight * factor)
-        ranges = np.where(np.isfinite(measured), measured, flight)
-    else:
-        ground = settings.ground_elevation_m
-        assumed = settings.assumed_height_m
-        heights = positions[:, 2] - ground if ground is not None else np.full(n, assumed)
-        heights = np.clip(np.nan_to_num(heights, nan=assumed), settings.min_height_m, None)
-        ranges = np.array(
-            [
-                altitude_range(
-                    float(h),
-                    half_fov_rad(intrinsics[p.image]),
-                    settings.assumed_tilt_deg,
-                    settings.assumed_max_ray_deg,
-                )
-                for h, p in zip(heights, photos, strict=True)
-            ]
-        )
-        source = (
-            "ground_elevation_m" if ground is not None else f"assumed {assumed:g} m above ground"
-        )
-    info = {
-        "range_source": source,
-        "range_pairs": used,
-        "range_median_m": round(float(np.median(ranges)), 2),
-        "range_min_m": round(float(np.min(ranges)), 2),
-        "range_max_m": round(float(np.max(ranges)), 2),
-    }
-    return ranges, info
+    return per_photo, used
+
+
+def _altitude_ranges(
+    photos: list[PhotoRecord],
+    positions: np.ndarray,
+    intrinsics: dict[str, Intrinsics],
+    settings: GeoreferenceSettings,
+) -> tuple[np.ndarray, str]:
+    """No pair measured a range: :func:`altitude_range` from each photo's height above
+    ``ground_elevation_m`` (or the assumed height); the ranges and their source."""
+    n = len(photos)
+    ground = settings.ground_elevation_m
+    assumed = settings.assumed_height_m
+    heights = positions[:, 2] - ground if ground is not None else np.full(n, assumed)
+    heights = np.clip(np.nan_to_num(heights, nan=assumed), settings.min_height_m, None)
+    ranges = np.array(
+        [
+            altitude_range(
+                float(h),
+                half_fov_rad(intrinsics[p.image]),
+                settings.assumed_tilt_deg,
+                settings.assumed_max_ray_deg,
+            )
+            for h, p in zip(heights, photos, strict=True)
+        ]
+    )
+    source = "ground_elevation_m" if ground is not None else f"assumed {assumed:g} m above ground"
+    return ranges, source
 
 
 def _match(
@@ -832,9 +969,44 @@ def _match(
             if present[i] and present[j]
         ]
 
+    matched, rounds, range_info = _match_rounds(
+        db_path, folder, photos, positions, intr, ids, settings, names_of
+    )
+    all_pairs = sorted(matched)
+    (folder / SFM_PAIRS).write_text(
+        "".join(f"{a} {b}\n" for a, b in names_of(all_pairs)), encoding="utf-8"
+    )
+    n_verified, verified = _verified_per_photo(db_path, ids, settings)
+    degrees = [verified.get(p.image, 0) for p in photos]
+    return {
+        "pairs": len(all_pairs),
+        "verified_pairs": n_verified,
+        "pairs_per_photo": round(2.0 * len(all_pairs) / max(n, 1), 2),
+        "verified_per_photo_median": float(np.median(degrees)) if degrees else 0.0,
+        "photos_below_min_verified": int(sum(1 for d in degrees if d < settings.pair_min_verified)),
+        "rounds": rounds,
+        **range_info,
+        "verified": verified,
+    }
+
+
+def _match_rounds(
+    db_path: Path,
+    folder: Path,
+    photos: list[PhotoRecord],
+    positions: np.ndarray,
+    intr: dict[str, Intrinsics],
+    ids: dict[str, int],
+    settings: GeoreferenceSettings,
+    names_of: Callable[[list[tuple[int, int]]], list[tuple[str, str]]],
+) -> tuple[set[tuple[int, int]], dict[str, int], dict[str, Any]]:
+    """Match the three rounds of pairs into the database (one progress bar): the capture
+    order (with relative poses, which measure the view ranges), the GPS neighbours by view
+    overlap, the next candidates of weak photos. Returns the matched pairs (photo indices),
+    the rounds' sizes and the view-range info of :func:`view_ranges`."""
     rounds: dict[str, int] = {}
     matched: set[tuple[int, int]] = set()
-    seq = sequential_pairs(n, settings.sequential_overlap)
+    seq = sequential_pairs(len(photos), settings.sequential_overlap)
     log.info("georeference: matching photo pairs (capture order, then view overlap)")
     with _bar(len(seq), "matching pairs", "pair") as bar:
         # Round 1: capture order, with relative poses (they measure the view ranges).
@@ -871,11 +1043,13 @@ def _match(
             matched.update(extra)
         rounds["weak_photos"] = len(weak)
         rounds["extra"] = len(extra)
-    all_pairs = sorted(matched)
-    (folder / SFM_PAIRS).write_text(
-        "".join(f"{a} {b}\n" for a, b in names_of(all_pairs)), encoding="utf-8"
-    )
+    return matched, rounds, range_info
 
+
+def _verified_per_photo(
+    db_path: Path, ids: dict[str, int], settings: GeoreferenceSettings
+) -> tuple[int, dict[str, int]]:
+    """The number of verified pairs and each photo's (real name) count of them."""
     db = pycolmap.Database.open(db_path)
     try:
         verified_pairs = _verified(db, settings.pair_min_inliers)
@@ -887,17 +1061,7 @@ def _match(
         for iid in (a, b):
             if iid in id_to_name:
                 verified[id_to_name[iid]] += 1
-    degrees = [verified.get(p.image, 0) for p in photos]
-    return {
-        "pairs": len(all_pairs),
-        "verified_pairs": len(verified_pairs),
-        "pairs_per_photo": round(2.0 * len(all_pairs) / max(n, 1), 2),
-        "verified_per_photo_median": float(np.median(degrees)) if degrees else 0.0,
-        "photos_below_min_verified": int(sum(1 for d in degrees if d < settings.pair_min_verified)),
-        "rounds": rounds,
-        **range_info,
-        "verified": verified,
-    }
+    return len(verified_pairs), verified
 
 
 def _image_ids(db_path: Path, photos: list[PhotoRecord]) -> dict[str, int]:
@@ -956,72 +1120,20 @@ def _mapping(
     key: str,
     timings: dict[str, dict[str, Any]],
 ) -> SfmResult:
+    """Level 3: the mapper's models stored in ``folder`` with the manifest (written last)."""
     origin = np.round(positions.mean(axis=0), 0)
     rel = positions - origin
     step: dict[str, dict[str, float]] = {}
     m = matches.manifest
     with timed(step, "map"):
-        db_path = folder / SFM_DATABASE
-        shutil.copy2(matches.folder / SFM_DATABASE, db_path)
-        _write_priors(db_path, photos, rel, settings)
-        models_dir = folder / "models"
-        models_dir.mkdir()
-        raw: list[pycolmap.Reconstruction] = []
-        if int(m["verified_pairs"]) > 0:
-            raw = _map(db_path, images_dir, models_dir / "raw", settings, len(photos))
-        raw.sort(key=lambda r: r.num_reg_images(), reverse=True)
-        # The models are stored (binary: any name) and returned under the real names.
-        _real_names(raw, photos)
-        names = []
-        for k, rec in enumerate(raw):
-            path = models_dir / str(k)
-            path.mkdir()
-            rec.write(str(path))
-            names.append(str(k))
-        shutil.rmtree(models_dir / "raw", ignore_errors=True)
-        # The models hold everything later steps need; the database copy is not kept.
-        db_path.unlink()
+        raw, names = _map_and_store(folder, images_dir, photos, rel, matches, settings)
     timings["map"] = {**step["map"], "cached": False}
 
     feat_manifest = _read_manifest(
         matches.folder.parent / str(m.get("features", "")), features_key(photos, settings)
     )
-    keypoints = (feat_manifest or {}).get("keypoints", {})
-    intrinsics = (feat_manifest or {}).get("intrinsics", {})
-    photo_info = {
-        p.image: {
-            "keypoints": int(keypoints.get(p.image, 0)),
-            "verified_pairs": int(m["verified"].get(p.image, 0)),
-            "focal_source": intrinsics.get(p.image, {}).get("source"),
-            "focal_px_prior": round(float(intrinsics.get(p.image, {}).get("focal_px", 0.0)), 2),
-        }
-        for p in photos
-    }
-    stats = {
-        "pairs": m["pairs"],
-        "verified_pairs": m["verified_pairs"],
-        "pairs_per_photo": m["pairs_per_photo"],
-        "verified_per_photo_median": m["verified_per_photo_median"],
-        "photos_below_min_verified": m["photos_below_min_verified"],
-        "pair_rounds": m["rounds"],
-        "view_range_m": {
-            "source": m["range_source"],
-            "pairs": m["range_pairs"],
-            "median": m["range_median_m"],
-            "min": m["range_min_m"],
-            "max": m["range_max_m"],
-        },
-        "models": [r.num_reg_images() for r in raw],
-        "camera_groups": (feat_manifest or {}).get("camera_groups"),
-        "features_folder": m.get("features"),
-        "matches_folder": matches.folder.name,
-        "reused_features": bool(timings.get("extract", {}).get("cached")),
-        "reused_matches": bool(timings.get("match", {}).get("cached")),
-        # Kept for older readers (benchmarks): seconds per step.
-        "features_s": timings.get("extract", {}).get("wall_s", 0.0),
-        "matching_s": timings.get("match", {}).get("wall_s", 0.0),
-        "mapping_s": step["map"]["wall_s"],
-    }
+    photo_info = _photo_info(photos, m, feat_manifest or {})
+    stats = _mapping_stats(m, raw, feat_manifest or {}, matches, timings, step["map"])
     manifest = {
         "key": key,
         "matches": matches.folder.name,
@@ -1038,6 +1150,94 @@ def _mapping(
     return SfmResult(
         key, folder, frame.epsg, origin, raw, photo_info, stats, cached=False, timings=timings
     )
+
+
+def _map_and_store(
+    folder: Path,
+    images_dir: Path,
+    photos: list[PhotoRecord],
+    rel: np.ndarray,
+    matches: _Level,
+    settings: GeoreferenceSettings,
+) -> tuple[list[pycolmap.Reconstruction], list[str]]:
+    """The mapper on a copy of the matches' database with the local pose priors (``rel``);
+    its models, largest first under the real names, stored as ``models/K/`` in ``folder``.
+    Returns the models and their folder names."""
+    db_path = folder / SFM_DATABASE
+    shutil.copy2(matches.folder / SFM_DATABASE, db_path)
+    _write_priors(db_path, photos, rel, settings)
+    models_dir = folder / "models"
+    models_dir.mkdir()
+    raw: list[pycolmap.Reconstruction] = []
+    if int(matches.manifest["verified_pairs"]) > 0:
+        raw = _map(db_path, images_dir, models_dir / "raw", settings, len(photos))
+    raw.sort(key=lambda r: r.num_reg_images(), reverse=True)
+    # The models are stored (binary: any name) and returned under the real names.
+    _real_names(raw, photos)
+    names = []
+    for k, rec in enumerate(raw):
+        path = models_dir / str(k)
+        path.mkdir()
+        rec.write(str(path))
+        names.append(str(k))
+    shutil.rmtree(models_dir / "raw", ignore_errors=True)
+    # The models hold everything later steps need; the database copy is not kept.
+    db_path.unlink()
+    return raw, names
+
+
+def _photo_info(
+    photos: list[PhotoRecord], m: dict[str, Any], feat_manifest: dict[str, Any]
+) -> dict[str, dict[str, Any]]:
+    """Per photo: keypoints, verified pairs, focal source and prior (diagnostics for statuses),
+    from the matches' manifest ``m`` and the features' one."""
+    keypoints = feat_manifest.get("keypoints", {})
+    intrinsics = feat_manifest.get("intrinsics", {})
+    return {
+        p.image: {
+            "keypoints": int(keypoints.get(p.image, 0)),
+            "verified_pairs": int(m["verified"].get(p.image, 0)),
+            "focal_source": intrinsics.get(p.image, {}).get("source"),
+            "focal_px_prior": round(float(intrinsics.get(p.image, {}).get("focal_px", 0.0)), 2),
+        }
+        for p in photos
+    }
+
+
+def _mapping_stats(
+    m: dict[str, Any],
+    raw: list[pycolmap.Reconstruction],
+    feat_manifest: dict[str, Any],
+    matches: _Level,
+    timings: dict[str, dict[str, Any]],
+    map_step: dict[str, float],
+) -> dict[str, Any]:
+    """The SfM's statistics in the mapping manifest: pairs, view ranges, models, reuse, seconds."""
+    return {
+        "pairs": m["pairs"],
+        "verified_pairs": m["verified_pairs"],
+        "pairs_per_photo": m["pairs_per_photo"],
+        "verified_per_photo_median": m["verified_per_photo_median"],
+        "photos_below_min_verified": m["photos_below_min_verified"],
+        "pair_rounds": m["rounds"],
+        "view_range_m": {
+            "source": m["range_source"],
+            "pairs": m["range_pairs"],
+            "median": m["range_median_m"],
+            "min": m["range_min_m"],
+            "max": m["range_max_m"],
+        },
+        "models": [r.num_reg_images() for r in raw],
+        "camera_groups": feat_manifest.get("camera_groups"),
+        "features_folder": m.get("features"),
+        "matches_folder": matches.folder.name,
+        "reused_features": bool(timings.get("extract", {}).get("cached")),
+        "reused_matches": bool(timings.get("match", {}).get("cached")),
+        # Kept for older readers (benchmarks): seconds per step.
+        "features_s": timings.get("extract", {}).get("wall_s", 0.0),
+        "matching_s": timings.get("match", {}).get("wall_s", 0.0),
+        "mapping_s": map_step["wall_s"],
+    }
 
 
 def _write_priors(
