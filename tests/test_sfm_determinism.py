@@ -141,3 +141,19 @@ def test_georeference_runs_on_a_renumbered_database(
     assert ids(contents(features / SFM_DATABASE)) == {
         p.image: i for i, p in enumerate(photos, start=1)
     }
+
+
+def test_two_georeference_runs_give_the_same_footprints(
+    small_flight: SmallFlight, flight: Path, tmp_path: Path
+) -> None:
+    """From the photos to the footprints, twice in fresh folders: byte-identical footprints
+    (ids in order, one mapper thread: ``georeference.mapper_num_threads``)."""
+    assert GeoreferenceSettings().mapper_num_threads == 1
+    runs = []
+    for name in ("a", "b"):
+        out = tmp_path / name
+        shutil.copytree(flight, out)
+        work = WorkDir(out)
+        georeference(work, small_flight.images, GeoreferenceSettings(**FAST))
+        runs.append(work.footprints_geojson.read_bytes())
+    assert runs[0] == runs[1]

@@ -1281,7 +1281,7 @@ def mapper_options(
     opts.use_robust_loss_on_prior_position = True
     opts.multiple_models = True
     opts.min_model_size = max(2, min(settings.min_model_size, n_photos))
-    opts.num_threads = settings.num_threads
+    opts.num_threads = settings.mapper_num_threads
     opts.random_seed = settings.seed
     opts.extract_colors = False
     opts.mapper.init_min_num_inliers = (
@@ -1309,7 +1309,7 @@ def _map(
         if settings.mapper == "global":
             gopts = pycolmap.GlobalPipelineOptions()
             gopts.min_model_size = min_size
-            gopts.num_threads = settings.num_threads
+            gopts.num_threads = settings.mapper_num_threads
             gopts.random_seed = settings.seed
             recs = pycolmap.global_mapping(db_path, images_dir, out, options=gopts)
         else:

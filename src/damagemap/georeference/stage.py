@@ -145,7 +145,7 @@ def _refine_ba(
     options.print_summary = False
     options.refine_principal_point = False
     options.ceres.solver_options.max_num_iterations = settings.refine_ba_max_iterations
-    options.ceres.solver_options.num_threads = settings.num_threads
+    options.ceres.solver_options.num_threads = settings.mapper_num_threads
     prior_options = pycolmap.PosePriorBundleAdjustmentOptions()
     try:
         adjuster = pycolmap.create_pose_prior_bundle_adjuster(
