@@ -147,8 +147,10 @@ def test_two_georeference_runs_give_the_same_footprints(
     small_flight: SmallFlight, flight: Path, tmp_path: Path
 ) -> None:
     """From the photos to the footprints, twice in fresh folders: byte-identical footprints
-    (ids in order, one mapper thread: ``georeference.mapper_num_threads``)."""
-    assert GeoreferenceSettings().mapper_num_threads == 1
+    (ids in order; one matching and one mapper thread: ``georeference.match_num_threads``,
+    ``mapper_num_threads``)."""
+    defaults = GeoreferenceSettings()
+    assert defaults.match_num_threads == defaults.mapper_num_threads == 1
     runs = []
     for name in ("a", "b"):
         out = tmp_path / name

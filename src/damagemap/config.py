@@ -231,13 +231,18 @@ class GeoreferenceSettings:
     #: gradient of its points' heights, refit yaw + scale + translation to GPS); it stops
     #: sooner once that gradient is below 0.001 degrees.
     dem_tie_max_rounds: int = field(default=4, metadata=ADDED)
-    #: Threads for COLMAP's feature extraction and matching (-1 = all cores).
+    #: Threads for COLMAP's feature extraction (-1 = all cores; the photos' database ids do
+    #: not depend on it).
     num_threads: int = -1
+    #: Threads of COLMAP's matching and pair verification (-1 = all cores). 1 gives the same
+    #: matches on every run: with 2, its approximate (FLANN) matcher gave other matches in 2
+    #: of Seneca's 1147 pairs, and the models drifted by ~1 m from there. On 1 thread
+    #: matching takes ~1.5x the wall time (``run`` gives the other core to detect).
+    match_num_threads: int = field(default=1, metadata=ADDED)
     #: Threads of the mapper and its bundle adjustments (-1 = all cores). 1 gives the same
     #: model on every run of the same matches: with 2, Ceres' parallel sums ended 1 of 6
     #: mapping runs of a 40-photo flight on another floating-point result (0.18 m apart).
-    #: Mapping is mostly serial (Seneca: 21 s wall for 25 CPU-s on 2 threads) and ``run``
-    #: gives the other core to detect, so 1 costs little.
+    #: Mapping is mostly serial (Seneca: 21 s wall for 25 CPU-s on 2 threads, 20 s on 1).
     mapper_num_threads: int = field(default=1, metadata=ADDED)
     #: Random seed for RANSAC and COLMAP (the mapper's and the pair verification's).
     seed: int = field(default=0, metadata=sfm("mapping", also="matches"))
@@ -283,10 +288,9 @@ class GeoreferenceSettings:
         _check(self.pair_min_verified >= 0, "georeference.pair_min_verified must be >= 0")
         _check(self.pair_extra_neighbors >= 0, "georeference.pair_extra_neighbors must be >= 0")
         _check(self.mapper_ba_ratio >= 1.0, "georeference.mapper_ba_ratio must be >= 1")
-        _check(
-            self.mapper_num_threads == -1 or self.mapper_num_threads >= 1,
-            "georeference.mapper_num_threads must be -1 or >= 1",
-        )
+        for name in ("match_num_threads", "mapper_num_threads"):
+            threads = getattr(self, name)
+            _check(threads == -1 or threads >= 1, f"georeference.{name} must be -1 or >= 1")
         _check(
             self.mapper_ba_max_iterations == -1 or self.mapper_ba_max_iterations >= 1,
             "georeference.mapper_ba_max_iterations must be -1 or >= 1",

@@ -800,7 +800,7 @@ def _match_pairs(
 ) -> None:
     """COLMAP matching + geometric verification of ``names``, in batches (progress bar)."""
     matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = settings.num_threads
+    matching.num_threads = settings.match_num_threads
     matching.use_gpu = False
     verification = pycolmap.TwoViewGeometryOptions()
     verification.compute_relative_pose = relative_pose
