@@ -47,6 +47,9 @@ Usage::
         --sim-stage run --sim-parallel false,true
     nice -n 10 .venv/bin/python benchmarks/speed.py --seneca "" --sim-small \
         --sim 200,800,1600 --sim-stage run --sim-parallel true
+    .venv/bin/python benchmarks/speed.py --seneca "" --sim-small --sim 1600 --sim-stage run \
+        --sim-parallel true --sim-set georeference.match_num_threads=-1 \
+        --sim-set georeference.mapper_num_threads=-1     # SfM on all cores, not reproducible
 
 Numbers are for the 2 shared cores here: run with nothing else on the machine for clean
 timings (the configurations of one call run one after the other).
@@ -457,7 +460,10 @@ def simulated(
     stage: str = "geo",
     parallel: str = "auto",
     model: Path | None = None,
+    extra: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """One simulated flight's run; ``extra``: more ``section.key`` settings (``--sim-set``),
+    named in the configuration's folder."""
     tag, sim, render = render_flight(work, n, sorties, small)
     geo: dict[str, Any] = {"sift_max_image_size": 600} if small else {}
     if tile_size:
@@ -468,7 +474,9 @@ def simulated(
         overrides["run.parallel_stages"] = {"true": True, "false": False}.get(parallel, parallel)
         if model is not None:
             overrides["detect.model"] = str(model.resolve())
+        overrides.update(extra or {})
         name = f"{tag}-run-par{parallel}{suffix}" + (f"-{model.stem}" if model else "")
+        name += "".join(f"-{k.rsplit('.', 1)[-1]}={v}" for k, v in (extra or {}).items())
         res = run_config(name, "run", sim / "images", work, overrides)
     else:
         res = run_config(f"{tag}-new{suffix}", "georeference", sim / "images", work, geo)
@@ -582,6 +590,13 @@ def main() -> None:
         type=Path,
         help="with --sim-stage run: detector model (default: the shipped FloodNet one)",
     )
+    ap.add_argument(
+        "--sim-set",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="with --sim-stage run: one more setting (repeatable; a number is parsed as one)",
+    )
     ap.add_argument("--work", type=Path, default=ROOT / "bench-out" / "speed")
     args = ap.parse_args()
     args.work.mkdir(parents=True, exist_ok=True)
@@ -614,6 +629,13 @@ def main() -> None:
                 sys.exit(f"unknown configuration {c}")
         print_table("Seneca, 167 photos (2 shared cores)", results, args.reference)
         (args.work / "seneca-results.json").write_text(json.dumps(results, indent=1, default=str))
+    extra: dict[str, Any] = {}
+    for item in args.sim_set:
+        key, _, value = item.partition("=")
+        try:
+            extra[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            extra[key.strip()] = value
     sizes = [int(s) for s in args.sim.split(",") if s.strip()]
     if sizes:
         modes = [m.strip() for m in args.sim_parallel.split(",") if m.strip()]
@@ -632,6 +654,7 @@ def main() -> None:
                     args.sim_stage,
                     mode,
                     args.sim_model,
+                    extra,
                 )
                 if args.sim_tile_size:
                     sims[f"{label} tiles"] = simulated(
@@ -643,6 +666,7 @@ def main() -> None:
                         args.sim_stage,
                         mode,
                         args.sim_model,
+                        extra,
                     )
         report_simulated(sims, sizes, args.sim_stage)
         out = args.work / f"sim-results-{args.sim_stage}.json"
