@@ -390,7 +390,7 @@ def set_trainable(model: FloodClassifier, frozen_blocks: int) -> None:
         p.requires_grad = True
 
 
-def freeze_batchnorm_of_frozen(model: FloodClassifier) -> None:
+def freeze_batchnorm_of_frozen(model: nn.Module) -> None:
     """Put BatchNorm layers without trainable parameters in eval mode (call after .train())."""
     for m in model.modules():
         if isinstance(m, nn.BatchNorm2d) and not any(p.requires_grad for p in m.parameters()):

@@ -40,6 +40,7 @@ import math
 import random
 import time
 import typing
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -47,8 +48,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import nn
 
+from damagemap.classify.backbones import freeze_batchnorm_of_frozen
 from damagemap.classify.segmenter import (
     AREA_PIXEL_PROBABILITY,
     FLOOR_AREA,
@@ -927,6 +928,8 @@ def _resume_segment(run: _SegmentRun) -> LoopState:
 def _segment_epochs(run: _SegmentRun, loop: LoopState) -> None:
     """Train from ``loop.start_epoch`` until the epochs, the time budget or the patience run
     out: cosine decay (by epochs or by time), a validation loss and a checkpoint per epoch."""
+    from damagemap.classify.train import set_cosine_lr
+
     settings = run.settings
     epoch_started = time.perf_counter()
     for epoch in range(loop.start_epoch, settings.epochs):
@@ -942,12 +945,9 @@ def _segment_epochs(run: _SegmentRun, loop: LoopState) -> None:
             per_epoch = (time.perf_counter() - epoch_started) / (epoch - loop.start_epoch)
             spent = time.perf_counter() - run.started
             prog = max(prog, min(1.0, (spent + 0.5 * per_epoch) / settings.time_budget_s))
-        for g, lr0 in zip(run.opt.param_groups, run.base_lrs, strict=True):
-            g["lr"] = lr0 * 0.5 * (1 + math.cos(math.pi * prog))
+        set_cosine_lr(run.opt, run.base_lrs, prog)
         run.model.train()
-        for m in run.model.modules():
-            if isinstance(m, nn.BatchNorm2d) and not any(p.requires_grad for p in m.parameters()):
-                m.eval()
+        freeze_batchnorm_of_frozen(run.model)
         train_loss, out_of_time = _segment_epoch(run, epoch, _epoch_order(run))
         val_loss = _eval_loss(run.model, run.val_items, run.photo_pos_weight)
         loop.history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss})
@@ -981,31 +981,26 @@ def _epoch_order(run: _SegmentRun) -> list[int]:
 def _segment_epoch(run: _SegmentRun, epoch: int, order: list[int]) -> tuple[float, bool]:
     """One pass over ``order`` in augmented batches: (mean training loss, whether the time
     budget ran out, which ends the pass early)."""
-    from damagemap.classify.train import budget_spent
+    from damagemap.classify.train import optimise_pass
 
     settings, items, device = run.settings, run.train_items, run.device
-    total, seen = 0.0, 0
     n_batches = math.ceil(len(order) / settings.batch_size)
-    for b in track(range(n_batches), f"epoch {epoch + 1}/{settings.epochs}", total=n_batches):
-        idx = order[b * settings.batch_size : (b + 1) * settings.batch_size]
-        pairs = [
-            _augment(items[i], run.out_hw, run.rng, settings.vflip, settings.color_jitter)
-            for i in idx
-        ]
-        x = torch.stack([p[0] for p in pairs]).to(device)
-        water = torch.stack([p[1] for p in pairs]).to(device)
-        has = torch.tensor([items[i].has_mask for i in idx], device=device)
-        lab = torch.tensor([items[i].label for i in idx], device=device)
-        pixel, photo = run.model(x)
-        loss = _loss(pixel, photo, water, has, lab, run.photo_pos_weight)
-        run.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        run.opt.step()
-        total += float(loss.detach()) * len(idx)
-        seen += len(idx)
-        if budget_spent(settings, run.started):
-            return total / max(1, seen), True
-    return total / max(1, seen), False
+
+    def losses() -> Iterator[tuple[torch.Tensor, int]]:
+        for b in track(range(n_batches), f"epoch {epoch + 1}/{settings.epochs}", total=n_batches):
+            idx = order[b * settings.batch_size : (b + 1) * settings.batch_size]
+            pairs = [
+                _augment(items[i], run.out_hw, run.rng, settings.vflip, settings.color_jitter)
+                for i in idx
+            ]
+            x = torch.stack([p[0] for p in pairs]).to(device)
+            water = torch.stack([p[1] for p in pairs]).to(device)
+            has = torch.tensor([items[i].has_mask for i in idx], device=device)
+            lab = torch.tensor([items[i].label for i in idx], device=device)
+            pixel, photo = run.model(x)
+            yield _loss(pixel, photo, water, has, lab, run.photo_pos_weight), len(idx)
+
+    return optimise_pass(losses(), run.opt, settings, run.started)
 
 
 def _calibrate_and_score(

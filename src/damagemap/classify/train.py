@@ -25,7 +25,7 @@ import math
 import os
 import random
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -348,6 +348,34 @@ def split_path(model_path: Path) -> Path:
     return Path(model_path).with_suffix(".split.json")
 
 
+def set_cosine_lr(optimizer: torch.optim.Optimizer, base_lrs: list[float], progress: float) -> None:
+    """Each parameter group's learning rate on the cosine from its base (``progress`` 0) to
+    0 (``progress`` 1)."""
+    for g, lr0 in zip(optimizer.param_groups, base_lrs, strict=True):
+        g["lr"] = lr0 * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+def optimise_pass(
+    losses: Iterable[tuple[torch.Tensor, int]],
+    optimizer: torch.optim.Optimizer,
+    settings: TrainSettings,
+    started: float,
+) -> tuple[float, bool]:
+    """One optimiser step per (batch loss, batch size) of ``losses``, computed as the pass
+    draws them: (mean training loss, whether the time budget ran out, which ends the pass
+    early)."""
+    total, seen = 0.0, 0
+    for loss, n in losses:
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        total += float(loss.detach()) * n
+        seen += n
+        if budget_spent(settings, started):
+            return total / max(1, seen), True
+    return total / max(1, seen), False
+
+
 def budget_spent(settings: TrainSettings, started: float) -> bool:
     """Whether a run that began at ``started`` (``time.perf_counter()``) has used up
     ``settings.time_budget_s`` (never, without one)."""
@@ -616,8 +644,7 @@ def _classifier_epochs(run: _ClassifierRun, loop: LoopState) -> None:
         progress = max(0, epoch - settings.warmup_epochs) / max(
             1, settings.epochs - settings.warmup_epochs
         )
-        for g, lr0 in zip(optimizer.param_groups, run.base_lrs, strict=True):
-            g["lr"] = lr0 * 0.5 * (1 + math.cos(math.pi * progress))
+        set_cosine_lr(optimizer, run.base_lrs, progress)
         model.train()
         freeze_batchnorm_of_frozen(model)
         train_loss, out_of_time = _classifier_epoch(run, epoch)
@@ -656,24 +683,19 @@ def _classifier_epoch(run: _ClassifierRun, epoch: int) -> tuple[float, bool]:
     """One pass over the shuffled, augmented training photos: (mean training loss, whether
     the time budget ran out, which ends the pass early)."""
     settings = run.settings
-    total, seen = 0.0, 0
     n_batches = math.ceil(len(run.train_s) / settings.batch_size)
-    for images, labels in track(
-        _train_batches(run.train_s, run.cache, settings, run.rng),
-        f"epoch {epoch + 1}/{settings.epochs}",
-        total=n_batches,
-        unit="batch",
-    ):
-        images, labels = images.to(run.device), labels.to(run.device)
-        run.optimizer.zero_grad(set_to_none=True)
-        loss = run.criterion(run.model(images), labels)
-        loss.backward()
-        run.optimizer.step()
-        total += float(loss.detach()) * len(labels)
-        seen += len(labels)
-        if budget_spent(settings, run.started):
-            return total / max(1, seen), True
-    return total / max(1, seen), False
+
+    def losses() -> Iterator[tuple[torch.Tensor, int]]:
+        for images, labels in track(
+            _train_batches(run.train_s, run.cache, settings, run.rng),
+            f"epoch {epoch + 1}/{settings.epochs}",
+            total=n_batches,
+            unit="batch",
+        ):
+            images, labels = images.to(run.device), labels.to(run.device)
+            yield run.criterion(run.model(images), labels), len(labels)
+
+    return optimise_pass(losses(), run.optimizer, settings, run.started)
 
 
 def _classifier_metrics(
