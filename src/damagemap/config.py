@@ -236,7 +236,8 @@ class GeoreferenceSettings:
     num_threads: int = -1
     #: Threads of COLMAP's matching and pair verification (-1 = all cores). 1 gives the same
     #: matches on every run: with 2, its approximate (FLANN) matcher gave other matches in 2
-    #: of Seneca's 1147 pairs, and the models drifted by ~1 m from there. On 1 thread
+    #: of the 642 matched pairs of two Seneca runs, and the models drifted by ~1 m from there
+    #: (``benchmarks/sfm_repeatability.py``). On 1 thread
     #: matching takes ~1.5x the wall time (``run`` gives the other core to detect).
     match_num_threads: int = field(default=1, metadata=ADDED)
     #: Threads of the mapper and its bundle adjustments (-1 = all cores). 1 gives the same
