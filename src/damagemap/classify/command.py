@@ -257,22 +257,20 @@ def _echo_segment(result: Any) -> None:
     type=click.Path(dir_okay=False, path_type=Path),
     help="Also write the table as JSON.",
 )
-@click.option(
-    "--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True
-)
+@setting_option("--device", setting="train.device")
 @click.pass_context
 def evaluate_classifier_command(
     ctx: click.Context,
     models: tuple[Path, ...],
     split_name: str,
     json_out: Path | None,
-    device: str,
     **data: Any,
 ) -> None:
     """Score models on their test split: rows = train scheme, columns = test scheme (paper's Table 3)."""
     from damagemap.classify.evaluation import evaluate_models, format_table
 
     dataset = load_dataset(ctx, **data)
+    device = command_settings(ctx, "train").device
     table = evaluate_models(list(models), dataset, split_name, device)
     click.echo(format_table(table))
     if json_out is not None:
