@@ -527,7 +527,9 @@ def report_simulated(sims: dict[str, dict[str, Any]], sizes: list[int], stage: s
             f"{name}: {r['per_photo_wall_s']:.2f} s wall / {r['per_photo_cpu_s']:.2f} s CPU "
             f"per photo, georeferenced {100 * r['georeferenced_share']:.1f} %, centroid error "
             f"median {fmt(r['centroid_err_median_m'], '.2f')} m, IoU median "
-            f"{fmt(r['iou_median'], '.3f')}; georeference sub-steps wall/CPU s: "
+            f"{fmt(r['iou_median'], '.3f')}; georeference sub-steps wall/CPU s"
+            + (" (summed over tiles, which overlap when side by side)" if r.get("tiles") else "")
+            + ": "
             + ", ".join(
                 f"{k} {fmt(v.get('wall_s'))}/{fmt(v.get('cpu_s'))}"
                 for k, v in (r.get("timings") or {}).items()

@@ -3,6 +3,7 @@ simulated flight (each tile its own cache keys, each photo from its most central
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -105,6 +106,7 @@ def test_tiled_sfm_on_a_simulated_flight(tmp_path):
             "georeference.tile_min_photos": 10,
             "georeference.tile_size": 8,
             "georeference.tile_overlap": 0.5,
+            "georeference.unit_workers": 2,
         }
     )
     stage_ingest(work, sim / "images", base)
@@ -155,6 +157,16 @@ def test_tiled_sfm_on_a_simulated_flight(tmp_path):
     assert not third["timings"]["register"]["cached"]
     assert victim.is_file() and kept.stat().st_mtime_ns == stored[kept]
     assert work.footprints_geojson.read_bytes() == first
+    # The two tiles ran side by side above; one after the other, from scratch, they give the
+    # same bytes (each unit is a pure function of its inputs) under the same keys.
+    serial = WorkDir(tmp_path / "serial")
+    one = dataclasses.replace(base.georeference, unit_workers=1)
+    stage_ingest(serial, sim / "images", base)
+    georeference(serial, sim / "images", one)
+    assert serial.footprints_geojson.read_bytes() == first
+    assert {p.parent.name for p in serial.sfm_dir.glob("register-*/result.json")} == {
+        p.parent.name for p in stored
+    }
 
 
 def _photo(name: str, lat: float, **kw: object) -> PhotoRecord:
@@ -171,6 +183,10 @@ def test_registration_key_follows_inputs_not_the_dem_path(tmp_path):
     moved = [_photo("P0.jpg", 30.5, sha256=f"{0:064x}"), *photos[1:]]
     assert registration_key(UnitPlan(moved), geo) != key
     assert registration_key(plan, GeoreferenceSettings(homography_ransac_px=9.0)) != key
+    # How many tiles run side by side says how, not what: no key holds it.
+    assert registration_key(plan, GeoreferenceSettings(unit_workers=3)) == key
+    one_worker = Settings.load(overrides={"georeference.unit_workers": 1})
+    assert one_worker.section_hash("georeference") == Settings().section_hash("georeference")
     tile = Tile(index=1, members=[0, 1, 2, 3], core=[0, 1], centre=(0.0, 0.0), radius=1.0)
     assert registration_key(UnitPlan(photos, tile), geo) != key
     # A DEM: its content keys the result, not the path it is given by (the driver and the

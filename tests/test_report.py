@@ -530,3 +530,48 @@ def test_map_summary_without_ignored_entries_has_no_ignored_row(
     work, _ = evaluated_run
     rows = dict(map(tuple, page_data(work.map_html.read_text(encoding="utf-8"))["summary"]))
     assert "Other files (not photos, ignored)" not in rows
+
+
+def test_fast_geometry_and_finiteness_paths_match_the_plain_ones() -> None:
+    """The report's faster conversions (vectorized polygons, summed finiteness check) give
+    exactly what feature_geometry and the recursive walk give, odd input included."""
+    import shapely
+
+    from damagemap.geo import feature_geometry
+    from damagemap.report.inputs import feature_geometries
+    from damagemap.report.webmap import _finite_coordinates, _finite_walk
+
+    nan, inf = float("nan"), float("inf")
+    square = [[0, 0], [1, 0], [1, 1], [0, 1], [0, 0]]
+    geometries = [
+        None,
+        {},
+        {"type": "Polygon", "coordinates": [square]},
+        {
+            "type": "Polygon",
+            "coordinates": [square, [[0.2, 0.2], [0.4, 0.2], [0.4, 0.4], [0.2, 0.2]]],
+        },
+        {"type": "Polygon", "coordinates": [[[0, 0], [1, 0], [1, 1]]]},  # unclosed: closed
+        {"type": "Polygon", "coordinates": [[[0, 0, 1], [1, 0, 1], [1, 1, 1], [0, 0, 1]]]},
+        {"type": "Polygon", "coordinates": [[[0, 0], [1, nan], [1, 1], [0, 0]]]},
+        {"type": "Polygon", "coordinates": []},
+        {"type": "MultiPolygon", "coordinates": [[square], [[[5, 5], [6, 5], [6, 6], [5, 5]]]]},
+        {"type": "Point", "coordinates": [1.0, 2.0]},
+        {"type": "Point", "coordinates": [1.0, -inf]},
+        {"type": "Polygon", "coordinates": [square], "bbox": [nan, 0, 1, 1]},
+        {"type": "MultiPolygon", "coordinates": [[[[0, 0], [1e308, 0], [1e308, 1], [0, 0]]]]},
+    ]
+    features = [{"type": "Feature", "geometry": g, "properties": {}} for g in geometries]
+    expected = [feature_geometry(f) for f in features]
+    got = feature_geometries(features)
+    assert [None if g is None else shapely.to_wkb(g) for g in got] == [
+        None if g is None else shapely.to_wkb(g) for g in expected
+    ]
+    refused_by_shapely = [
+        {"type": "Point", "coordinates": [10**400, 2.0]},
+        {"type": "Point", "coordinates": [1.0, None]},
+        {"type": "LineString", "coordinates": [[1.0, 2.0, nan]]},
+        {"type": "Polygon", "coordinates": [[[0, 0], [1, [nan]], [1, 1], [0, 0]]]},
+    ]
+    for g in [*geometries[2:], *refused_by_shapely]:
+        assert _finite_coordinates(g) == _finite_walk(g), g

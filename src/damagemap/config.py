@@ -59,6 +59,11 @@ def sfm(level: str, *, added: bool = False, also: str | None = None) -> dict[str
 
 #: Field metadata of a setting added after its section's stage key was fixed (not SfM).
 ADDED = {KEYED_WHEN_CHANGED: True}
+#: Metadata key: the field says only how the work is run (threads, workers), never what it
+#: computes, so no key holds it: changing it reuses every cached result.
+HOW_ONLY = "how_only"
+#: Field metadata of such a setting.
+HOW = {HOW_ONLY: True}
 
 
 @dataclass
@@ -245,6 +250,11 @@ class GeoreferenceSettings:
     #: mapping runs of a 40-photo flight on another floating-point result (0.18 m apart).
     #: Mapping is mostly serial (Seneca: 21 s wall for 25 CPU-s on 2 threads, 20 s on 1).
     mapper_num_threads: int = field(default=1, metadata=ADDED)
+    #: SfM units (the GPS tiles of a large flight) run side by side, one thread each, at most
+    #: this many at once (0 = one per core). A unit is a pure function of its photos and the
+    #: settings, so the outputs do not depend on it; it gives the cores that one-thread
+    #: matching and mapping leave idle to another tile (memory: one tile's SfM per worker).
+    unit_workers: int = field(default=0, metadata=HOW)
     #: Random seed for RANSAC and COLMAP (the mapper's and the pair verification's).
     seed: int = field(default=0, metadata=sfm("mapping", also="matches"))
     #: Smallest connected model (registered photos) the mapper keeps; smaller ones are dropped.
@@ -289,6 +299,7 @@ class GeoreferenceSettings:
         _check(self.pair_min_verified >= 0, "georeference.pair_min_verified must be >= 0")
         _check(self.pair_extra_neighbors >= 0, "georeference.pair_extra_neighbors must be >= 0")
         _check(self.mapper_ba_ratio >= 1.0, "georeference.mapper_ba_ratio must be >= 1")
+        _check(self.unit_workers >= 0, "georeference.unit_workers must be >= 0")
         for name in ("match_num_threads", "mapper_num_threads"):
             threads = getattr(self, name)
             _check(threads == -1 or threads >= 1, f"georeference.{name} must be -1 or >= 1")
@@ -1091,11 +1102,14 @@ def _is_default(f: dataclasses.Field[Any], value: Any) -> bool:
 
 def keyed_values(section: Any, names: list[str]) -> dict[str, Any]:
     """``{name: value}`` of the fields ``names`` of a settings section, as keys hash them: a
-    field marked :data:`KEYED_WHEN_CHANGED` is left out while it has its default."""
+    field marked :data:`KEYED_WHEN_CHANGED` is left out while it has its default, one marked
+    :data:`HOW_ONLY` always."""
     fields = {f.name: f for f in dataclasses.fields(section)}
     out: dict[str, Any] = {}
     for name in names:
         f, value = fields[name], getattr(section, name)
+        if f.metadata.get(HOW_ONLY):
+            continue
         if f.metadata.get(KEYED_WHEN_CHANGED) and _is_default(f, value):
             continue
         out[name] = value

@@ -9,11 +9,8 @@ so a process killed mid-stage simply redoes that stage on the next run.
 
 from __future__ import annotations
 
-import atexit
-import contextlib
 import contextvars
 import os
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -24,6 +21,7 @@ from damagemap.config import Settings, hash_jsonable
 from damagemap.digest import file_digest, vector_digest
 from damagemap.errors import ConfigError, InputError
 from damagemap.progress import log
+from damagemap.threads import available_cores, exit_at_once_on_interrupt
 from damagemap.workdir import WorkDir, check_output_folder
 
 #: Set in the threads of :func:`_run_side_by_side`: the stages there skip their own sweep
@@ -393,10 +391,7 @@ def _run_all(
 
 def _idle_cores() -> int:
     """Cores this process may use minus the 1-minute load average, rounded (>= 0)."""
-    try:
-        cores = len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        cores = os.cpu_count() or 1
+    cores = available_cores()
     try:
         load = os.getloadavg()[0]
     except OSError:
@@ -409,14 +404,6 @@ def _parallel_stages(setting: bool | str) -> bool:
     if isinstance(setting, bool):
         return setting
     return _idle_cores() >= 2
-
-
-def _exit_at_once(code: int) -> None:
-    """End the process now (no interpreter teardown under native threads still running)."""
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    os._exit(code)
 
 
 def _run_side_by_side(
@@ -481,10 +468,8 @@ def _run_side_by_side(
                         " and ".join(running),
                     )
         except KeyboardInterrupt:
-            # The stage threads cannot be stopped, and tearing the interpreter down under
-            # COLMAP's threads aborts with a C++ stack dump: once the caller has reported the
-            # interrupt (the CLI prints its line), the process ends at once, code 130.
-            atexit.register(_exit_at_once, 130)
+            # The stage threads cannot be stopped: the process ends once the CLI has said so.
+            exit_at_once_on_interrupt()
             raise
     if errors:
         for k, exc in errors[1:]:

@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING, Any
 from damagemap.config import ClusterSettings, Settings
 from damagemap.errors import ConfigError, InputError
 from damagemap.progress import is_quiet, log
+from damagemap.threads import available_cores
 from damagemap.workdir import WorkDir, check_output_folder
 
 if TYPE_CHECKING:
@@ -51,10 +52,7 @@ def parse_cluster(spec: str) -> int:
             "for an existing cluster)"
         )
     if not count:
-        try:
-            return len(os.sched_getaffinity(0))
-        except (AttributeError, OSError):
-            return os.cpu_count() or 1
+        return available_cores()
     if not count.isdigit() or int(count) < 1:
         raise ConfigError(f"--cluster {spec!r}: N must be a whole number >= 1")
     return int(count)

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
-from damagemap.config import GeoreferenceSettings, hash_jsonable
+from damagemap.config import HOW_ONLY, GeoreferenceSettings, hash_jsonable
 from damagemap.dem import CameraModel, Dem, DemTie, Surface, tie_to_dem
 from damagemap.digest import vector_digest
 from damagemap.errors import InputError
@@ -53,6 +53,7 @@ from damagemap.statuses import (
     NOT_REGISTERED,
     NOT_USABLE,
 )
+from damagemap.threads import available_cores, map_in_threads
 from damagemap.workdir import WorkDir, atomic_path
 
 #: A model counts as level on the DEM below this residual tilt (degrees): the DEM levelling
@@ -438,8 +439,9 @@ def _register_units(
     a unit already registered under its key is read back (its SfM is not even loaded)."""
     plans = plan_units(photos, frame, settings)
     dem_id = dem_digest(settings.dem)
-    regs = []
-    for plan in plans:
+    workers = min(settings.unit_workers or available_cores(), len(plans))
+
+    def register(plan: UnitPlan) -> UnitRegistration:
         if plan.tile is not None:
             log.info(
                 "georeference: tile %d/%d (%d photos)",
@@ -447,8 +449,13 @@ def _register_units(
                 len(plans),
                 len(plan.photos),
             )
-        regs.append(georegister_unit(work, images_dir, plan, frame, settings, dem, dem_id))
-    return regs
+        return georegister_unit(work, images_dir, plan, frame, settings, dem, dem_id)
+
+    if workers > 1:
+        # Each unit is a pure function of its inputs (own database, cache folder and seeded
+        # generators): side by side they write what they write one after the other.
+        log.info("georeference: %d tiles, %d side by side", len(plans), workers)
+    return map_in_threads(register, plans, workers, name="tile")
 
 
 @dataclass
@@ -627,8 +634,10 @@ def registration_key(
     plan: UnitPlan, settings: GeoreferenceSettings, dem_id: str | None = None
 ) -> str:
     """Key of a unit's registration: its SfM key (photos, GPS, SfM settings), every
-    georeference setting but the DEM's path, the DEM's content and the unit's tile index."""
-    own = {k: v for k, v in dataclasses.asdict(settings).items() if k != "dem"}
+    georeference setting but the DEM's path and those that say only how the work is run
+    (:data:`~damagemap.config.HOW_ONLY`), the DEM's content and the unit's tile index."""
+    how = {f.name for f in dataclasses.fields(settings) if f.metadata.get(HOW_ONLY)}
+    own = {k: v for k, v in dataclasses.asdict(settings).items() if k != "dem" and k not in how}
     return hash_jsonable(
         {
             "version": REGISTRATION_VERSION,
@@ -1218,7 +1227,9 @@ def _georeference_doc(
             for u in regs
             if u.tile is not None and (s := u.doc["sfm"])
         ],
-        # Wall and CPU seconds per sub-step; "cached" steps were reused (their recorded cost).
+        # Wall and CPU seconds per sub-step, summed over the units; "cached" steps were reused
+        # (their recorded cost). With tiles side by side (unit_workers) the walls overlap and a
+        # step's CPU is the process's, the other tile's included: "seconds" is the stage's wall.
         "timings": timings or {},
         "mapper_error": mapper_error,
         "seconds": round(seconds, 2),

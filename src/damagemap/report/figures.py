@@ -39,7 +39,7 @@ from damagemap.evaluate.figure import polygon_path  # noqa: E402
 from damagemap.geo import LocalFrame, feature_geometry  # noqa: E402
 from damagemap.localize import estimate_c_label  # noqa: E402
 from damagemap.progress import log  # noqa: E402
-from damagemap.report.inputs import RunOutputs, run_frame, union_of  # noqa: E402
+from damagemap.report.inputs import RunOutputs, run_frame  # noqa: E402
 from damagemap.report.summary import estimates, fmt_share  # noqa: E402
 from damagemap.report.webmap import PROBABILITY_CMAP  # noqa: E402
 
@@ -78,21 +78,18 @@ def write_figures(out: RunOutputs) -> list[str]:
 # -- geometry drawing ---------------------------------------------------------------------
 
 
-def _draw_geometry(ax: Axes, geom: BaseGeometry | None, frame: LocalFrame, **style: Any) -> None:
+def _draw_geometry(
+    ax: Axes, out: RunOutputs, geom: BaseGeometry | None, frame: LocalFrame, **style: Any
+) -> None:
     if geom is None or geom.is_empty:
         return
-    local = frame.geometry_to_local(geom)
-    polys = [
-        g for g in getattr(local, "geoms", [local]) if g.geom_type in ("Polygon", "MultiPolygon")
-    ]
-    patches = []
-    for p in polys:
-        path = polygon_path(p)
-        if path is not None:
-            patches.append(PathPatch(path))
-    if patches:
+    # The same layers are drawn in several panels and again for the PDF: their paths once.
+    paths, points = out.memoized(
+        f"local_paths:{id(geom)}", (geom, frame), lambda: _local_paths(geom, frame)
+    )
+    if paths:
+        patches = [PathPatch(path) for path in paths]
         ax.add_collection(PatchCollection(patches, match_original=False, **style))
-    points = [g for g in getattr(local, "geoms", [local]) if g.geom_type == "Point"]
     if points:
         ax.scatter(
             [p.x for p in points],
@@ -103,10 +100,25 @@ def _draw_geometry(ax: Axes, geom: BaseGeometry | None, frame: LocalFrame, **sty
         )
 
 
-def _finish_map(ax: Axes, extent: BaseGeometry | None, frame: LocalFrame) -> None:
+def _local_paths(geom: BaseGeometry, frame: LocalFrame) -> tuple[list[Any], list[Any]]:
+    """``geom`` in the local frame: the paths of its polygons and its points."""
+    local = frame.geometry_to_local(geom)
+    polys = [
+        g for g in getattr(local, "geoms", [local]) if g.geom_type in ("Polygon", "MultiPolygon")
+    ]
+    paths = [path for path in (polygon_path(p) for p in polys) if path is not None]
+    points = [g for g in getattr(local, "geoms", [local]) if g.geom_type == "Point"]
+    return paths, points
+
+
+def _finish_map(ax: Axes, out: RunOutputs, extent: BaseGeometry | None, frame: LocalFrame) -> None:
     ax.set_aspect("equal")
     if extent is not None and not extent.is_empty:
-        minx, miny, maxx, maxy = frame.geometry_to_local(extent).bounds
+        minx, miny, maxx, maxy = out.memoized(
+            f"local_bounds:{id(extent)}",
+            (extent, frame),
+            lambda: frame.geometry_to_local(extent).bounds,
+        )
         pad = 0.05 * max(maxx - minx, maxy - miny, 50.0)
         ax.set_xlim(minx - pad, maxx + pad)
         ax.set_ylim(miny - pad, maxy + pad)
@@ -129,11 +141,17 @@ def _map_extent(out: RunOutputs) -> BaseGeometry | None:
     # footprints can be kilometres long and would shrink everything else to a dot).
     if out.boundary is not None:
         return out.boundary
-    used = out.used_footprints
     parts = [
-        g for g in (union_of(used), union_of(out.damage), union_of(out.images)) if g is not None
+        g
+        for g in (out.union("used_footprints"), out.union("damage"), out.union("images"))
+        if g is not None
     ]
-    return shapely.union_all(parts) if parts else out.reference
+    if not parts:
+        return out.reference
+    extent: BaseGeometry = out.memoized(
+        "map_extent", tuple(parts), lambda: shapely.union_all(parts)
+    )
+    return extent
 
 
 # -- the figures --------------------------------------------------------------------------
@@ -294,7 +312,7 @@ def _photos_map(out: RunOutputs, frame: LocalFrame) -> Figure | None:
         zorder=4,
     )
     fig.colorbar(sc, ax=ax, label="damage probability", fraction=0.046, pad=0.04)
-    _finish_map(ax, _map_extent(out), frame)
+    _finish_map(ax, out, _map_extent(out), frame)
     title = f"Photo GPS tags ({len(pts)} photos)"
     if out.reference is not None:
         title += ", reference extent in blue"
@@ -305,9 +323,10 @@ def _photos_map(out: RunOutputs, frame: LocalFrame) -> Figure | None:
 
 def _draw_context(ax: Axes, out: RunOutputs, frame: LocalFrame, boundary_width: float) -> None:
     """The reference extent (filled) and the evaluation boundary (dashed) under a map."""
-    _draw_geometry(ax, out.reference, frame, **REFERENCE_STYLE)
+    _draw_geometry(ax, out, out.reference, frame, **REFERENCE_STYLE)
     _draw_geometry(
         ax,
+        out,
         out.boundary,
         frame,
         facecolor="none",
@@ -319,8 +338,8 @@ def _draw_context(ax: Axes, out: RunOutputs, frame: LocalFrame, boundary_width: 
 
 def estimates_figure(out: RunOutputs, frame: LocalFrame) -> Figure | None:
     """The three estimates side by side (paper Fig. 3), with their precision and recall."""
-    layers = {"gps": out.damage_points, "footprints": out.damage_footprints, "cam": out.damage}
-    if not any(layers.values()):
+    layers = {"gps": "damage_points", "footprints": "damage_footprints", "cam": "damage"}
+    if not any(getattr(out, layer) for layer in layers.values()):
         return None
     fig, axes = plt.subplots(1, 3, figsize=(15, 5.2))
     extent = _map_extent(out)
@@ -328,8 +347,8 @@ def estimates_figure(out: RunOutputs, frame: LocalFrame) -> Figure | None:
         _draw_context(ax, out, frame, boundary_width=1.0)
         # The union, not each region: the vote regions partition it, and their shared edges
         # would hide the fill.
-        _draw_geometry(ax, union_of(layers[key]), frame, **ESTIMATE_STYLE)
-        _finish_map(ax, extent, frame)
+        _draw_geometry(ax, out, out.union(layers[key]), frame, **ESTIMATE_STYLE)
+        _finish_map(ax, out, extent, frame)
         metrics = (out.evaluation or {}).get(key)
         if isinstance(metrics, dict):
             label += f"\nPrec: {fmt_share(metrics.get('precision'))}, Rec: {fmt_share(metrics.get('recall'))}"

@@ -11,6 +11,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -64,6 +65,8 @@ class RunOutputs:
     #: unreadable).
     reference: BaseGeometry | None = None
     boundary: BaseGeometry | None = None
+    #: Geometries and unions computed once per layer (:meth:`geometries`, :meth:`union`).
+    _memo: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def used_footprints(self) -> list[dict[str, Any]]:
@@ -85,6 +88,45 @@ class RunOutputs:
 
     def footprint_by_image(self) -> dict[str, dict[str, Any]]:
         return {str(f["properties"].get("image")): f for f in self.footprints}
+
+    def memoized(self, key: str, sources: tuple[Any, ...], make: Callable[[], Any]) -> Any:
+        """``make()``, computed once per ``key`` while ``sources`` (the objects it is made
+        from) are the same objects, and lists among them keep their length."""
+        sizes = tuple(len(s) if isinstance(s, list) else None for s in sources)
+        hit = self._memo.get(key)
+        if (
+            hit is not None
+            and len(hit[0]) == len(sources)
+            and all(a is b for a, b in zip(hit[0], sources, strict=True))
+            and hit[1] == sizes
+        ):
+            return hit[2]
+        value = make()
+        self._memo[key] = (sources, sizes, value)
+        return value
+
+    def geometries(self, layer: str) -> list[BaseGeometry | None]:
+        """:func:`feature_geometry` of each feature of ``layer`` (``images``, ``footprints``,
+        ``used_footprints``, ``damage``, ``damage_footprints``, ``damage_points``), in order.
+
+        Computed once: the map and the figures read the same layers several times, and
+        building shapely geometries from large GeoJSON layers dominates their cost."""
+        if layer == "used_footprints":
+            geoms = self.geometries("footprints")
+            return [g for f, g in zip(self.footprints, geoms, strict=True) if is_used(f)]
+        features: list[dict[str, Any]] = getattr(self, layer)
+        geometries: list[BaseGeometry | None] = self.memoized(
+            "geometries:" + layer, (features,), lambda: feature_geometries(features)
+        )
+        return geometries
+
+    def union(self, layer: str) -> BaseGeometry | None:
+        """:func:`union_of` the features of ``layer`` (see :meth:`geometries`), computed once."""
+        source: list[Any] = self.footprints if layer == "used_footprints" else getattr(self, layer)
+        union: BaseGeometry | None = self.memoized(
+            "union:" + layer, (source,), lambda: union_of_geometries(self.geometries(layer))
+        )
+        return union
 
 
 def is_ignored(feat: dict[str, Any]) -> bool:
@@ -151,6 +193,14 @@ def load_outputs(work: WorkDir) -> RunOutputs:
 
 def run_frame(out: RunOutputs) -> LocalFrame | None:
     """The run's local UTM frame: the footprints' ``crs``, else the zone of the photos."""
+    # One frame object per run, so what is drawn in it can be memoized with it.
+    frame: LocalFrame | None = out.memoized(
+        "frame", (out.footprints, out.images), lambda: _run_frame(out)
+    )
+    return frame
+
+
+def _run_frame(out: RunOutputs) -> LocalFrame | None:
     for f in out.footprints:
         crs = str(f["properties"].get("crs") or "")
         if crs.upper().startswith("EPSG:") and crs[5:].isdigit():
@@ -217,11 +267,74 @@ def simplify_for_display(geom: BaseGeometry) -> BaseGeometry:
     return geom
 
 
+def feature_geometries(features: list[dict[str, Any]]) -> list[BaseGeometry | None]:
+    """``[feature_geometry(f) for f in features]``, the same geometries, built faster.
+
+    Plain 2D polygons (closed rings of at least 4 finite points, the polygons damagemap
+    writes) are built in one vectorized call; any other geometry goes through
+    :func:`feature_geometry`, so odd input keeps its exact conversion (and its errors)."""
+    result: list[BaseGeometry | None] = [None] * len(features)
+    rings: list[np.ndarray] = []
+    ring_ends: list[int] = [0]
+    polygon_ends: list[int] = [0]
+    fast: list[int] = []
+    for i, f in enumerate(features):
+        geom = f.get("geometry")
+        polygon = _plain_polygon_rings(geom) if geom else None
+        if polygon is None:
+            result[i] = feature_geometry(f)
+            continue
+        fast.append(i)
+        for ring in polygon:
+            rings.append(ring)
+            ring_ends.append(ring_ends[-1] + len(ring))
+        polygon_ends.append(len(ring_ends) - 1)
+    if fast:
+        built = shapely.from_ragged_array(
+            shapely.GeometryType.POLYGON,
+            np.concatenate(rings),
+            (np.asarray(ring_ends, dtype=np.int64), np.asarray(polygon_ends, dtype=np.int64)),
+        )
+        for i, g in zip(fast, built.tolist(), strict=True):
+            result[i] = g
+    return result
+
+
+def _plain_polygon_rings(geom: Any) -> list[np.ndarray] | None:
+    """The rings of a GeoJSON Polygon as (n, 2) float arrays when :func:`feature_geometry`
+    would make exactly that polygon of them; else None (then it converts the geometry)."""
+    if not isinstance(geom, dict) or geom.get("type") != "Polygon":
+        return None
+    coords = geom.get("coordinates")
+    if not isinstance(coords, list) or not coords:
+        return None
+    rings = []
+    for ring in coords:
+        if not isinstance(ring, list) or len(ring) < 4:
+            return None
+        try:
+            arr = np.asarray(ring, dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):
+            return None
+        # Unclosed rings (closed by shapely), 3D or non-finite points: the slow path decides.
+        if arr.ndim != 2 or arr.shape[1] != 2 or not np.isfinite(arr).all():
+            return None
+        if arr[0, 0] != arr[-1, 0] or arr[0, 1] != arr[-1, 1]:
+            return None
+        rings.append(arr)
+    return rings
+
+
 def union_of(features: list[dict[str, Any]]) -> BaseGeometry | None:
     """The union of the features' geometries (null, empty and non-finite ones left out)."""
+    return union_of_geometries([feature_geometry(f) for f in features])
+
+
+def union_of_geometries(geometries: list[BaseGeometry | None]) -> BaseGeometry | None:
+    """:func:`union_of` given the features' geometries (:func:`feature_geometry`)."""
     geoms = [
         g
-        for g in (feature_geometry(f) for f in features)
+        for g in geometries
         if g is not None and not g.is_empty and bool(np.isfinite(shapely.get_coordinates(g)).all())
     ]
     return shapely.union_all(geoms) if geoms else None

@@ -24,16 +24,17 @@ so the page renders without errors with the network unplugged.
 from __future__ import annotations
 
 import base64
+import functools
 import html
 import json
 import math
 from importlib import resources
+from itertools import chain
 from typing import Any
 
 import shapely
 from matplotlib import colormaps
-from matplotlib.colors import to_hex
-from shapely.geometry import shape
+from matplotlib.colors import Colormap, to_hex
 from shapely.geometry.base import BaseGeometry
 
 from damagemap.geo import geometry_to_geojson
@@ -71,10 +72,17 @@ OSM_ATTRIBUTION = (
 )
 
 
+@functools.cache
+def _probability_cmap() -> Colormap:
+    # colormaps[name] returns a fresh copy that rebuilds its lookup table on first use: one
+    # copy for every photo of a large flight.
+    return colormaps[PROBABILITY_CMAP]
+
+
 def probability_color(p: Any) -> str:
     if not isinstance(p, int | float) or not math.isfinite(p):
         return NO_DETECTION_COLOR
-    return str(to_hex(colormaps[PROBABILITY_CMAP](min(1.0, max(0.0, float(p))))))
+    return str(to_hex(_probability_cmap()(min(1.0, max(0.0, float(p))))))
 
 
 def _gradient_css() -> str:
@@ -103,12 +111,52 @@ def _fc(features: list[dict[str, Any]]) -> dict[str, Any]:
     return {"type": "FeatureCollection", "features": features}
 
 
+#: Nesting depth of the coordinates of each GeoJSON geometry type (lists down to numbers).
+_COORDINATE_DEPTH = {
+    "Point": 1,
+    "MultiPoint": 2,
+    "LineString": 2,
+    "MultiLineString": 3,
+    "Polygon": 3,
+    "MultiPolygon": 4,
+}
+_SEQUENCE_TYPES = {list, tuple}
+
+
 def _finite_coordinates(obj: Any) -> bool:
     """Whether every number in a GeoJSON geometry's coordinates is finite."""
+    return _surely_finite(obj) or _finite_walk(obj)
+
+
+def _surely_finite(obj: Any) -> bool:
+    """True when ``obj`` is a plain geometry whose numbers have a finite sum (so none is NaN
+    or infinite); False when unsure. Flattening and summing in C is many times faster than
+    :func:`_finite_walk` on a large flight's hundreds of thousands of polygons."""
+    if not isinstance(obj, dict) or not set(obj) <= {"type", "coordinates"}:
+        return False
+    kind = obj.get("type")
+    depth = _COORDINATE_DEPTH.get(kind) if isinstance(kind, str) else None
+    if depth is None:
+        return False
+    items: list[Any] = [obj.get("coordinates")]
+    for level in range(depth):
+        if not set(map(type, items)) <= _SEQUENCE_TYPES:
+            return False
+        if level < depth - 1:
+            items = list(chain.from_iterable(items))
+    try:
+        # items are now the points. Anything but numbers in them (a string, None, a list)
+        # fails the sum or makes it no finite real number.
+        return math.isfinite(sum(chain.from_iterable(items), 0.0))
+    except (TypeError, OverflowError):  # OverflowError: an int too large for a float.
+        return False
+
+
+def _finite_walk(obj: Any) -> bool:
     if isinstance(obj, dict):
-        return all(_finite_coordinates(v) for k, v in obj.items() if k != "type")
+        return all(_finite_walk(v) for k, v in obj.items() if k != "type")
     if isinstance(obj, list | tuple):
-        return all(_finite_coordinates(v) for v in obj)
+        return all(_finite_walk(v) for v in obj)
     if isinstance(obj, float):
         return math.isfinite(obj)
     return True
@@ -431,16 +479,18 @@ def _votes(feat: dict[str, Any]) -> int:
     return 1
 
 
-def _bounds_of(features: list[dict[str, Any]]) -> list[BaseGeometry]:
-    return [shape(f["geometry"]) for f in features if f.get("geometry")]
+def _bounds_of(out: RunOutputs, layer: str) -> list[BaseGeometry]:
+    """The geometries of ``layer``'s features that have one (shared with the figures)."""
+    return [g for g in out.geometries(layer) if g is not None]
 
 
 def initial_view(out: RunOutputs) -> tuple[float, float, float, float] | None:
     """(west, south, east, north) of the first view: the photos, used footprints, damage,
     and the boundary only when it is not much larger (a parish outline around a survey of
     a few km2 would make the damage a dot in the middle)."""
-    used = out.used_footprints
-    geoms = _bounds_of(out.images) + _bounds_of(used) + _bounds_of(out.damage)
+    geoms = (
+        _bounds_of(out, "images") + _bounds_of(out, "used_footprints") + _bounds_of(out, "damage")
+    )
     geoms = [g for g in geoms if not g.is_empty]
     if not geoms:
         return None
@@ -457,7 +507,7 @@ def initial_view(out: RunOutputs) -> tuple[float, float, float, float] | None:
 
 def survey_bounds(out: RunOutputs) -> tuple[float, float, float, float] | None:
     """The survey area (photos and every footprint), padded by half its size each side."""
-    geoms = [g for g in _bounds_of(out.images) + _bounds_of(out.footprints) if not g.is_empty]
+    geoms = [g for g in _bounds_of(out, "images") + _bounds_of(out, "footprints") if not g.is_empty]
     if not geoms:
         return None
     x0, y0, x1, y1 = (float(v) for v in shapely.total_bounds(geoms))
@@ -567,9 +617,14 @@ def safe_json(value: Any) -> str:
     """JSON that cannot close the ``<script>`` element it sits in, nor open another.
 
     Non-finite numbers become null (:func:`finite_json`)."""
-    text = json.dumps(
-        finite_json(value), ensure_ascii=False, allow_nan=False, separators=(",", ":")
-    )
+    try:
+        # Most pages hold no NaN: then the copy finite_json makes (slow on a large flight)
+        # would change nothing, and the encoder refusing NaN is the check.
+        text = json.dumps(value, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+    except ValueError:
+        text = json.dumps(
+            finite_json(value), ensure_ascii=False, allow_nan=False, separators=(",", ":")
+        )
     return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 
