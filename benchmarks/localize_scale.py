@@ -96,16 +96,21 @@ def run_localize(run_dir: Path, work: Path, src: Path) -> dict[str, Any]:
     for name in OPTIONAL_INPUTS:
         if (run_dir / name).exists():
             shutil.copy2(run_dir / name, work / name)
-    env = {**os.environ, "PYTHONPATH": str(src)}
+    return run_child(_CHILD, src, work, f"localize on {run_dir}")
+
+
+def run_child(code: str, src: Path, work: Path, what: str, **env: str) -> dict[str, Any]:
+    """``code`` in a fresh Python with ``src`` first on the path (argv: src, work); the JSON
+    object its last line of output prints. Also used by ``report_scale.py``."""
     proc = subprocess.run(
-        [sys.executable, "-c", _CHILD, str(src), str(work)],
+        [sys.executable, "-c", code, str(src), str(work)],
         capture_output=True,
         text=True,
-        env=env,
+        env={**os.environ, "PYTHONPATH": str(src), **env},
         check=False,
     )
     if proc.returncode != 0:
-        raise SystemExit(f"localize failed on {run_dir}:\n{proc.stderr[-3000:]}")
+        raise SystemExit(f"{what} failed:\n{proc.stderr[-3000:]}")
     result: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
     return result
 

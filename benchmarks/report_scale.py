@@ -22,15 +22,14 @@ from __future__ import annotations
 
 import argparse
 import filecmp
-import json
 import os
 import shutil
 import statistics
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 from typing import Any
+
+from localize_scale import run_child  # benchmarks/ is the script's folder
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_GROWTH = 1.5
@@ -79,18 +78,7 @@ def copy_run(run: Path, work: Path) -> None:
 
 
 def run_report(work: Path, src: Path) -> dict[str, Any]:
-    env = {**os.environ, "PYTHONPATH": str(src), "SOURCE_DATE_EPOCH": FROZEN_EPOCH}
-    proc = subprocess.run(
-        [sys.executable, "-c", _CHILD, str(src), str(work)],
-        capture_output=True,
-        text=True,
-        env=env,
-        check=False,
-    )
-    if proc.returncode != 0:
-        raise SystemExit(f"report failed in {work}:\n{proc.stderr[-3000:]}")
-    result: dict[str, Any] = json.loads(proc.stdout.strip().splitlines()[-1])
-    return result
+    return run_child(_CHILD, src, work, f"report in {work}", SOURCE_DATE_EPOCH=FROZEN_EPOCH)
 
 
 def compare_outputs(a: Path, b: Path) -> list[str]:
@@ -118,9 +106,19 @@ def compare_outputs(a: Path, b: Path) -> list[str]:
     return lines
 
 
-def measure(run: Path, work: Path, src: Path, repeats: int) -> dict[str, Any]:
+#: What the report stage writes (kept per version for the comparison).
+OUTPUTS = ("map.html", "report.json", "report.pdf", "figures")
+
+
+def measure(run: Path, work: Path, src: Path, repeats: int, keep: Path) -> dict[str, Any]:
+    """Report CPU of ``src`` on a fresh copy of ``run`` at ``work`` (the same path for every
+    version: the page's title and the PDF name the folder); its outputs are kept in ``keep``."""
     copy_run(run, work)
     results = [run_report(work, src) for _ in range(repeats)]
+    shutil.rmtree(keep, ignore_errors=True)
+    keep.mkdir(parents=True)
+    for name in OUTPUTS:
+        (shutil.copytree if (work / name).is_dir() else shutil.copy2)(work / name, keep / name)
     cpus = [r["cpu_s"] for r in results]
     return {**results[-1], "cpu_s": statistics.median(cpus), "cpu_runs": cpus}
 
@@ -141,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     rows: dict[str, dict[str, dict[str, Any]]] = {}
     for i, run in enumerate(args.runs):
         for tag, src in versions.items():
-            r = measure(run.resolve(), base / f"{i}-{tag}", src, args.repeats)
+            name = f"{i}-{run.resolve().name}"
+            r = measure(run.resolve(), base / name, src, args.repeats, base / "kept" / tag / name)
             rows.setdefault(str(run), {})[tag] = r
             runs = ", ".join(f"{c:.1f}" for c in r["cpu_runs"])
             print(
@@ -150,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                 flush=True,
             )
         if "baseline" in versions:
-            print("\n".join(compare_outputs(base / f"{i}-baseline", base / f"{i}-this")))
+            kept = base / "kept"
+            print("\n".join(compare_outputs(kept / "baseline" / name, kept / "this" / name)))
     print(f"load average after: {os.getloadavg()}\n")
     print("| photos | " + " | ".join(f"{t} CPU s" for t in versions) + " | CPU s/photo (this) |")
     print("|---:|" + "---:|" * (len(versions) + 1))

@@ -2,19 +2,27 @@
 
 from __future__ import annotations
 
+import functools
+import gc
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 import shapely
+import shapely.affinity
 from shapely.geometry import LineString, MultiPolygon, Point, Polygon
 
 from damagemap.errors import InputError
 from damagemap.geo import (
     LocalFrame,
+    _gc_paused,
+    _orient_rfc7946,
+    _polygonal_geojson,
+    _round_coords,
     feature,
     feature_geometry,
+    geometries_to_geojson,
     geometry_to_geojson,
     read_geojson,
     transform_geometry,
@@ -152,3 +160,98 @@ def test_sliver_below_the_grid_becomes_null() -> None:
     sliver = Polygon([(0, 0), (1e-8, 0), (1e-8, 1e-8)])
     assert geometry_to_geojson(sliver) is None
     assert feature(sliver, {"a": 1})["geometry"] is None
+
+
+def _reference_geojson(geom: object) -> object:
+    """The conversion one geometry at a time, as before the batched path: snap to the
+    7-decimal grid (points as they are), orient, ``mapping`` and round every coordinate."""
+    if geom is None or geom.is_empty:  # type: ignore[attr-defined]
+        return None
+    if geom.geom_type != "Point":  # type: ignore[attr-defined]
+        geom = shapely.set_precision(geom, 1e-7)
+        if geom.is_empty:  # type: ignore[attr-defined]
+            return None
+    return _round_coords(shapely.geometry.mapping(_orient_rfc7946(geom)))  # type: ignore[arg-type]
+
+
+def _varied_geometries() -> list[object]:
+    rng = np.random.default_rng(7)
+    frame = LocalFrame(32615)
+    local = [
+        shapely.buffer(Point(*xy), r, quad_segs=int(q))
+        for xy, r, q in zip(
+            rng.uniform([670000, 3360000], [672000, 3362000], (60, 2)),
+            rng.uniform(0.2, 30, 60),
+            rng.integers(1, 8, 60),
+            strict=True,
+        )
+    ]
+    holed = Polygon(
+        [(0, 0), (0, 100), (100, 100), (100, 0)], [[(10, 10), (20, 10), (20, 20), (10, 20)]]
+    )
+    local += [holed, holed.reverse(), MultiPolygon([holed, shapely.box(200, 0, 300, 50)])]
+    local += [shapely.affinity.translate(g, 671000, 3361000) for g in local[-3:]]
+    wkt = [
+        "MULTIPOLYGON (((0 0, 1 0, 1 1, 0 0)), ((5 5, 5 6, 6 6, 5 5)))",
+        "POLYGON Z ((0 0 1, 1 0 2, 1 1 3, 0 0 1))",
+        "MULTIPOLYGON Z (((0 0 1, 1 0 2, 1 1 3, 0 0 1)))",
+        "POLYGON ((0 0, 1 0, 0.5 0.00000004, 1 1, 0 1, 0 0))",  # a vertex snaps onto an edge
+        "POLYGON ((0 0, 1e-8 0, 1e-8 1e-8, 0 0))",  # collapses
+        "POINT (0.12345675 -0.12345665)",
+        "POINT Z (1.000000049999 2 3.123456789)",
+        "POINT (NaN NaN)",
+        "LINESTRING (0 0, 0.123456789 1.987654321)",
+        "LINESTRING Z (0 0 0, 1 1 1)",
+        "MULTILINESTRING ((0 0, 1 1), (2 2, 3 3.33333333))",
+        "MULTIPOINT ((0 0), (1.5 2.123456789))",
+        "GEOMETRYCOLLECTION (POINT (1 2), POLYGON ((0 0, 0 1, 1 1, 0 0)))",
+        "POLYGON EMPTY",
+        "MULTIPOLYGON EMPTY",
+        "POINT EMPTY",
+        "POLYGON ((1e9 0, 1e9 1, 1000000001 1, 1e9 0))",
+        "POLYGON ((179.99999999 0, -179.99999999 0, -179.99999999 1e-3, 179.99999999 0))",
+    ]
+    return [
+        *frame.geometries_to_wgs84(local),
+        *[shapely.from_wkt(w) for w in wkt],
+        None,
+        Point(float("inf"), 0),
+    ]
+
+
+def test_batched_geojson_matches_the_one_by_one_reference() -> None:
+    geoms = _varied_geometries()
+    expected = [_reference_geojson(g) for g in geoms]
+    got = geometries_to_geojson(geoms)  # type: ignore[arg-type]
+    dump = functools.partial(json.dumps, separators=(",", ":"))
+    assert [dump(g) for g in got] == [dump(g) for g in expected]
+    assert [dump(geometry_to_geojson(g)) for g in geoms] == [dump(g) for g in expected]  # type: ignore[arg-type]
+    assert geometries_to_geojson([]) == [] and geometries_to_geojson([None]) == [None]
+    assert gc.isenabled()
+    bow_tie = shapely.from_wkt("POLYGON ((0 0, 2 2, 2 0, 0 2, 0 0))")
+    for convert in (_reference_geojson, geometry_to_geojson):
+        with pytest.raises(shapely.errors.GEOSException):
+            convert(bow_tie)  # type: ignore[operator]
+    assert gc.isenabled()
+
+
+def test_polygonal_path_keeps_the_old_handling_of_empty_parts() -> None:
+    odd = shapely.from_wkt("MULTIPOLYGON (EMPTY, ((0 0, 1 0, 1 1, 0 0)))")
+    arr = np.array([odd, shapely.box(0, 0, 1, 1)], dtype=object)
+    expected = [_round_coords(shapely.geometry.mapping(_orient_rfc7946(g))) for g in arr]
+    assert _polygonal_geojson(arr) == expected
+
+
+def test_gc_pause_nests_and_restores() -> None:
+    with _gc_paused():
+        with _gc_paused():
+            assert not gc.isenabled()
+        assert not gc.isenabled()
+    assert gc.isenabled()
+    gc.disable()
+    try:
+        with _gc_paused():
+            pass
+        assert not gc.isenabled()  # left as the caller had it
+    finally:
+        gc.enable()

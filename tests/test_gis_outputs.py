@@ -13,7 +13,7 @@ from shapely.geometry import Polygon, box
 
 from damagemap.config import LocalizeSettings, Settings
 from damagemap.errors import ConfigError
-from damagemap.gis import read_vector
+from damagemap.gis import _layer_wkb, _plain_column, read_vector
 from damagemap.localize import M2_PER_ACRE, clean_pieces, localize, partition
 from damagemap.styles import STATUS_CLASSES
 from damagemap.workdir import WorkDir
@@ -308,3 +308,40 @@ def test_evaluate_is_unchanged_by_the_output_crs(tmp_path) -> None:
                 key,
                 metric,
             )
+
+
+def _reference_wkb(geoms: list, geometry_type: str) -> list:
+    """WKB per geometry as written one at a time before the vectorised path."""
+    out = []
+    for g in geoms:
+        if g is None or g.is_empty:
+            out.append(None)
+        elif geometry_type == "MultiPolygon" and g.geom_type == "Polygon":
+            out.append(shapely.to_wkb(shapely.MultiPolygon([g])))
+        else:
+            out.append(shapely.to_wkb(g))
+    return out
+
+
+def test_layer_wkb_matches_one_at_a_time() -> None:
+    geoms = [
+        box(0, 0, 1, 1),
+        None,
+        Polygon(),
+        shapely.from_wkt("POLYGON Z ((0 0 1, 1 0 2, 1 1 3, 0 0 1))"),
+        shapely.MultiPolygon([box(0, 0, 1, 1), box(2, 2, 3.123456789, 3)]),
+        Polygon([(0, 0), (0, 10), (10, 10), (10, 0)], [[(2, 2), (4, 2), (4, 4), (2, 4)]]),
+        shapely.from_wkt("GEOMETRYCOLLECTION (POINT (1 2))"),
+        shapely.Point(1.5, 2.5),
+    ]
+    for kind in ("MultiPolygon", "Point", "Polygon"):
+        assert list(_layer_wkb(geoms, kind)) == _reference_wkb(geoms, kind)
+    assert list(_layer_wkb([], "MultiPolygon")) == []
+    assert list(_layer_wkb([None, Polygon()], "MultiPolygon")) == [None, None]
+
+
+def test_json_columns_match_json_dumps() -> None:
+    values = [["a.jpg", "b.jpg"], None, [0.1234, None], {"k": [1, 2]}, "x", 3.5]
+    expected = [None if v is None else json.dumps(v, separators=(",", ":")) for v in values]
+    expected[4:] = ["x", "3.5"]
+    assert list(_plain_column(values)) == expected

@@ -10,9 +10,12 @@ Conventions used by every stage:
 
 from __future__ import annotations
 
+import gc
 import json
 import math
-from collections.abc import Iterable, Sequence
+import threading
+from collections.abc import Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -115,45 +118,98 @@ def geometries_to_geojson(geoms: Sequence[BaseGeometry | None]) -> list[dict[str
     """:func:`geometry_to_geojson` of every geometry (None: null), batched.
 
     The snapping to the 7-decimal grid is one vectorised ``set_precision``, and the
-    coordinates of all 2-D polygons and multipolygons are rounded in one array and cut into
-    rings, parts and geometries; other types go one by one. Same objects as one at a time."""
+    coordinates of all 2-D polygons and multipolygons are oriented and rounded in one array
+    and cut into rings, parts and geometries; other types go one by one. Same objects as one
+    at a time."""
+    with _gc_paused():
+        return _geometries_to_geojson(geoms)
+
+
+def _geometries_to_geojson(geoms: Sequence[BaseGeometry | None]) -> list[dict[str, Any] | None]:
     out: list[dict[str, Any] | None] = [None] * len(geoms)
-    present = [i for i, g in enumerate(geoms) if g is not None and not g.is_empty]
-    if not present:
-        return out
+    present = [i for i, g in enumerate(geoms) if g is not None]
     arr = np.empty(len(present), dtype=object)
     arr[:] = [geoms[i] for i in present]
+    live = ~shapely.is_empty(arr)
+    present, arr = np.asarray(present, dtype=np.int64)[live].tolist(), arr[live]
+    if not present:
+        return out
     not_point = shapely.get_type_id(arr) != 0
     arr[not_point] = shapely.set_precision(arr[not_point], 10.0**-GEOJSON_DECIMALS)
     # A sliver thinner than the 7-decimal grid collapses: publish null.
-    kept = [(i, g) for i, g in zip(present, arr.tolist(), strict=True) if not g.is_empty]
-    batch: list[tuple[int, BaseGeometry]] = []
-    for i, g in kept:
+    kept = ~shapely.is_empty(arr)
+    kinds = shapely.get_type_id(arr)
+    polygonal = kept & ((kinds == 3) | (kinds == 6)) & ~shapely.has_z(arr)
+    for i, g in zip(
+        np.asarray(present)[kept & ~polygonal].tolist(),
+        arr[kept & ~polygonal].tolist(),
+        strict=True,
+    ):
         g = _orient_rfc7946(g)
-        if g.geom_type in ("Polygon", "MultiPolygon") and not g.has_z:
-            batch.append((i, g))
-            continue
         fast = _geojson_coordinates(g)
         out[i] = (
             {"type": g.geom_type, "coordinates": fast}
             if fast is not None
             else _round_coords(mapping(g))
         )
-    if batch:
-        for (i, g), coords in zip(
-            batch, _polygonal_coordinates([g for _, g in batch]), strict=True
-        ):
-            out[i] = (
-                {"type": g.geom_type, "coordinates": coords}
-                if coords is not None
-                else _round_coords(mapping(g))
-            )
+    where = np.asarray(present)[polygonal].tolist()
+    for i, gj in zip(where, _polygonal_geojson(arr[polygonal]), strict=True):
+        out[i] = gj
     return out
 
 
-def _polygonal_coordinates(geoms: Sequence[BaseGeometry]) -> list[Any]:
-    """:func:`_geojson_coordinates` of 2-D polygons and multipolygons, all rounded at once
-    (None for one with an empty part, which ``mapping`` handles)."""
+def _polygonal_geojson(arr: np.ndarray) -> list[dict[str, Any]]:
+    """GeoJSON of non-empty 2-D polygons and multipolygons: ``orient_polygons`` does what
+    :func:`_orient_rfc7946` does, in one call, for all but a multipolygon with an empty part
+    (which ``MultiPolygon`` would drop), left to the one-by-one path."""
+    if len(arr) == 0:
+        return []
+    names = np.where(shapely.get_type_id(arr) == 3, "Polygon", "MultiPolygon").tolist()
+    coords = _polygonal_coordinates(shapely.orient_polygons(arr).tolist(), names)
+    out: list[dict[str, Any]] = []
+    for g, name, c in zip(arr.tolist(), names, coords, strict=True):
+        if c is None:
+            g = _orient_rfc7946(g)
+            c = _polygonal_coordinates([g], [g.geom_type])[0]
+            out.append(
+                {"type": g.geom_type, "coordinates": c}
+                if c is not None
+                else _round_coords(mapping(g))
+            )
+        else:
+            out.append({"type": name, "coordinates": c})
+    return out
+
+
+#: Nesting depth of :func:`_gc_paused` (threads included) and whether the collector was on.
+_GC_LOCK = threading.Lock()
+_GC_STATE = {"depth": 0, "enabled": False}
+
+
+@contextmanager
+def _gc_paused() -> Iterator[None]:
+    """The cyclic garbage collector off while millions of coordinate lists are built: none can
+    be part of a cycle, but their allocation would trigger collections that walk the whole
+    heap again and again (about 8 of the 9 CPU-s spent building them at 1600 photos).
+    Counted, so nested or concurrent pauses turn it back on only when the last one ends."""
+    with _GC_LOCK:
+        if _GC_STATE["depth"] == 0:
+            _GC_STATE["enabled"] = gc.isenabled()
+            gc.disable()
+        _GC_STATE["depth"] += 1
+    try:
+        yield
+    finally:
+        with _GC_LOCK:
+            _GC_STATE["depth"] -= 1
+            if _GC_STATE["depth"] == 0 and _GC_STATE["enabled"]:
+                gc.enable()
+
+
+def _polygonal_coordinates(geoms: Sequence[BaseGeometry], names: Sequence[str]) -> list[Any]:
+    """:func:`_geojson_coordinates` of 2-D polygons and multipolygons (``names``: their
+    types), all rounded at once (None for one with an empty part, which ``mapping``
+    handles)."""
     arr = np.empty(len(geoms), dtype=object)
     arr[:] = list(geoms)
     parts, part_of = shapely.get_parts(arr, return_index=True)
@@ -165,8 +221,8 @@ def _polygonal_coordinates(geoms: Sequence[BaseGeometry]) -> list[Any]:
     part_lists = _split(ring_lists, np.bincount(ring_part, minlength=len(parts)))
     geom_lists = _split(part_lists, np.bincount(part_of, minlength=len(arr)))
     return [
-        None if bad else (polys[0] if g.geom_type == "Polygon" else polys)
-        for g, bad, polys in zip(geoms, empty_part.tolist(), geom_lists, strict=True)
+        None if bad else (polys[0] if name == "Polygon" else polys)
+        for name, bad, polys in zip(names, empty_part.tolist(), geom_lists, strict=True)
     ]
 
 
@@ -276,9 +332,10 @@ def write_geojson(
     head: dict[str, Any] = {"type": "FeatureCollection"}
     if extra:
         head.update({k: v for k, v in extra.items() if k not in ("type", "features")})
-    sep = (",", ":")
-    parts = [json.dumps(head, separators=sep, allow_nan=False)[:-1]]
-    body = ",\n".join(json.dumps(f, separators=sep, allow_nan=False) for f in features)
+    # One encoder for every feature: what json.dumps builds anew for each call.
+    encode = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+    parts = [encode(head)[:-1]]
+    body = ",\n".join(encode(f) for f in features)
     parts.append(',"features":[\n' + body + ("\n" if body else "") + "]}\n")
     return write_text_atomic(path, "".join(parts))
 

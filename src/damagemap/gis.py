@@ -81,6 +81,10 @@ def _column_array(values: list[Any], fmt: str = "gpkg") -> tuple[np.ndarray, np.
     return _plain_column(values), None
 
 
+#: ``json.dumps(v, separators=(",", ":"))`` without building an encoder per value.
+_JSON_ENCODE = json.JSONEncoder(separators=(",", ":")).encode
+
+
 def _plain_column(values: list[Any]) -> np.ndarray:
     present = [v for v in values if v is not None]
     if present and all(isinstance(v, int) and not isinstance(v, bool) for v in present):
@@ -95,19 +99,30 @@ def _plain_column(values: list[Any]) -> np.ndarray:
         if v is None:
             out[i] = None
         elif isinstance(v, list | tuple | dict):
-            out[i] = json.dumps(v, separators=(",", ":"))
+            out[i] = _JSON_ENCODE(v)
         else:
             out[i] = str(v)
     return out
 
 
-def _as_multi(geom: BaseGeometry | None, geometry_type: str) -> BaseGeometry | None:
-    """Polygons become MultiPolygons in a MultiPolygon layer (one type per layer)."""
-    if geom is None or geom.is_empty:
-        return None
-    if geometry_type == "MultiPolygon" and geom.geom_type == "Polygon":
-        return shapely.MultiPolygon([geom])
-    return geom
+def _layer_wkb(geometries: list[BaseGeometry | None], geometry_type: str) -> np.ndarray:
+    """WKB of every geometry (None and empty: null), in vectorised calls (the same bytes as
+    one ``to_wkb`` at a time); polygons become multipolygons in a MultiPolygon layer (one
+    type per layer)."""
+    wkb = np.full(len(geometries), None, dtype=object)
+    present = [i for i, g in enumerate(geometries) if g is not None]
+    if not present:
+        return wkb
+    arr = np.empty(len(present), dtype=object)
+    arr[:] = [geometries[i] for i in present]
+    live = ~shapely.is_empty(arr)
+    idx, arr = np.asarray(present)[live], arr[live]
+    if geometry_type == "MultiPolygon":
+        single = np.flatnonzero(shapely.get_type_id(arr) == 3)
+        if len(single):
+            arr[single] = shapely.multipolygons(arr[single], indices=np.arange(len(single)))
+    wkb[idx] = shapely.to_wkb(arr)
+    return wkb
 
 
 #: How a caller replaces a file atomically: a context manager yielding a temporary path
@@ -180,8 +195,7 @@ def _write_all(tmp: Path, layers: Sequence[Layer], driver: str, crs_text: str) -
     """Create the dataset with the first layer, then append the others."""
     fmt = "gdb" if driver == DRIVERS["gdb"] else "gpkg"
     for i, layer in enumerate(layers):
-        geoms = [_as_multi(g, layer.geometry_type) for g in layer.geometries]
-        wkb = np.array([None if g is None else shapely.to_wkb(g) for g in geoms], dtype=object)
+        wkb = _layer_wkb(layer.geometries, layer.geometry_type)
         names = list(layer.columns)
         data: list[np.ndarray] = []
         masks: list[np.ndarray | None] = []

@@ -106,13 +106,17 @@ def region_estimate(
 ) -> RegionEstimate:
     """The regions' properties (provenance, votes, areas) and their GIS layer ``name``
     (``geojson``: their GeoJSON geometries from :func:`publish`, reused when writing)."""
-    props = [_region_properties(r, photos, i + 1) for i, r in enumerate(regions)]
+    # Each photo's probability rounded once, not once per region it is a source of.
+    rounded = [None if p.probability is None else round(p.probability, 4) for p in photos]
+    props = [_region_properties(r, photos, i + 1, rounded) for i, r in enumerate(regions)]
     columns = {key: [p[key] for p in props] for key in REGION_DTYPES}
     layer = Layer(name, "MultiPolygon", [r.geometry for r in regions], columns, REGION_DTYPES)
     return RegionEstimate(regions, props, layer, geojson)
 
 
-def _region_properties(region: Region, photos: Sequence[PhotoInput], rid: int) -> dict[str, Any]:
+def _region_properties(
+    region: Region, photos: Sequence[PhotoInput], rid: int, rounded: Sequence[float | None]
+) -> dict[str, Any]:
     probs = [photos[i].probability for i in region.sources]
     known = [p for p in probs if p is not None]
     seen = max(region.seen, len(region.sources))
@@ -122,7 +126,7 @@ def _region_properties(region: Region, photos: Sequence[PhotoInput], rid: int) -
         "seen": seen,
         "agreement": round(len(region.sources) / seen, 4),
         "images": [photos[i].image for i in region.sources],
-        "probabilities": [None if p is None else round(p, 4) for p in probs],
+        "probabilities": [rounded[i] for i in region.sources],
         "max_probability": round(max(known), 4) if known else None,
         "mean_probability": round(sum(known) / len(known), 4) if known else None,
         **area_fields(float(region.geometry.area)),
