@@ -7,8 +7,10 @@ import dataclasses
 import json
 import os
 import shutil
+from pathlib import Path
 
 import numpy as np
+import pycolmap
 import pytest
 from shapely.geometry import shape
 
@@ -157,16 +159,38 @@ def test_tiled_sfm_on_a_simulated_flight(tmp_path):
     assert not third["timings"]["register"]["cached"]
     assert victim.is_file() and kept.stat().st_mtime_ns == stored[kept]
     assert work.footprints_geojson.read_bytes() == first
-    # The two tiles ran side by side above; one after the other, from scratch, they give the
-    # same bytes (each unit is a pure function of its inputs) under the same keys.
+    # The two tiles ran side by side above; one after the other, from scratch, they are the
+    # same units under the same keys, with the same features, and the same footprints up to
+    # what COLMAP's matcher can vary when two tiles match at once (config: unit_workers).
     serial = WorkDir(tmp_path / "serial")
     one = dataclasses.replace(base.georeference, unit_workers=1)
     stage_ingest(serial, sim / "images", base)
     georeference(serial, sim / "images", one)
-    assert serial.footprints_geojson.read_bytes() == first
     assert {p.parent.name for p in serial.sfm_dir.glob("register-*/result.json")} == {
         p.parent.name for p in stored
     }
+    for db in sfm.glob("features-*/database.db"):
+        assert _keypoints(serial.sfm_dir / db.parent.name / db.name) == _keypoints(db)
+    side = {f["properties"]["image"]: f["geometry"] for f in feats}
+    for f in read_geojson(serial.footprints_geojson):
+        a, b = f["geometry"], side[f["properties"]["image"]]
+        assert (a is None) == (b is None)
+        if a is not None:
+            ga, gb = shape(a), shape(b)
+            assert ga.intersection(gb).area / ga.union(gb).area > 0.99
+
+
+def _keypoints(db_path: Path) -> dict[tuple[int, str], bytes]:
+    """Each photo's database id and name -> its SIFT keypoints (the SQLite file's own bytes,
+    e.g. its change counter, follow how often it was written, not what it holds)."""
+    db = pycolmap.Database.open(db_path)
+    try:
+        return {
+            (im.image_id, im.name): np.asarray(db.read_keypoints(im.image_id)).tobytes()
+            for im in db.read_all_images()
+        }
+    finally:
+        db.close()
 
 
 def _photo(name: str, lat: float, **kw: object) -> PhotoRecord:

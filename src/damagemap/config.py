@@ -250,11 +250,13 @@ class GeoreferenceSettings:
     #: mapping runs of a 40-photo flight on another floating-point result (0.18 m apart).
     #: Mapping is mostly serial (Seneca: 21 s wall for 25 CPU-s on 2 threads, 20 s on 1).
     mapper_num_threads: int = field(default=1, metadata=ADDED)
-    #: SfM units (the GPS tiles of a large flight) run side by side, one thread each, at most
-    #: this many at once (0 = one per core). A unit is a pure function of its photos and the
-    #: settings, so the outputs do not depend on it; it gives the cores that one-thread
-    #: matching and mapping leave idle to another tile (memory: one tile's SfM per worker).
-    unit_workers: int = field(default=0, metadata=HOW)
+    #: SfM units (the GPS tiles of a large flight) run side by side in threads, at most this
+    #: many at once (0 = one per core), giving the cores that one-thread matching and mapping
+    #: leave idle to another tile (memory: one tile's SfM per worker). 1 (one after the other)
+    #: gives the same bytes on every run; side by side COLMAP's matcher gave other matches in
+    #: 4 of ~13 000 pairs of a 1600-photo flight (181 footprints moved, IoU >= 0.998) for
+    #: ~15 % less wall time (README, issue 12), so it is opt-in, like ``match_num_threads``.
+    unit_workers: int = field(default=1, metadata=HOW)
     #: Random seed for RANSAC and COLMAP (the mapper's and the pair verification's).
     seed: int = field(default=0, metadata=sfm("mapping", also="matches"))
     #: Smallest connected model (registered photos) the mapper keeps; smaller ones are dropped.
