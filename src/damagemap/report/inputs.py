@@ -121,7 +121,8 @@ class RunOutputs:
         return geometries
 
     def union(self, layer: str) -> BaseGeometry | None:
-        """:func:`union_of` the features of ``layer`` (see :meth:`geometries`), computed once."""
+        """:func:`union_of_geometries` of ``layer``'s features (see :meth:`geometries`),
+        computed once."""
         source: list[Any] = self.footprints if layer == "used_footprints" else getattr(self, layer)
         union: BaseGeometry | None = self.memoized(
             "union:" + layer, (source,), lambda: union_of_geometries(self.geometries(layer))
@@ -325,13 +326,9 @@ def _plain_polygon_rings(geom: Any) -> list[np.ndarray] | None:
     return rings
 
 
-def union_of(features: list[dict[str, Any]]) -> BaseGeometry | None:
-    """The union of the features' geometries (null, empty and non-finite ones left out)."""
-    return union_of_geometries([feature_geometry(f) for f in features])
-
-
 def union_of_geometries(geometries: list[BaseGeometry | None]) -> BaseGeometry | None:
-    """:func:`union_of` given the features' geometries (:func:`feature_geometry`)."""
+    """The union of features' geometries (:func:`feature_geometry`; null, empty and
+    non-finite ones left out)."""
     geoms = [
         g
         for g in geometries

@@ -617,14 +617,16 @@ def safe_json(value: Any) -> str:
     """JSON that cannot close the ``<script>`` element it sits in, nor open another.
 
     Non-finite numbers become null (:func:`finite_json`)."""
+
+    def encode(v: Any) -> str:
+        return json.dumps(v, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+
     try:
         # Most pages hold no NaN: then the copy finite_json makes (slow on a large flight)
         # would change nothing, and the encoder refusing NaN is the check.
-        text = json.dumps(value, ensure_ascii=False, allow_nan=False, separators=(",", ":"))
+        text = encode(value)
     except ValueError:
-        text = json.dumps(
-            finite_json(value), ensure_ascii=False, allow_nan=False, separators=(",", ":")
-        )
+        text = encode(finite_json(value))
     return text.replace("<", "\\u003c").replace(">", "\\u003e").replace("&", "\\u0026")
 
 
