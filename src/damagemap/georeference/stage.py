@@ -452,8 +452,9 @@ def _register_units(
         return georegister_unit(work, images_dir, plan, frame, settings, dem, dem_id)
 
     if workers > 1:
-        # Each unit is a pure function of its inputs (own database, cache folder and seeded
-        # generators): side by side they write what they write one after the other.
+        # Each unit has its own database, cache folder and seeded generators, yet COLMAP's
+        # matcher can return other matches while two units run at once (config:
+        # unit_workers), hence opt-in.
         log.info("georeference: %d tiles, %d side by side", len(plans), workers)
     return map_in_threads(register, plans, workers, name="tile")
 
