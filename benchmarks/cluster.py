@@ -168,12 +168,23 @@ def wire_bytes(out: Path, sim: Path, settings: Settings, row: dict[str, Any]) ->
 
 
 def task_table(row: dict[str, Any]) -> None:
-    print(f"\n  tasks of {row['name']} (wall s / CPU s / peak RSS MiB of the worker):")
-    for t in row["tasks"]:
+    print(f"\n  tasks of {row['name']} (start / end s after the first task started, "
+          "wall s / CPU s / peak RSS MiB of the worker):")  # fmt: skip
+    tasks = sorted(row["tasks"], key=lambda t: (t["pid"], t["started_at"]))
+    t0 = min(t["started_at"] for t in tasks)
+    for t in tasks:
         print(
-            f"    {t['task']:<28} {t['photos']:>4} photos  {t['wall_s']:>7.1f} s  "
+            f"    {t['task']:<28} {t['photos']:>4} photos  {t['started_at'] - t0:>6.1f} "
+            f"{t['ended_at'] - t0:>6.1f}  {t['wall_s']:>7.1f} s  "
             f"{t['cpu_s']:>7.1f} CPU-s  {t['peak_rss_mib']:>7.0f} MiB  pid {t['pid']}"
         )
+    # Busy time per worker and its idle gaps inside the task phase: the load balance.
+    end = max(t["ended_at"] for t in tasks)
+    for pid in sorted({t["pid"] for t in tasks}):
+        mine = [t for t in tasks if t["pid"] == pid]
+        busy = sum(t["ended_at"] - t["started_at"] for t in mine)
+        print(f"    worker pid {pid}: {len(mine)} tasks, busy {busy:.1f} s of {end - t0:.1f} s, "
+              f"last task ended at {max(t['ended_at'] for t in mine) - t0:.1f} s")  # fmt: skip
 
 
 def main() -> None:

@@ -41,6 +41,7 @@ import pycolmap
 import shapely
 
 from damagemap.geo import LocalFrame, read_geojson
+from damagemap.georeference.sfm import match_pair_list
 from damagemap.statuses import STATUS_USED
 from damagemap.workdir import SFM_DATABASE, SFM_PAIRS
 
@@ -57,21 +58,9 @@ def match_once(features_db: Path, pairs: Path, threads: int, brute_force: bool) 
     with tempfile.TemporaryDirectory() as tmp:
         db_path = Path(tmp) / SFM_DATABASE
         shutil.copy2(features_db, db_path)
-        matching = pycolmap.FeatureMatchingOptions()
-        matching.num_threads = threads
-        matching.use_gpu = False
-        matching.sift.cpu_brute_force_matcher = brute_force
-        verification = pycolmap.TwoViewGeometryOptions()
-        verification.ransac.random_seed = 0
         w0 = time.perf_counter()
         c0 = resource.getrusage(resource.RUSAGE_SELF)
-        pycolmap.match_image_pairs(
-            db_path,
-            matching_options=matching,
-            pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs),
-            verification_options=verification,
-            device=pycolmap.Device.cpu,
-        )
+        match_pair_list(db_path, pairs, threads, seed=0, brute_force=brute_force)
         c1 = resource.getrusage(resource.RUSAGE_SELF)
         db = pycolmap.Database.open(db_path)
         try:

@@ -255,3 +255,29 @@ def test_setting_checked() -> None:
     assert _error_lines(result) and "run.parallel_stages" in _error_lines(result)[0]
     shown = CliRunner().invoke(cli, ["config", "--section", "run"])
     assert shown.exit_code == 0 and 'parallel_stages = "auto"' in shown.output
+
+
+def test_both_stages_failing_raise_the_first_in_order_and_warn_of_the_other(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """Whichever fails first in time, the error raised is the first stage's in the order
+    given (the same line every time); the other one is a warning."""
+    second_failed = threading.Event()
+
+    def detect() -> pipeline.StageResult:
+        assert second_failed.wait(WAIT_S)  # detect fails last
+        raise InputError("detect broke")
+
+    def georeference() -> pipeline.StageResult:
+        second_failed.set()
+        raise InputError("georeference broke")
+
+    with (
+        caplog.at_level("INFO", logger="damagemap"),
+        pytest.raises(InputError, match="detect broke"),
+    ):
+        pipeline._run_side_by_side(
+            WorkDir(tmp_path / "out"), [("detect", detect), ("georeference", georeference)], True
+        )
+    assert "run: georeference failed; detect goes on" in caplog.text
+    assert "georeference also failed: georeference broke" in caplog.text

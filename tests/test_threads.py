@@ -64,3 +64,39 @@ def test_every_item_runs_and_the_first_failed_one_in_order_is_raised():
 
 def test_available_cores_is_at_least_one():
     assert available_cores() >= 1
+
+
+def test_labels_name_the_thread_while_it_runs_that_item():
+    both = threading.Barrier(2, timeout=10)
+
+    def job(i: int) -> str:
+        both.wait()  # two threads, one item each
+        return threading.current_thread().name
+
+    assert map_in_threads(job, [0, 1], 2, labels=["detect", "georeference"]) == [
+        "damagemap-detect",
+        "damagemap-georeference",
+    ]
+
+
+def test_on_failure_hears_each_failure_as_it_arrives_with_the_unfinished_items():
+    heard: list[tuple[int, str, list[int]]] = []
+    first_failed = threading.Event()
+
+    def job(i: int) -> int:
+        if i == 0:
+            raise ValueError("item 0")
+        assert first_failed.wait(10)  # still running when item 0's failure is heard
+        if i == 2:
+            time.sleep(0.05)
+            raise KeyError("item 2")
+        return i
+
+    def on_failure(i: int, exc: BaseException, unfinished: list[int]) -> None:
+        heard.append((i, str(exc), unfinished))
+        first_failed.set()
+
+    with pytest.raises(ValueError, match="item 0"):
+        map_in_threads(job, [0, 1, 2], 3, on_failure=on_failure)
+    assert heard[0] == (0, "item 0", [1, 2])
+    assert [h[0] for h in heard] == [0, 2]

@@ -21,7 +21,7 @@ from damagemap.config import Settings, hash_jsonable
 from damagemap.digest import file_digest, vector_digest
 from damagemap.errors import ConfigError, InputError
 from damagemap.progress import log
-from damagemap.threads import available_cores, exit_at_once_on_interrupt
+from damagemap.threads import available_cores, map_in_threads
 from damagemap.workdir import WorkDir, check_output_folder
 
 #: Set in the threads of :func:`_run_side_by_side`: the stages there skip their own sweep
@@ -353,15 +353,7 @@ def _run_all(
     force: set[str] | None,
 ) -> list[StageResult]:
     force = force or set()
-    if reference is not None:
-        # A reference or boundary evaluate cannot use (unreadable, no CRS, no polygons)
-        # fails now, not after hours of SfM. Any frame will do for the check: WGS84.
-        from damagemap.evaluate import load_extent
-        from damagemap.geo import LocalFrame
-
-        load_extent(reference, LocalFrame(4326), "reference")
-        if boundary is not None:
-            load_extent(boundary, LocalFrame(4326), "boundary")
+    check_reference_early(reference, boundary)
     results = [stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)]
     # detect and georeference only read the photos and ingest's outputs: side by side when
     # the cores allow (run.parallel_stages), one after the other otherwise. Same keys, same
@@ -389,6 +381,19 @@ def _run_all(
     return results
 
 
+def check_reference_early(reference: Path | None, boundary: Path | None) -> None:
+    """A reference or boundary evaluate cannot use (unreadable, no CRS, no polygons) fails
+    now, not after hours of SfM. Any frame will do for the check: WGS84."""
+    if reference is None:
+        return
+    from damagemap.evaluate import load_extent
+    from damagemap.geo import LocalFrame
+
+    load_extent(reference, LocalFrame(4326), "reference")
+    if boundary is not None:
+        load_extent(boundary, LocalFrame(4326), "boundary")
+
+
 def _idle_cores() -> int:
     """Cores this process may use minus the 1-minute load average, rounded (>= 0)."""
     cores = available_cores()
@@ -411,68 +416,48 @@ def _run_side_by_side(
 ) -> list[StageResult]:
     """Run independent stages, in threads when ``parallel``; results in the order given.
 
-    Threads, not processes: the heavy parts (torch, COLMAP) release the GIL, the folder lock
-    is this process's (re-entrant across its threads), and an error arrives as the stage's own
-    exception. The stale-temporary sweep a stage does before it runs would delete the other
-    stage's files in progress, so it is done once here, before both start, and skipped inside.
-    A stage that fails does not stop the other: that one finishes and writes its marker (its
-    results are kept for the rerun), then the first error is raised (the CLI prints it as one
-    line); a later error is logged as a warning. Ctrl-C stops at once (daemon threads; the
+    Threads (:func:`damagemap.threads.map_in_threads`), not processes: the heavy parts
+    (torch, COLMAP) release the GIL, the folder lock is this process's (re-entrant across its
+    threads), and an error arrives as the stage's own exception. The stale-temporary sweep a
+    stage does before it runs would delete the other stage's files in progress, so it is done
+    once here, before both start, and skipped inside. A stage that fails does not stop the
+    other: that one finishes and writes its marker (its results are kept for the rerun), then
+    the error of the first failed stage in the order given is raised (the CLI prints it as one
+    line); another one is logged as a warning. Ctrl-C stops at once (daemon threads; the
     temporaries and missing markers left are what any interrupted run leaves, and the rerun
     cleans them up and resumes).
     """
     if not parallel or len(jobs) < 2:
         return [job() for _, job in jobs]
-    import queue
-    import threading
-
     from tqdm.contrib.logging import logging_redirect_tqdm
 
     for stale in work.remove_stale_temporaries():
         log.info("run: removed %s left by an interrupted run", stale)
-    log.info("run: %s side by side", " and ".join(name for name, _ in jobs))
-    done: queue.Queue[tuple[int, StageResult | BaseException]] = queue.Queue()
+    names = [name for name, _ in jobs]
+    log.info("run: %s side by side", " and ".join(names))
+    failed: dict[int, BaseException] = {}
 
-    def worker(i: int, job: Callable[[], StageResult]) -> None:
+    def on_failure(i: int, exc: BaseException, unfinished: list[int]) -> None:
+        failed[i] = exc
+        if len(failed) == 1 and unfinished:
+            log.info(
+                "run: %s failed; %s goes on so that its results are kept (Ctrl-C stops now)",
+                names[i],
+                " and ".join(names[k] for k in unfinished),
+            )
+
+    def run_job(job: Callable[[], StageResult]) -> StageResult:
         _SIDE_BY_SIDE.set(True)  # In this thread's own context copy only.
-        try:
-            done.put((i, job()))
-        except BaseException as exc:  # handed to the main thread, raised there
-            done.put((i, exc))
+        return job()
 
-    results: dict[int, StageResult] = {}
-    errors: list[tuple[int, BaseException]] = []
     # Log lines are printed above the progress bars instead of through them.
     with logging_redirect_tqdm(loggers=[log]):
-        for i, (name, job) in enumerate(jobs):
-            threading.Thread(
-                target=contextvars.copy_context().run,
-                args=(worker, i, job),
-                name=f"damagemap-{name}",
-                daemon=True,
-            ).start()
         try:
-            for _ in jobs:
-                i, value = done.get()
-                if not isinstance(value, BaseException):
-                    results[i] = value
-                    continue
-                errors.append((i, value))
-                finished = set(results) | {k for k, _ in errors}
-                running = [jobs[k][0] for k in range(len(jobs)) if k not in finished]
-                if len(errors) == 1 and running:
-                    log.info(
-                        "run: %s failed; %s goes on so that its results are kept "
-                        "(Ctrl-C stops now)",
-                        jobs[i][0],
-                        " and ".join(running),
-                    )
-        except KeyboardInterrupt:
-            # The stage threads cannot be stopped: the process ends once the CLI has said so.
-            exit_at_once_on_interrupt()
+            return map_in_threads(
+                run_job, [job for _, job in jobs], len(jobs), labels=names, on_failure=on_failure
+            )
+        except BaseException as exc:
+            for k in sorted(failed):
+                if failed[k] is not exc:
+                    log.warning("%s also failed: %s", names[k], failed[k])
             raise
-    if errors:
-        for k, exc in errors[1:]:
-            log.warning("%s also failed: %s", jobs[k][0], exc)
-        raise errors[0][1]
-    return [results[i] for i in range(len(jobs))]

@@ -47,14 +47,23 @@ def available_cores() -> int:
 
 
 def map_in_threads(
-    func: Callable[[T], R], items: Sequence[T], workers: int, name: str = "unit"
+    func: Callable[[T], R],
+    items: Sequence[T],
+    workers: int,
+    name: str = "unit",
+    *,
+    labels: Sequence[str] | None = None,
+    on_failure: Callable[[int, BaseException, list[int]], None] | None = None,
 ) -> list[R]:
     """``[func(item) for item in items]`` on up to ``workers`` threads, in the items' order.
 
     With one worker (or one item) it is that plain loop, in this thread. Otherwise every item
     runs, even after one has failed, so that the others' results are kept (they are cached by
     the caller for a rerun); then the error of the first failed item, in the items' order, is
-    raised. Each thread runs in a copy of the caller's context (its context variables).
+    raised. Each thread runs in a copy of the caller's context (its context variables) and is
+    named ``damagemap-{name}-{k}``, or ``damagemap-{label}`` while it runs an item that has
+    one of ``labels``. ``on_failure(i, error, unfinished)`` is called in the calling thread as
+    soon as item ``i`` fails, with the indices of the items not finished yet.
     """
     if workers <= 1 or len(items) <= 1:
         return [func(item) for item in items]
@@ -69,6 +78,8 @@ def map_in_threads(
                 i = todo.get_nowait()
             except queue.Empty:
                 return
+            if labels is not None:
+                threading.current_thread().name = f"damagemap-{labels[i]}"
             try:
                 done.put((i, func(items[i]), None))
             except BaseException as exc:  # handed to the calling thread, raised there
@@ -88,8 +99,11 @@ def map_in_threads(
             i, value, exc = done.get()
             if exc is None:
                 results[i] = cast(R, value)
-            else:
-                errors[i] = exc
+                continue
+            errors[i] = exc
+            if on_failure is not None:
+                finished = results.keys() | errors.keys()
+                on_failure(i, exc, [k for k in range(len(items)) if k not in finished])
     except KeyboardInterrupt:
         exit_at_once_on_interrupt()
         raise

@@ -78,6 +78,8 @@ def measured(interval_s: float = 0.05) -> Iterator[dict[str, Any]]:
     sampler = threading.Thread(target=sample, name="damagemap-rss", daemon=True)
     sampler.start()
     w0, c0 = time.perf_counter(), time.process_time()
+    # Wall-clock instants (the workers' clocks): a timeline of the run, e.g. idle workers.
+    stats["started_at"] = round(time.time(), 3)
     try:
         yield stats
     finally:
@@ -85,6 +87,7 @@ def measured(interval_s: float = 0.05) -> Iterator[dict[str, Any]]:
         sampler.join()
         peak[0] = max(peak[0], _rss_bytes() or 0)
         stats["wall_s"] = round(time.perf_counter() - w0, 3)
+        stats["ended_at"] = round(time.time(), 3)
         stats["cpu_s"] = round(time.process_time() - c0, 3)
         stats["peak_rss_mib"] = round(peak[0] / _MIB, 1) if peak[0] else None
         stats["process_maxrss_mib"] = round(_maxrss_mib(), 1)

@@ -247,16 +247,6 @@ def run_on_cluster(
         )  # fmt: skip
 
 
-def _check_reference_early(reference: Path, boundary: Path | None) -> None:
-    """As run_all: a reference evaluate cannot use fails now, not after the cluster's work."""
-    from damagemap.evaluate import load_extent
-    from damagemap.geo import LocalFrame
-
-    for path, what in ((reference, "reference"), (boundary, "boundary")):
-        if path is not None:
-            load_extent(path, LocalFrame(4326), what)
-
-
 class _Submission:
     """What one cluster run submits: the SfM and registration of every tile not cached
     (:meth:`submit_tiles`) and the detect parts (:meth:`detect`, the detect stage's
@@ -343,8 +333,7 @@ def _run(
     from damagemap import pipeline
 
     start = time.perf_counter()
-    if reference is not None:
-        _check_reference_early(reference, boundary)
+    pipeline.check_reference_early(reference, boundary)  # as run_all: before the cluster's work
     ingest = pipeline.stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)
     workers = check_workers(client, work, images_dir)
     log.info("cluster: %d workers, dashboard %s", workers, dashboard_note(client))

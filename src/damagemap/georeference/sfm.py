@@ -799,25 +799,43 @@ def _match_pairs(
     relative_pose: bool,
 ) -> None:
     """COLMAP matching + geometric verification of ``names``, in batches (progress bar)."""
-    matching = pycolmap.FeatureMatchingOptions()
-    matching.num_threads = settings.match_num_threads
-    matching.use_gpu = False
-    verification = pycolmap.TwoViewGeometryOptions()
-    verification.compute_relative_pose = relative_pose
-    verification.ransac.random_seed = settings.seed
     batch_path = folder / "pairs-batch.txt"
     for start in range(0, len(names), MATCH_BATCH):
         batch = names[start : start + MATCH_BATCH]
         batch_path.write_text("".join(f"{a} {b}\n" for a, b in batch), encoding="utf-8")
-        pycolmap.match_image_pairs(
-            db_path,
-            matching_options=matching,
-            pairing_options=pycolmap.ImportedPairingOptions(match_list_path=batch_path),
-            verification_options=verification,
-            device=pycolmap.Device.cpu,
+        match_pair_list(
+            db_path, batch_path, settings.match_num_threads, settings.seed, relative_pose
         )
         bar.update(len(batch))
     batch_path.unlink(missing_ok=True)
+
+
+def match_pair_list(
+    db_path: Path,
+    pairs_path: Path,
+    num_threads: int,
+    seed: int,
+    relative_pose: bool = False,
+    brute_force: bool = False,
+) -> None:
+    """COLMAP's CPU matching and geometric verification of the pairs listed in
+    ``pairs_path`` (``NAME_A NAME_B`` lines) into the database ``db_path``: the one place
+    that sets COLMAP's matching options (``brute_force``: exact nearest neighbours instead of
+    FLANN, for comparisons only)."""
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = num_threads
+    matching.use_gpu = False
+    matching.sift.cpu_brute_force_matcher = brute_force
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.compute_relative_pose = relative_pose
+    verification.ransac.random_seed = seed
+    pycolmap.match_image_pairs(
+        db_path,
+        matching_options=matching,
+        pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs_path),
+        verification_options=verification,
+        device=pycolmap.Device.cpu,
+    )
 
 
 def _verified(db: pycolmap.Database, min_inliers: int) -> dict[tuple[int, int], int]:
