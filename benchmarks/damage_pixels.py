@@ -15,7 +15,10 @@ as training, views of the split's photos only):
 - the whole-photo baseline: marking every flooded photo entirely (precision = flood share,
   recall 100 %), and marking a photo entirely when the method classifies it flooded;
 - photos per second: decode + resize + network + polygons, as ``detect`` does (no disk
-  writes), on this machine under its current load (shown), one thread unless --threads.
+  writes), on this machine under its current load (shown), one thread unless --threads;
+- how far the set can tell methods apart: each method's pixel IoU with a 95 % interval from
+  a bootstrap over the set's source photos (a photo's renders drawn with it), and the
+  interval of its difference from ``--compare-to`` (paired: the same draws).
 
 ``--photo-rules f1,recall,...`` instead cross-validates the segment model's photo rules
 (:func:`damagemap.classify.segment.cross_validate`, leave one source photo out) on the
@@ -216,6 +219,7 @@ def score(run: Any, photos: list[Photo], threshold: float) -> dict[str, Any]:
     tp = fp = fn = 0
     whole_tp = whole_pred = 0
     probs = []
+    per_photo = []  # (source photo, tp, fp, fn): what the bootstrap resamples
     seconds = 0.0
     with torch.no_grad():
         for p in photos:
@@ -223,9 +227,13 @@ def score(run: Any, photos: list[Photo], threshold: float) -> dict[str, Any]:
             prob, mask = run(p)
             seconds += time.perf_counter() - t + p.decode_s
             probs.append(prob)
-            tp += int((mask & p.truth).sum())
-            fp += int((mask & ~p.truth).sum())
-            fn += int((~mask & p.truth).sum())
+            counts = (
+                int((mask & p.truth).sum()),
+                int((mask & ~p.truth).sum()),
+                int((~mask & p.truth).sum()),
+            )
+            per_photo.append((p.key.split("#")[0], *counts))
+            tp, fp, fn = tp + counts[0], fp + counts[1], fn + counts[2]
             if prob >= threshold:
                 whole_tp += int(p.truth.sum())
                 whole_pred += p.truth.size
@@ -243,7 +251,43 @@ def score(run: Any, photos: list[Photo], threshold: float) -> dict[str, Any]:
         "whole_photo_gated_precision": whole_tp / whole_pred if whole_pred else None,
         "whole_photo_gated_recall": whole_tp / truth_total if truth_total else None,
         "photos_per_s": len(photos) / seconds if seconds else None,
+        "per_photo": per_photo,
     }
+
+
+def bootstrap_iou(
+    rows: list[list[Any]], other: list[list[Any]] | None = None, resamples: int = 2000
+) -> dict[str, Any]:
+    """Pooled pixel IoU over source photos drawn with replacement (a photo's renders move
+    with it): its 2.5-97.5 % interval, and with ``other`` (the same photos, another method)
+    the interval of the difference (this minus other, points) and how often this one is
+    higher. Seeded: the same rows give the same interval."""
+    sources = sorted({r[0] for r in rows})
+    index = {src: i for i, src in enumerate(sources)}
+
+    def per_source(rs: list[list[Any]]) -> np.ndarray:
+        out = np.zeros((len(sources), 3))
+        for src, *counts in rs:
+            out[index[src]] += counts
+        return out
+
+    draws = np.random.default_rng(0).integers(0, len(sources), (resamples, len(sources)))
+
+    def ious(rs: list[list[Any]]) -> np.ndarray:
+        tp, fp, fn = per_source(rs)[draws].sum(axis=1).T
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(tp + fp + fn > 0, tp / (tp + fp + fn), np.nan)
+
+    mine = ious(rows)
+    out: dict[str, Any] = {
+        "sources": len(sources),
+        "iou_interval": [float(v) for v in np.nanpercentile(mine, [2.5, 97.5])],
+    }
+    if other is not None:
+        diff = 100 * (mine - ious(other))
+        out["diff_points_interval"] = [float(v) for v in np.nanpercentile(diff, [2.5, 97.5])]
+        out["higher_share"] = float(np.nanmean(diff > 0))
+    return out
 
 
 def baseline(photos: list[Photo]) -> dict[str, Any]:
@@ -367,6 +411,30 @@ def ttas(args: Any, meta: Any) -> list[str]:
     return args.segment_tta.split(",") if args.segment_tta else [meta.tta]
 
 
+def print_bootstrap(rows: dict[str, dict[str, Any]], reference: str) -> dict[str, Any]:
+    """Each method's IoU interval and, against ``reference``, the interval of the
+    difference: how far a set of this size can tell two methods apart."""
+    if not rows:
+        return {}
+    ref = rows.get(reference)
+    out = {}
+    print(f"  bootstrap over source photos (2000 draws; difference vs {reference}):")
+    for label, r in rows.items():
+        other = ref["per_photo"] if ref is not None and label != reference else None
+        b = bootstrap_iou(r["per_photo"], other)
+        out[label] = b
+        lo, hi = b["iou_interval"]
+        line = f"    {label:<32} IoU {pct(r['pixel_iou'])} % [{100 * lo:.1f}, {100 * hi:.1f}]"
+        if other is not None:
+            dlo, dhi = b["diff_points_interval"]
+            line += (
+                f"; minus {reference}: [{dlo:+.1f}, {dhi:+.1f}] points, higher in "
+                f"{100 * b['higher_share']:.0f} % of draws"
+            )
+        print(line)
+    return out
+
+
 def pct(v: float | None) -> str:
     return "    -" if v is None else f"{100 * v:5.1f}"
 
@@ -412,6 +480,11 @@ def main() -> int:
         "photo out, on the split's photos + --views renders at the model's size)",
     )
     ap.add_argument("--json", type=Path)
+    ap.add_argument(
+        "--compare-to",
+        default="CAM s32",
+        help="the method the bootstrap intervals of the IoU differences are taken against",
+    )
     args = ap.parse_args()
     if not (args.data / "labels.csv").is_file():
         print(f"FloodNet not found at {args.data}: nothing to measure")
@@ -528,6 +601,7 @@ def main() -> int:
                 )
                 sys.stdout.flush()
             results["sets"][name] = {"baseline": base, "methods": rows}
+            results["sets"][name]["bootstrap"] = print_bootstrap(rows, args.compare_to)
     speed_samples = [by_key[k] for k in split["test"]]
     print(
         f"\ndetect stage end to end (default settings, {len(speed_samples)} FloodNet test photos, writes masks + overlays):"

@@ -149,6 +149,10 @@ def test_two_workers_give_the_single_process_files_and_resume(
         stored = _registrations(out)
         assert sorted(stored) == sorted(f"register-{t['key']}" for t in reg)
         assert len(det) == 2 and sum(t["photos"] for t in det) == 16
+        # By priority, the long SfM tiles start first (one per worker) and the short detect
+        # parts fill in behind, so no long task is left for the end.
+        assert max(t["started_at"] for t in sfm) <= min(t["started_at"] for t in det)
+        assert all(t["ended_at"] >= t["started_at"] for t in tasks)
         # Both workers worked, each task's cost and peak memory is recorded.
         assert len({t["pid"] for t in tasks}) == 2
         assert all(t["peak_rss_mib"] > 50 and t["wall_s"] > 0 for t in tasks)

@@ -6,8 +6,10 @@ go to the workers:
 
 1. ingest (driver; one pass over the folder, it writes one ``images.geojson``);
 2. the SfM of every GPS tile not yet cached, each followed by the tile's georegistration
-   (a task that depends on it in Dask), and the detect parts, all submitted at once (tiles
-   first: the longest tasks) so detect and SfM overlap on the workers; the detect stage's
+   (a task that depends on it in Dask), and the detect parts, all submitted at once with
+   Dask priorities (the tiles' SfM first, the largest first, each registration as soon as
+   its SfM is done, the short detect parts last) so detect and SfM overlap on the workers
+   and no long task is left for the end; the detect stage's
    function gathers the parts and writes ``detections.json`` (same key as today);
 3. :func:`damagemap.pipeline.run_all` as today: ingest and detect are then up to date, the
    georeference stage finds every tile's registration stored under its key and only merges
@@ -153,10 +155,12 @@ class _Tasks:
         self.first: float | None = None
         self.last: float | None = None
 
-    def submit(self, label: str, func: Any, *args: Any) -> Future:
+    def submit(self, label: str, func: Any, *args: Any, priority: int = 0) -> Future:
         if self.first is None:
             self.first = time.perf_counter()
-        future = self.client.submit(func, *args, retries=self.retries, pure=False)
+        future = self.client.submit(
+            func, *args, retries=self.retries, pure=False, priority=priority
+        )
         self.futures.append(future)
         self.labels[future.key] = label
         return future
@@ -247,6 +251,20 @@ def run_on_cluster(
         )  # fmt: skip
 
 
+#: Dask priorities (higher runs first). Without them, tasks submitted within the scheduler's
+#: FIFO window (100 ms) tie and run in no set order: a long SfM tile could start last, after
+#: the short detect parts, and leave the other workers idle at the end (measured: 28 s of
+#: 256 s on 2 workers). So the tiles' SfM runs first, each registration as soon as its SfM
+#: is done, and the detect parts (short) fill in behind. Among the tiles, more photos first
+#: (the cost grows with them): the longest tasks start first, so none is left for the end.
+#: (Measured: Dask hands the first tasks of each kind to workers at once, before there are
+#: enough of them to queue, so the first two detect parts may still run early; the rest
+#: follow the priorities.)
+PRIORITY_REGISTER = 1_000_000
+PRIORITY_SFM = 1_000
+PRIORITY_DETECT = 0
+
+
 class _Submission:
     """What one cluster run submits: the SfM and registration of every tile not cached
     (:meth:`submit_tiles`) and the detect parts (:meth:`detect`, the detect stage's
@@ -288,12 +306,22 @@ class _Submission:
             name = "flight" if plan.tile is None else f"tile {plan.tile.index}"
             sfm = None
             if not sfm_is_cached(work, plan, geo):
-                sfm = tasks.submit(f"sfm {name}", sfm_task, root, photos_dir, geo, frame.epsg, plan)
+                sfm = tasks.submit(
+                    f"sfm {name}",
+                    sfm_task,
+                    root,
+                    photos_dir,
+                    geo,
+                    frame.epsg,
+                    plan,
+                    priority=PRIORITY_SFM + len(plan.photos),
+                )
                 self.tiles.append(sfm)
             # The SfM future as an argument: Dask runs the registration after it, on a worker.
             self.tiles.append(
                 tasks.submit(f"register {name}", register_task, root, photos_dir,
-                             self.remote.georeference, frame.epsg, plan, dem_id, sfm)
+                             self.remote.georeference, frame.epsg, plan, dem_id, sfm,
+                             priority=PRIORITY_REGISTER)
             )  # fmt: skip
 
     def detect(self) -> dict[str, Any]:
@@ -306,7 +334,7 @@ class _Submission:
         self.submit_tiles()
         parts = [
             tasks.submit(f"detect part {k} ({len(images)} photos)", detect_task, self.root,
-                         self.photos_dir, self.remote, images)
+                         self.photos_dir, self.remote, images, priority=PRIORITY_DETECT)
             for k, images in enumerate(detect_parts(work, self.settings))
         ]  # fmt: skip
         if not parts:  # no photo to classify: what one process writes then
