@@ -456,6 +456,8 @@ def _run_side_by_side(
             return map_in_threads(
                 run_job, [job for _, job in jobs], len(jobs), labels=names, on_failure=on_failure
             )
+        except KeyboardInterrupt:
+            raise  # Ctrl-C: the process ends now; no account of the stages' errors
         except BaseException as exc:
             for k in sorted(failed):
                 if failed[k] is not exc:
