@@ -41,6 +41,7 @@ import json
 import os
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -256,7 +257,9 @@ def score(run: Any, photos: list[Photo], threshold: float) -> dict[str, Any]:
 
 
 def bootstrap_iou(
-    rows: list[list[Any]], other: list[list[Any]] | None = None, resamples: int = 2000
+    rows: Sequence[Sequence[Any]],
+    other: Sequence[Sequence[Any]] | None = None,
+    resamples: int = 2000,
 ) -> dict[str, Any]:
     """Pooled pixel IoU over source photos drawn with replacement (a photo's renders move
     with it): its 2.5-97.5 % interval, and with ``other`` (the same photos, another method)
@@ -265,7 +268,7 @@ def bootstrap_iou(
     sources = sorted({r[0] for r in rows})
     index = {src: i for i, src in enumerate(sources)}
 
-    def per_source(rs: list[list[Any]]) -> np.ndarray:
+    def per_source(rs: Sequence[Sequence[Any]]) -> np.ndarray:
         out = np.zeros((len(sources), 3))
         for src, *counts in rs:
             out[index[src]] += counts
@@ -273,7 +276,7 @@ def bootstrap_iou(
 
     draws = np.random.default_rng(0).integers(0, len(sources), (resamples, len(sources)))
 
-    def ious(rs: list[list[Any]]) -> np.ndarray:
+    def ious(rs: Sequence[Sequence[Any]]) -> np.ndarray:
         tp, fp, fn = per_source(rs)[draws].sum(axis=1).T
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(tp + fp + fn > 0, tp / (tp + fp + fn), np.nan)
@@ -418,7 +421,8 @@ def print_bootstrap(rows: dict[str, dict[str, Any]], reference: str) -> dict[str
         return {}
     ref = rows.get(reference)
     out = {}
-    print(f"  bootstrap over source photos (2000 draws; difference vs {reference}):")
+    versus = f"difference vs {reference}" if ref is not None else f"no {reference} row to compare"
+    print(f"  bootstrap over source photos (2000 draws; {versus}):")
     for label, r in rows.items():
         other = ref["per_photo"] if ref is not None and label != reference else None
         b = bootstrap_iou(r["per_photo"], other)
