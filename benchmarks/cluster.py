@@ -102,11 +102,13 @@ def run_one(name: str, workers: int, sim: Path, work: Path, settings: Settings) 
     out = work / name
     shutil.rmtree(out, ignore_errors=True)
     truth = sim / "truth"
-    args = {"reference": truth / "flood.geojson", "boundary": truth / "boundary.geojson"}
+    run = pipeline.RunInputs(
+        sim / "images", reference=truth / "flood.geojson", boundary=truth / "boundary.geojson"
+    )
     load0 = os.getloadavg()[0]
     w0, c0 = time.perf_counter(), cpu_now()
     if workers == 0:
-        results = pipeline.run_all(WorkDir(out), sim / "images", settings, **args)
+        results = pipeline.run_all(WorkDir(out), run, settings)
     else:
         from dask.distributed import Client, LocalCluster
 
@@ -120,7 +122,7 @@ def run_one(name: str, workers: int, sim: Path, work: Path, settings: Settings) 
             ) as cluster,
             Client(cluster) as client,
         ):
-            results = run_on_cluster(WorkDir(out), client, sim / "images", settings, **args)
+            results = run_on_cluster(WorkDir(out), client, run, settings)
     wall, cpu = time.perf_counter() - w0, cpu_now() - c0
     row: dict[str, Any] = {
         "name": name,

@@ -155,14 +155,10 @@ def run_variant(
     t0 = time.perf_counter()
     stages: dict[str, float] = {}
     if name == "sfm":
-        for r in pipeline.run_all(
-            work,
-            sim_dir / "images",
-            settings,
-            detections=detections,
-            reference=reference,
-            boundary=boundary,
-        ):
+        run = pipeline.RunInputs(
+            sim_dir / "images", detections=detections, reference=reference, boundary=boundary
+        )
+        for r in pipeline.run_all(work, run, settings):
             stages[r.stage] = round(r.seconds, 1)
     else:
         pipeline.stage_ingest(work, sim_dir / "images", settings)

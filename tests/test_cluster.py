@@ -61,10 +61,10 @@ def flight(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     out = root / "single"
     results = pipeline.run_all(
         WorkDir(out),
-        paths["images"],
+        pipeline.RunInputs(
+            paths["images"], reference=paths["reference"], boundary=paths["boundary"]
+        ),
         Settings.load(overrides=OVERRIDES),
-        reference=paths["reference"],
-        boundary=paths["boundary"],
     )
     geo = next(r for r in results if r.stage == "georeference").summary
     assert geo["tiles"] == 2, geo  # the flight really is cut into two SfM units
@@ -112,15 +112,13 @@ def _cluster(n: int = 2) -> Any:
 def _run(
     client: Any, flight: dict[str, Any], out: Path, force: set[str] | None = None
 ) -> list[pipeline.StageResult]:
-    return run_on_cluster(
-        WorkDir(out),
-        client,
+    run = pipeline.RunInputs(
         flight["images"],
-        Settings.load(overrides=OVERRIDES),
         reference=flight["reference"],
         boundary=flight["boundary"],
-        force=force,
+        force=frozenset(force or ()),
     )
+    return run_on_cluster(WorkDir(out), client, run, Settings.load(overrides=OVERRIDES))
 
 
 def _registrations(out: Path) -> dict[str, int]:

@@ -133,13 +133,10 @@ def clean_snapshot(
 
 def _run(out: Path, inputs: dict[str, Path]) -> list[pipeline.StageResult]:
     settings = Settings.load(overrides={"localize.formats": ["gdb", "gpkg"]})
-    return pipeline.run_all(
-        WorkDir(out),
-        inputs["images"],
-        settings,
-        detections=inputs["detections"],
-        reference=inputs["reference"],
+    run = pipeline.RunInputs(
+        inputs["images"], detections=inputs["detections"], reference=inputs["reference"]
     )
+    return pipeline.run_all(WorkDir(out), run, settings)
 
 
 def _snapshot(out: Path) -> dict[str, Any]:

@@ -359,18 +359,16 @@ def run(
         raise click.UsageError("give --cluster or --scheduler, not both")
     settings = load_settings(ctx, **setting_flags(ctx))
     work = open_work(ctx, out, images_dir)
+    inputs = pipeline.RunInputs(
+        images_dir, detections, ladi_metadata, reference, boundary, frozenset(force)
+    )
     if cluster or scheduler:
         from damagemap.cluster.run import connect, run_on_cluster
 
         client = ctx.with_resource(connect(cluster, scheduler, settings.cluster))
-        results = run_on_cluster(
-            work, client, images_dir, settings, detections, ladi_metadata, reference, boundary,
-            set(force),
-        )  # fmt: skip
+        results = run_on_cluster(work, client, inputs, settings)
     else:
-        results = pipeline.run_all(
-            work, images_dir, settings, detections, ladi_metadata, reference, boundary, set(force)
-        )
+        results = pipeline.run_all(work, inputs, settings)
     for r in results:
         echo_summary(r.stage + (" (cached)" if r.skipped else ""), r.summary)
 

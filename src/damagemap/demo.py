@@ -589,13 +589,12 @@ def _run_survey(work: WorkDir, layout: DemoLayout, settings: Settings) -> list[S
     """``damagemap run`` on the survey photos, evaluated against the survey's truth."""
     from damagemap import pipeline
 
-    return pipeline.run_all(
-        work,
+    survey = pipeline.RunInputs(
         layout.survey / "images",
-        settings,
         reference=layout.survey / "truth" / "flood.geojson",
         boundary=layout.survey / "truth" / "boundary.geojson",
     )
+    return pipeline.run_all(work, survey, settings)
 
 
 def _map_survey(

@@ -320,41 +320,40 @@ def stage_report(work: WorkDir, settings: Settings, force: bool = False) -> Stag
     return run_stage(work, "report", own, lambda: report.write_report(work), force)
 
 
-def run_all(
-    work: WorkDir,
-    images_dir: Path,
-    settings: Settings,
-    detections: Path | None = None,
-    ladi_metadata: Path | None = None,
-    reference: Path | None = None,
-    boundary: Path | None = None,
-    force: set[str] | None = None,
-) -> list[StageResult]:
+@dataclass(frozen=True)
+class RunInputs:
+    """What one ``damagemap run`` reads besides OUT and its settings (the command's
+    arguments): one value for the single-process runner and the cluster driver."""
+
+    #: The photo folder.
+    images_dir: Path
+    #: Another detector's ``detections.json``, imported instead of running the model.
+    detections: Path | None = None
+    #: A LADI metadata CSV giving GPS to photos that lack it (matched by file name).
+    ladi_metadata: Path | None = None
+    #: A reference flood extent: the run ends with ``evaluate`` against it.
+    reference: Path | None = None
+    #: The evaluation boundary (the surveyed area) with ``reference``.
+    boundary: Path | None = None
+    #: Stages rerun even when their outputs are up to date.
+    force: frozenset[str] = frozenset()
+
+
+def run_all(work: WorkDir, run: RunInputs, settings: Settings) -> list[StageResult]:
     """ingest -> detect, georeference -> localize -> (evaluate) -> report.
 
     Checks OUT (:func:`damagemap.workdir.check_output_folder`) and holds its lock for the
     whole run, so a second command on the same folder stops at once, deleting nothing.
     """
-    check_output_folder(work.root, images_dir)
+    check_output_folder(work.root, run.images_dir)
     with work.locked():
-        return _run_all(
-            work, images_dir, settings, detections, ladi_metadata, reference, boundary, force
-        )
+        return _run_all(work, run, settings)
 
 
-def _run_all(
-    work: WorkDir,
-    images_dir: Path,
-    settings: Settings,
-    detections: Path | None,
-    ladi_metadata: Path | None,
-    reference: Path | None,
-    boundary: Path | None,
-    force: set[str] | None,
-) -> list[StageResult]:
-    force = force or set()
-    check_reference_early(reference, boundary)
-    results = [stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)]
+def _run_all(work: WorkDir, run: RunInputs, settings: Settings) -> list[StageResult]:
+    force, images_dir = run.force, run.images_dir
+    check_reference_early(run.reference, run.boundary)
+    results = [stage_ingest(work, images_dir, settings, run.ladi_metadata, "ingest" in force)]
     # detect and georeference only read the photos and ingest's outputs: side by side when
     # the cores allow (run.parallel_stages), one after the other otherwise. Same keys, same
     # outputs, same order of results.
@@ -364,7 +363,9 @@ def _run_all(
             [
                 (
                     "detect",
-                    lambda: stage_detect(work, images_dir, settings, detections, "detect" in force),
+                    lambda: stage_detect(
+                        work, images_dir, settings, run.detections, "detect" in force
+                    ),
                 ),
                 (
                     "georeference",
@@ -375,8 +376,10 @@ def _run_all(
         )
     )
     results.append(stage_localize(work, settings, "localize" in force))
-    if reference is not None:
-        results.append(stage_evaluate(work, settings, reference, boundary, "evaluate" in force))
+    if run.reference is not None:
+        results.append(
+            stage_evaluate(work, settings, run.reference, run.boundary, "evaluate" in force)
+        )
     results.append(stage_report(work, settings, "report" in force))
     return results
 

@@ -42,7 +42,7 @@ from damagemap.workdir import WorkDir, check_output_folder
 if TYPE_CHECKING:
     from dask.distributed import Client, Future
 
-    from damagemap.pipeline import StageResult
+    from damagemap.pipeline import RunInputs, StageResult
 
 
 def parse_cluster(spec: str) -> int:
@@ -231,24 +231,14 @@ def _merge_parts(parts: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def run_on_cluster(
-    work: WorkDir,
-    client: Client,
-    images_dir: Path,
-    settings: Settings,
-    detections: Path | None = None,
-    ladi_metadata: Path | None = None,
-    reference: Path | None = None,
-    boundary: Path | None = None,
-    force: set[str] | None = None,
+    work: WorkDir, client: Client, run: RunInputs, settings: Settings
 ) -> list[StageResult]:
     """:func:`damagemap.pipeline.run_all` with the detect parts and SfM tiles on ``client``'s
     workers; the same stage keys and the same files as one process."""
-    check_output_folder(work.root, images_dir)
+    check_output_folder(work.root, run.images_dir)
+    run = dataclasses.replace(run, images_dir=Path(run.images_dir).resolve())
     with work.locked():
-        return _run(
-            work, client, Path(images_dir).resolve(), settings, detections, ladi_metadata,
-            reference, boundary, set(force or ()),
-        )  # fmt: skip
+        return _run(work, client, run, settings)
 
 
 #: Dask priorities (higher runs first). Without them, tasks submitted within the scheduler's
@@ -347,22 +337,13 @@ class _Submission:
         return summary
 
 
-def _run(
-    work: WorkDir,
-    client: Client,
-    images_dir: Path,
-    settings: Settings,
-    detections: Path | None,
-    ladi_metadata: Path | None,
-    reference: Path | None,
-    boundary: Path | None,
-    force: set[str],
-) -> list[StageResult]:
+def _run(work: WorkDir, client: Client, run: RunInputs, settings: Settings) -> list[StageResult]:
     from damagemap import pipeline
 
     start = time.perf_counter()
-    pipeline.check_reference_early(reference, boundary)  # as run_all: before the cluster's work
-    ingest = pipeline.stage_ingest(work, images_dir, settings, ladi_metadata, "ingest" in force)
+    images_dir, force = run.images_dir, run.force
+    pipeline.check_reference_early(run.reference, run.boundary)  # as run_all: before the work
+    ingest = pipeline.stage_ingest(work, images_dir, settings, run.ladi_metadata, "ingest" in force)
     workers = check_workers(client, work, images_dir)
     log.info("cluster: %d workers, dashboard %s", workers, dashboard_note(client))
     tasks = _Tasks(client, settings.cluster.retries)
@@ -371,22 +352,15 @@ def _run(
         work,
         images_dir,
         settings,
-        detections,
+        run.detections,
         "detect" in force,
-        detector=submission.detect if detections is None else None,
+        detector=submission.detect if run.detections is None else None,
     )
     if not submission.submitted:  # detect was up to date (or imported): the tiles alone
         submission.submit_tiles()
     tasks.results_of(submission.tiles)
     results = pipeline.run_all(
-        work,
-        images_dir,
-        settings,
-        detections,
-        ladi_metadata,
-        reference,
-        boundary,
-        force - {"ingest", "detect"},
+        work, dataclasses.replace(run, force=force - {"ingest", "detect"}), settings
     )
     # This command ran ingest and detect (run_all found them up to date).
     results = [{"ingest": ingest, "detect": detect}.get(r.stage, r) for r in results]
