@@ -10,9 +10,12 @@ identical. COLMAP and torch run with 1 thread (deterministic).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -219,6 +222,74 @@ def test_a_worker_killed_mid_tile_still_gives_the_same_files(
     assert len([t for t in tasks if t["kind"] == "sfm"]) == 2
     assert sorted(t["tile"] for t in tasks if t["kind"] == "register") == [0, 1]
     assert all(t["pid"] != pids[victim] for t in tasks if t["kind"] == "sfm")
+
+
+#: Stand-ins for SLURM's commands (dask-jobqueue calls ``sbatch SCRIPT`` and ``scancel ID``):
+#: a job script runs here, in the background, in a session of its own.
+FAKE_SBATCH = """#!/usr/bin/env bash
+set -eu
+id=$(( $(find "$FAKE_SLURM" -name '*.pid' | wc -l) + 1001 ))
+cp "${@: -1}" "$FAKE_SLURM/job-$id.sh"  # as sbatch does: the caller deletes its file
+setsid bash "$FAKE_SLURM/job-$id.sh" > "$FAKE_SLURM/job-$id.log" 2>&1 < /dev/null &
+echo $! > "$FAKE_SLURM/job-$id.pid"
+echo "Submitted batch job $id"
+"""
+FAKE_SCANCEL = """#!/usr/bin/env bash
+for id in "$@"; do kill -- -"$(cat "$FAKE_SLURM/job-$id.pid")" 2>/dev/null || true; done
+"""
+
+
+@pytest.mark.slow
+def test_the_slurm_example_gives_the_single_process_files(
+    flight: dict[str, Any], tmp_path: Path
+) -> None:
+    """docs/examples/run_slurm.py, the SLURM example of docs/cluster.md, as a user runs it,
+    with ``sbatch`` and ``scancel`` replaced by stand-ins that run each worker job here: one
+    job of 2 worker processes; the outputs equal the single-process run's."""
+    pytest.importorskip("dask_jobqueue")
+    import tomli_w
+
+    bin_dir, jobs = tmp_path / "bin", tmp_path / "slurm"
+    bin_dir.mkdir()
+    jobs.mkdir()
+    for name, text in (("sbatch", FAKE_SBATCH), ("scancel", FAKE_SCANCEL)):
+        (bin_dir / name).write_text(text, encoding="utf-8")
+        (bin_dir / name).chmod(0o755)
+    config: dict[str, dict[str, Any]] = {}
+    for key, value in OVERRIDES.items():
+        section, _, field = key.partition(".")
+        config.setdefault(section, {})[field] = value
+    (tmp_path / "settings.toml").write_text(tomli_w.dumps(config), encoding="utf-8")
+    out = tmp_path / "out"
+    env = {
+        **os.environ,
+        "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}",
+        "FAKE_SLURM": str(jobs),
+        "TMPDIR": str(tmp_path),
+    }
+    example = Path(__file__).resolve().parents[1] / "docs" / "examples" / "run_slurm.py"
+    command = [
+        sys.executable, str(example), str(flight["images"]), str(out),
+        "--jobs", "1", "--cores", "2", "--memory", "8GiB", "--dashboard-address", ":0",
+        "--wait-timeout", "120", "--config", str(tmp_path / "settings.toml"),
+        "--", "--reference", str(flight["reference"]), "--boundary", str(flight["boundary"]),
+    ]  # fmt: skip
+    try:
+        done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=600)
+    finally:  # no worker job outlives the test, whatever happened
+        for pid in jobs.glob("*.pid"):
+            with contextlib.suppress(ProcessLookupError, ValueError):
+                os.killpg(int(pid.read_text()), signal.SIGKILL)
+    logs = "".join(f.read_text(errors="replace")[-2000:] for f in jobs.glob("*.log"))
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:] + logs
+    assert len(list(jobs.glob("*.pid"))) == 1  # one worker job submitted
+    assert_same(out, flight["snapshot"])
+    doc = json.loads((out / "cluster.json").read_text(encoding="utf-8"))
+    assert doc["workers"] >= 1 and {t["kind"] for t in doc["tasks"]} == {
+        "sfm",
+        "register",
+        "detect",
+    }
 
 
 @pytest.mark.slow
