@@ -29,7 +29,7 @@ demo: install
 	$(BIN)/damagemap demo --out demo-out
 
 test: install-dev
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 lint: install-dev
 	$(BIN)/ruff check src tests benchmarks

@@ -24,12 +24,14 @@ Usage::
 
 The projection (``--project-photos 100000 --project-workers 64``) scales the 1-worker run's
 per-photo costs, in dedicated-core seconds (the tasks' CPU seconds; the driver phase's wall
-times the CPU share the run got), to tiles of the default size (180 + 25 % overlap) and the
-default detect task size; SfM cost per photo grows with the tile size and localize with the flight (superlinear
-unions), so it is a lower bound on the critical path, printed as such. It is printed twice,
-side by side from the same measured costs: with each tile's registration a task on the
-workers (this code) and, as the baseline, with the registrations serial in the driver (the
-layout before), next to the figures the README recorded for that layout.
+times the CPU share the run got), to tiles of the default size (180 + 25 % overlap), the
+default detect task size and as many localize cells per photo as the run had. SfM cost per
+photo grows with the tile size, so it is a lower bound on the critical path, printed as such
+(localize's cells bound its growth: a cell's cost depends on the photos over it, not on the
+flight). It is printed twice, side by side from the same measured costs: with localize's
+partition cells as tasks on the workers (this code) and, as the baseline, with them serial in
+the driver, next to the figures the README recorded for the layout before (localize's whole
+partition in the driver).
 """
 
 from __future__ import annotations
@@ -137,6 +139,7 @@ def run_one(name: str, workers: int, sim: Path, work: Path, settings: Settings) 
         doc = json.loads((out / "cluster.json").read_text(encoding="utf-8"))
         row["tasks"] = doc["tasks"]
         row["tasks_s"] = results[-1].summary["tasks_s"]
+        row["cells_s"] = results[-1].summary["cells_s"]
     return row
 
 
@@ -216,19 +219,20 @@ def main() -> None:
         print(f"  {name}: {rows[-1]['wall_s']} s wall, {rows[-1]['cpu_s']} CPU-s", flush=True)
     cpus = os.cpu_count()
     print(f"\n{a.photos} photos, tiles of {a.tile_size} (+25 %), {cpus} cores, load 1-min avg")
-    print(f"{'run':<12} {'wall s':>8} {'CPU s':>8} {'speedup':>8} {'tasks s':>8} "
+    print(f"{'run':<12} {'wall s':>8} {'CPU s':>8} {'speedup':>8} {'tasks s':>8} {'cells s':>8} "
           f"{'driver s':>9} {'load':>11} {'max task MiB':>13}  identical")  # fmt: skip
     base = next((r for r in rows if r["workers"] == 1), rows[0])
     ref = outputs(a.work / rows[0]["name"])
     for r in rows:
         same = outputs(a.work / r["name"]) == ref
         peak = max((t["peak_rss_mib"] for t in r.get("tasks", [])), default=None)
-        tasks_s = r.get("tasks_s")
-        driver = r["wall_s"] - tasks_s if tasks_s is not None else None
+        tasks_s, cells_s = r.get("tasks_s"), r.get("cells_s", 0.0)
+        driver = r["wall_s"] - tasks_s - cells_s if tasks_s is not None else None
         print(
             f"{r['name']:<12} {r['wall_s']:>8.1f} {r['cpu_s']:>8.1f} "
             f"{base['wall_s'] / r['wall_s']:>7.2f}x "
             f"{'-' if tasks_s is None else f'{tasks_s:.1f}':>8} "
+            f"{'-' if tasks_s is None else f'{cells_s:.1f}':>8} "
             f"{'-' if driver is None else f'{driver:.1f}':>9} "
             f"{r['load_start']:>5.1f}-{r['load_end']:<5.1f} "
             f"{'-' if peak is None else f'{peak:.0f}':>13}  {'yes' if same else 'NO'}"
@@ -243,6 +247,7 @@ def main() -> None:
     sfm = [t for t in one["tasks"] if t["kind"] == "sfm"]
     reg = [t for t in one["tasks"] if t["kind"] == "register"]
     det = [t for t in one["tasks"] if t["kind"] == "detect"]
+    cells = [t for t in one["tasks"] if t["kind"] == "localize"]
     sfm_photos = sum(t["photos"] for t in sfm) or 1
     # A worker's memory before its first task (imports done, no model) and the growth of
     # each tile's SfM over what its worker already held (a cached detect model included).
@@ -254,13 +259,15 @@ def main() -> None:
     costs = UnitCosts(
         detect_s_per_photo=sum(t["cpu_s"] for t in det) / max(1, sum(t["photos"] for t in det)),
         sfm_s_per_photo=sum(t["cpu_s"] for t in sfm) / sfm_photos,
-        driver_s_per_photo=(one["wall_s"] - one["tasks_s"]) * share / a.photos,
+        driver_s_per_photo=(one["wall_s"] - one["tasks_s"] - one["cells_s"]) * share / a.photos,
         task_bytes_per_photo=wire_bytes(out, sim, settings, one),
         sfm_mib_base=base_mib + model_mib,
         sfm_mib_per_photo=max(
             ((t["peak_rss_mib"] - t["rss_start_mib"]) / t["photos"] for t in sfm), default=0.0
         ),
         register_s_per_photo=sum(t["cpu_s"] for t in reg) / max(1, sum(t["photos"] for t in reg)),
+        localize_s_per_photo=sum(t["cpu_s"] for t in cells) / a.photos,
+        cells_per_photo=len(cells) / a.photos,
         **sizes(out, sim),
     )
     print("\nregistration of each tile (measured, 1-worker run; CPU s per tile, s per photo):")
@@ -269,7 +276,7 @@ def main() -> None:
               f"{t['cpu_s']:.2f} CPU-s ({t['cpu_s'] / t['photos']:.4f} CPU-s/photo), "
               f"peak {t['peak_rss_mib']:.0f} MiB")  # fmt: skip
     plan = project_plan(a.project_photos, a.project_workers, costs)
-    before = project_plan(a.project_photos, a.project_workers, costs, register_on_workers=False)
+    before = project_plan(a.project_photos, a.project_workers, costs, cells_on_workers=False)
     tile250 = costs.sfm_mib_base + 250 * costs.sfm_mib_per_photo
     print(f"\nPROJECTION: peak of a 250-photo SfM tile on a worker that also holds the detect "
           f"model: {tile250:.0f} MiB (cluster.worker_memory 4 GiB = 4096 MiB)")  # fmt: skip
@@ -277,19 +284,21 @@ def main() -> None:
           a.project_workers, "one-thread workers, from the 1-worker run's unit costs in "
           f"dedicated-core seconds (tasks: their CPU-s; driver: wall x CPU share {share:.2f})")  # fmt: skip
     print("  unit costs:", json.dumps({k: round(v, 4) for k, v in vars(costs).items()}))
-    # The previous session's projection (README): registrations in the driver, older costs.
+    # The previous session's projection (README, pair r7d): localize whole in the driver.
     print(f"\n  {'hours':<38} {'README':>8} {'before':>8} {'now':>8}")
-    print(f"  {'':<38} {'(prev.)':>8} {'(driver)':>8} {'(tasks)':>8}")
+    print(f"  {'':<38} {'(prev.)':>8} {'(driver)':>8} {'(cells)':>8}")
     table = [
-        ("parallel phase (tasks)", 0.3, before["parallel_s"], plan["parallel_s"]),
-        ("driver (serial)", 7.5, before["driver_s"], plan["driver_s"]),
-        ("  of which the tiles' registrations", None, before["register_total_s"], 0.0),
-        ("critical path", 7.8, before["critical_path_s"], plan["critical_path_s"]),
+        ("parallel phase (tasks)", 0.26, before["parallel_s"], plan["parallel_s"]),
+        ("localize cells (parallel)", None, before["cells_parallel_s"], plan["cells_parallel_s"]),
+        ("driver (serial)", 0.88, before["driver_s"], plan["driver_s"]),
+        ("  of which localize's cells", None, before["localize_cells_total_s"], 0.0),
+        ("critical path", 1.14, before["critical_path_s"], plan["critical_path_s"]),
     ]
     for label, old, b, n in table:
-        print(f"  {label:<38} {'-' if old is None else f'~{old:.1f}':>8} "
+        print(f"  {label:<38} {'-' if old is None else f'~{old:.2f}':>8} "
               f"{b / 3600:>8.2f} {n / 3600:>8.2f}")  # fmt: skip
-    print("  (before: the same measured costs with the registrations serial in the driver)")
+    print("  (before: the same measured costs with localize's cells serial in the driver; the "
+          "README's figures: localize's whole partition in the driver, measured on other code)")  # fmt: skip
     print(json.dumps(plan, indent=1))
     (a.work / "cluster_bench.json").write_text(
         json.dumps(

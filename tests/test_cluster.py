@@ -47,6 +47,10 @@ OVERRIDES: dict[str, Any] = {
     "detect.threshold": 0.01,
     "cluster.detect_task_photos": 8,
     "localize.formats": ["gpkg"],
+    # Cells far smaller than the flight: localize's partition runs as several cell tasks
+    # (and cell by cell in the single-process reference).
+    "localize.cell_size_m": 250.0,
+    "localize.cell_margin_m": 40.0,
 }
 
 
@@ -143,7 +147,10 @@ def test_two_workers_give_the_single_process_files_and_resume(
         sfm = [t for t in tasks if t["kind"] == "sfm"]
         reg = [t for t in tasks if t["kind"] == "register"]
         det = [t for t in tasks if t["kind"] == "detect"]
+        cells = [t for t in tasks if t["kind"] == "localize"]
         assert sorted(t["tile"] for t in sfm) == [0, 1]
+        # Localize's partition ran cell by cell on the workers (2 estimates, > 1 cell each).
+        assert len(cells) >= 4 and all(t["region_count"] >= 0 for t in cells)
         # Each tile's georegistration ran on a worker (after its SfM), stored under its key.
         assert sorted(t["tile"] for t in reg) == [0, 1]
         assert all(not t["cached"] and t["registered"] >= 6 for t in reg)
@@ -163,7 +170,8 @@ def test_two_workers_give_the_single_process_files_and_resume(
             loads[t["pid"]] = loads.get(t["pid"], 0) + int(t["model_loaded"])
         assert set(loads.values()) == {1}
         summary = results[-1].summary
-        assert results[-1].stage == "cluster" and summary["tasks"] == 6
+        assert results[-1].stage == "cluster" and summary["tasks"] == 6 + len(cells)
+        assert summary["localize_cells"] == len(cells)
         assert summary["register_tiles"] == 2
         assert not any(r.skipped for r in results)
         # The driver's stage only merged the workers' registrations.
@@ -179,7 +187,9 @@ def test_two_workers_give_the_single_process_files_and_resume(
         forced = _run(client, flight, out, force={"georeference"})
         stages = {r.stage: r for r in forced}
         assert not stages["georeference"].skipped
-        assert forced[-1].summary["tasks"] == 0
+        # Only localize's cells are submitted again (the stage after georeference reruns).
+        counts = forced[-1].summary
+        assert counts["sfm_tiles"] == counts["register_tiles"] == counts["detect_parts"] == 0
         assert _registrations(out) == stored
         assert_same(out, flight["snapshot"])
 
@@ -285,11 +295,8 @@ def test_the_slurm_example_gives_the_single_process_files(
     assert len(list(jobs.glob("*.pid"))) == 1  # one worker job submitted
     assert_same(out, flight["snapshot"])
     doc = json.loads((out / "cluster.json").read_text(encoding="utf-8"))
-    assert doc["workers"] >= 1 and {t["kind"] for t in doc["tasks"]} == {
-        "sfm",
-        "register",
-        "detect",
-    }
+    kinds = {t["kind"] for t in doc["tasks"]}
+    assert doc["workers"] >= 1 and kinds == {"sfm", "register", "detect", "localize"}
 
 
 @pytest.mark.slow
@@ -395,3 +402,13 @@ def test_project_plan_bounds() -> None:
     assert now["driver_s"] == pytest.approx(5000, abs=0.2)
     assert now["work_s"] == pytest.approx(plan["work_s"] + register_s, abs=0.5)
     assert now["critical_path_s"] < before["critical_path_s"]
+    # Localize's cells: a second parallel phase on the workers, or serial in the driver.
+    costs.localize_s_per_photo, costs.cells_per_photo = 0.1, 0.01
+    serial = project_plan(100_000, 64, costs, cells_on_workers=False)
+    cells = project_plan(100_000, 64, costs)
+    assert cells["tasks"]["localize_cells"] == 1000 and serial["tasks"]["localize_cells"] == 0
+    assert serial["driver_s"] == pytest.approx(5000 + 10_000, abs=0.2)
+    assert cells["driver_s"] == pytest.approx(5000, abs=0.2)
+    # 1000 cells of 10 s on 64 workers: 16 rounds.
+    assert cells["cells_parallel_s"] == pytest.approx(160.0, abs=0.1)
+    assert cells["critical_path_s"] == pytest.approx(cells["parallel_s"] + 160.0 + 5000, abs=0.3)

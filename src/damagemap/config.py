@@ -551,6 +551,14 @@ class LocalizeSettings:
     #: it are filled. 25 m2 (5 m x 5 m) is under the ground resolution that matters for oblique
     #: photos from 300-500 m and the 4 m GPS error; 0 keeps every face of the overlay.
     min_region_area_m2: float = 25.0
+    #: Side (metres) of the square cells the partition of (b) and (c) is computed in, one
+    #: after the other (or as Dask tasks with ``run --cluster``), then merged: its cost and
+    #: memory grow faster than the flight. A flight whose damage fits in one cell is
+    #: partitioned whole, as before (``localize/cells.py``).
+    cell_size_m: float = field(default=2000.0, metadata=ADDED)
+    #: Each cell is partitioned from its inputs within this margin (metres) around it, so
+    #: the faces, votes and small-piece merges near its border see their neighbours.
+    cell_margin_m: float = field(default=100.0, metadata=ADDED)
     #: CRS of the GIS outputs (GeoPackage, FileGDB), e.g. "EPSG:3452" (Louisiana South ftUS);
     #: None = the run's local UTM zone. GeoJSON stays WGS84 (RFC 7946) and every computation
     #: (areas, votes, metrics) stays in the UTM zone whatever this says.
@@ -579,6 +587,8 @@ class LocalizeSettings:
         )
         _check(self.grid_size_m > 0, "localize.grid_size_m must be > 0")
         _check(self.min_region_area_m2 >= 0, "localize.min_region_area_m2 must be >= 0")
+        _check(self.cell_size_m > 0, "localize.cell_size_m must be > 0")
+        _check(self.cell_margin_m >= 0, "localize.cell_margin_m must be >= 0")
         _check(self.basemap_max_tiles >= 1, "localize.basemap_max_tiles must be >= 1")
         _check(
             0.0 <= self.default_probability_threshold <= 1.0,

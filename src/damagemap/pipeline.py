@@ -15,7 +15,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from damagemap.config import Settings, hash_jsonable
 from damagemap.digest import file_digest, vector_digest
@@ -23,6 +23,9 @@ from damagemap.errors import ConfigError, InputError
 from damagemap.progress import log
 from damagemap.threads import available_cores, map_in_threads
 from damagemap.workdir import WorkDir, check_output_folder
+
+if TYPE_CHECKING:
+    from damagemap.localize.cells import CellMapper
 
 #: Set in the threads of :func:`_run_side_by_side`: the stages there skip their own sweep
 #: of stale temporaries (done once before they start), which would delete each other's files.
@@ -259,12 +262,24 @@ def stage_detect(
     )
 
 
-def stage_localize(work: WorkDir, settings: Settings, force: bool = False) -> StageResult:
+def stage_localize(
+    work: WorkDir,
+    settings: Settings,
+    force: bool = False,
+    map_cells: CellMapper | None = None,
+) -> StageResult:
+    """``map_cells`` runs the partition's cells elsewhere (the Dask driver of
+    :mod:`damagemap.cluster`): same key, same outputs."""
     from damagemap import localize
+    from damagemap.localize.cells import serial_cells
 
     own = {"settings": settings.section_hash("localize")}
     return run_stage(
-        work, "localize", own, lambda: localize.localize(work, settings.localize), force
+        work,
+        "localize",
+        own,
+        lambda: localize.localize(work, settings.localize, map_cells or serial_cells),
+        force,
     )
 
 
@@ -339,18 +354,23 @@ class RunInputs:
     force: frozenset[str] = frozenset()
 
 
-def run_all(work: WorkDir, run: RunInputs, settings: Settings) -> list[StageResult]:
+def run_all(
+    work: WorkDir, run: RunInputs, settings: Settings, *, map_cells: CellMapper | None = None
+) -> list[StageResult]:
     """ingest -> detect, georeference -> localize -> (evaluate) -> report.
 
     Checks OUT (:func:`damagemap.workdir.check_output_folder`) and holds its lock for the
     whole run, so a second command on the same folder stops at once, deleting nothing.
+    ``map_cells``: see :func:`stage_localize`.
     """
     check_output_folder(work.root, run.images_dir)
     with work.locked():
-        return _run_all(work, run, settings)
+        return _run_all(work, run, settings, map_cells)
 
 
-def _run_all(work: WorkDir, run: RunInputs, settings: Settings) -> list[StageResult]:
+def _run_all(
+    work: WorkDir, run: RunInputs, settings: Settings, map_cells: CellMapper | None
+) -> list[StageResult]:
     force, images_dir = run.force, run.images_dir
     check_reference_early(run.reference, run.boundary)
     results = [stage_ingest(work, images_dir, settings, run.ladi_metadata, "ingest" in force)]
@@ -375,7 +395,7 @@ def _run_all(work: WorkDir, run: RunInputs, settings: Settings) -> list[StageRes
             _parallel_stages(settings.run.parallel_stages),
         )
     )
-    results.append(stage_localize(work, settings, "localize" in force))
+    results.append(stage_localize(work, settings, "localize" in force, map_cells))
     if run.reference is not None:
         results.append(
             stage_evaluate(work, settings, run.reference, run.boundary, "evaluate" in force)

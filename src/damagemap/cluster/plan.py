@@ -36,11 +36,14 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from damagemap.config import DetectSettings, GeoreferenceSettings, Settings
 from damagemap.georeference.stage import UnitPlan
 from damagemap.workdir import SFM_MANIFEST, WorkDir
+
+if TYPE_CHECKING:
+    from damagemap.localize.cells import CellInput
 
 _PAGE = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
 _MIB = 1024 * 1024
@@ -180,6 +183,27 @@ def detect_task(
         "photos": len(images),
         "document": out["document"],
         "model_loaded": loaded,
+        **stats,
+    }
+
+
+# -- localize cells ----------------------------------------------------------------------------
+
+
+def localize_cell_task(cell: CellInput) -> dict[str, Any]:
+    """One cell of localize's partition on a worker (:mod:`damagemap.localize.cells`); its
+    regions go back to the driver, which merges the cells."""
+    from damagemap.localize.cells import partition_cell
+
+    _worker_console()
+    with measured() as stats:
+        regions = partition_cell(cell)
+    return {
+        "kind": "localize",
+        "cell": list(cell.index),
+        "sources": len(cell.sources),
+        "region_count": len(regions),
+        "regions": regions,
         **stats,
     }
 
@@ -327,6 +351,10 @@ class UnitCosts:
     #: Registration task (upright + GPS fit, homographies, footprints of one tile) CPU
     #: seconds per photo of a tile (members, overlap included).
     register_s_per_photo: float = 0.0
+    #: Localize's partition cells (both estimates): CPU seconds per photo of the flight, and
+    #: cells per photo (a cell's cost depends on the photos over it, not on the flight).
+    localize_s_per_photo: float = 0.0
+    cells_per_photo: float = 0.0
 
 
 def project_plan(
@@ -337,17 +365,17 @@ def project_plan(
     tile_overlap: float = 0.25,
     detect_task_photos: int = 64,
     register_on_workers: bool = True,
+    cells_on_workers: bool = True,
 ) -> dict[str, Any]:
     """A projected plan (not a measurement) for ``photos`` on ``workers`` one-thread workers:
     tasks, data moved per task, and the critical path, from measured per-unit costs.
 
     Tiles: ``ceil(photos / tile_size)`` cores of equal size, each + ``tile_overlap`` members.
-    Workers take the longest tasks first (each tile's SfM with its registration right after
-    it, then detect parts); the makespan is at least the longest task and at least the total
-    work over the workers; the driver's serial part (ingest, merge, localize, evaluate,
-    report) follows it. ``register_on_workers=False`` is the layout before the registration
-    became a task: the tiles' registrations run one after the other in the driver.
-    """
+    Workers take the longest tasks first (each tile's SfM, its registration right after it,
+    then detect parts); the makespan is at least the longest task and the total work over
+    the workers. Localize's cells are a second parallel phase; the driver's serial part
+    follows. ``register_on_workers`` / ``cells_on_workers`` False: those run one after the
+    other in the driver (the layouts before)."""
     tiles = math.ceil(photos / tile_size)
     tile_photos = round(photos / tiles * (1 + tile_overlap))
     parts = math.ceil(photos / detect_task_photos)
@@ -364,19 +392,24 @@ def project_plan(
         loads[k] += t
     parallel_s = max(loads)
     register_s = tiles * register_task_s
-    driver_s = photos * costs.driver_s_per_photo + (0.0 if register_on_workers else register_s)
+    cell_tasks, cells_driver_s, cells = _cells_phase(photos, workers, costs, cells_on_workers)
+    driver_s = photos * costs.driver_s_per_photo + cells_driver_s
+    driver_s += 0.0 if register_on_workers else register_s
     registers = tiles if register_on_workers else 0
     return {
         "projection": True,
         "photos": photos,
         "workers": workers,
         "register_on_workers": register_on_workers,
+        "cells_on_workers": cells_on_workers,
         "tasks": {
             "sfm_tiles": tiles,
             "register_tiles": registers,
             "detect_parts": parts,
-            "total": tiles + registers + parts,
+            "localize_cells": cell_tasks,
+            "total": tiles + registers + parts + cell_tasks,
         },
+        **cells,
         "register_tile": {"photos": tile_photos, "seconds": round(register_task_s, 1)},
         "register_total_s": round(register_s, 1),
         "sfm_tile": {
@@ -398,6 +431,24 @@ def project_plan(
         "lower_bound_s": round(max(work_s / workers, tile_s), 1),
         "parallel_s": round(parallel_s, 1),
         "driver_s": round(driver_s, 1),
-        "critical_path_s": round(parallel_s + driver_s, 1),
+        "critical_path_s": round(parallel_s + cells["cells_parallel_s"] + driver_s, 1),
         "utilisation": round(work_s / (workers * parallel_s), 3) if parallel_s else None,
     }
+
+
+def _cells_phase(
+    photos: int, workers: int, costs: UnitCosts, on_workers: bool
+) -> tuple[int, float, dict[str, Any]]:
+    """Localize's partition cells in the projection: as many per photo as measured, of equal
+    cost, dealt to the workers in rounds (``on_workers``) or run by the driver. Returns the
+    cell tasks, the driver's seconds for them and the plan's cell fields."""
+    cells = math.ceil(photos * costs.cells_per_photo) if costs.localize_s_per_photo else 0
+    total_s = photos * costs.localize_s_per_photo
+    cell_s = total_s / cells if cells else 0.0
+    parallel_s = math.ceil(cells / workers) * cell_s if on_workers else 0.0
+    fields = {
+        "localize_cell": {"seconds": round(cell_s, 1)},
+        "localize_cells_total_s": round(total_s, 1),
+        "cells_parallel_s": round(parallel_s, 1),
+    }
+    return (cells, 0.0, fields) if on_workers else (0, total_s, fields)

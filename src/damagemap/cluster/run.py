@@ -13,7 +13,8 @@ go to the workers:
    function gathers the parts and writes ``detections.json`` (same key as today);
 3. :func:`damagemap.pipeline.run_all` as today: ingest and detect are then up to date, the
    georeference stage finds every tile's registration stored under its key and only merges
-   them (:func:`damagemap.georeference.stage.georeference`), then localize (one merge),
+   them (:func:`damagemap.georeference.stage.georeference`), then localize, whose partition
+   cells (:mod:`damagemap.localize.cells`) run as tasks and are merged by the driver, then
    evaluate and report.
 
 Resume: finished stages are skipped by their keys, finished tiles by their registration and
@@ -28,7 +29,7 @@ import dataclasses
 import importlib.util
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -42,6 +43,8 @@ from damagemap.workdir import WorkDir, check_output_folder
 if TYPE_CHECKING:
     from dask.distributed import Client, Future
 
+    from damagemap.localize.cells import CellInput
+    from damagemap.localize.votes import Region
     from damagemap.pipeline import RunInputs, StageResult
 
 
@@ -151,19 +154,28 @@ class _Tasks:
         self.labels: dict[Any, str] = {}
         self.results: dict[Any, dict[str, Any]] = {}
         self.errors: dict[Any, BaseException] = {}
-        #: perf_counter of the first submission and of the last result (the task phase).
-        self.first: float | None = None
-        self.last: float | None = None
+        #: Per phase ("tasks": detect parts, SfM tiles and registrations; "cells": localize's
+        #: cells), the perf_counter of its first submission and of its last result.
+        self.spans: dict[str, list[float]] = {}
+        self.phase_of: dict[Any, str] = {}
 
-    def submit(self, label: str, func: Any, *args: Any, priority: int = 0) -> Future:
-        if self.first is None:
-            self.first = time.perf_counter()
+    def submit(
+        self, label: str, func: Any, *args: Any, priority: int = 0, phase: str = "tasks"
+    ) -> Future:
+        now = time.perf_counter()
+        self.spans.setdefault(phase, [now, now])
         future = self.client.submit(
             func, *args, retries=self.retries, pure=False, priority=priority
         )
         self.futures.append(future)
         self.labels[future.key] = label
+        self.phase_of[future.key] = phase
         return future
+
+    def seconds(self, phase: str) -> float:
+        """From the phase's first submission to its last result (0: no task)."""
+        first, last = self.spans.get(phase, (0.0, 0.0))
+        return last - first
 
     def wait(self, futures: list[Future]) -> None:
         """Wait for ``futures`` (submitted here), reporting every task as it finishes (tasks
@@ -186,7 +198,7 @@ class _Tasks:
             else:
                 self.results[future.key] = {"task": label, **result}
                 self._report(label, result)
-            self.last = time.perf_counter()
+            self.spans[self.phase_of[future.key]][1] = time.perf_counter()
 
     def results_of(self, futures: list[Future]) -> list[dict[str, Any]]:
         """The results of ``futures`` in their order (waits); raises the first task error."""
@@ -314,6 +326,18 @@ class _Submission:
                              priority=PRIORITY_REGISTER)
             )  # fmt: skip
 
+    def localize_cells(self, cells: Sequence[CellInput]) -> list[list[Region]]:
+        """Localize's partition cells as tasks (the :data:`CellMapper` of the localize
+        stage): their regions in the cells' order; the stage merges them."""
+        from damagemap.cluster.plan import localize_cell_task
+
+        futures = [
+            self.tasks.submit(f"localize {c.label} ({len(c.sources)} sources)",
+                              localize_cell_task, c, priority=len(c.sources), phase="cells")
+            for c in cells
+        ]  # fmt: skip
+        return [r["regions"] for r in self.tasks.results_of(futures)]
+
     def detect(self) -> dict[str, Any]:
         """The detect stage on the workers: the tiles first, then the detect parts; waits
         for all of them and writes ``detections.json`` from the parts."""
@@ -360,7 +384,10 @@ def _run(work: WorkDir, client: Client, run: RunInputs, settings: Settings) -> l
         submission.submit_tiles()
     tasks.results_of(submission.tiles)
     results = pipeline.run_all(
-        work, dataclasses.replace(run, force=force - {"ingest", "detect"}), settings
+        work,
+        dataclasses.replace(run, force=force - {"ingest", "detect"}),
+        settings,
+        map_cells=submission.localize_cells,
     )
     # This command ran ingest and detect (run_all found them up to date).
     results = [{"ingest": ingest, "detect": detect}.get(r.stage, r) for r in results]
@@ -374,18 +401,19 @@ def _record(
 ) -> dict[str, Any]:
     """Write ``OUT/cluster.json`` (every task: where, cost, peak memory); return a summary."""
     rows = [
-        {k: v for k, v in r.items() if k not in ("document", "timings")}
+        {k: v for k, v in r.items() if k not in ("document", "timings", "regions")}
         for r in tasks.results.values()
     ]
     peaks = [r["peak_rss_mib"] for r in rows if r.get("peak_rss_mib") is not None]
-    # From the first submission to the last result; the rest of the run is the driver's.
-    phase = (tasks.last - tasks.first) if tasks.first and tasks.last else 0.0
+    # Each phase from its first submission to its last result; the rest is the driver's.
+    phase, cells = tasks.seconds("tasks"), tasks.seconds("cells")
     doc = {
         "workers": workers,
         "scheduler": getattr(client.scheduler, "address", None),
         "dashboard": dashboard_note(client),
         "seconds": round(seconds, 2),
         "tasks_s": round(phase, 2),
+        "cells_s": round(cells, 2),
         "tasks": rows,
     }
     work.write_json(work.cluster_json, doc)
@@ -395,10 +423,12 @@ def _record(
         "sfm_tiles": sum(r["kind"] == "sfm" for r in rows),
         "register_tiles": sum(r["kind"] == "register" for r in rows),
         "detect_parts": sum(r["kind"] == "detect" for r in rows),
+        "localize_cells": sum(r["kind"] == "localize" for r in rows),
         "task_peak_rss_mib_max": max(peaks) if peaks else None,
         "task_wall_s_max": max((r["wall_s"] for r in rows), default=None),
         "dashboard": doc["dashboard"],
         "tasks_s": round(phase, 2),
+        "cells_s": round(cells, 2),
         "seconds": round(seconds, 2),
     }
     if not is_quiet():

@@ -23,7 +23,8 @@ Everything is computed in the run's local UTM frame (the ``crs`` of the footprin
 published in WGS84 (GeoJSON) and in that UTM CRS (GeoPackage, optional FileGDB).
 
 The steps, one module each: :mod:`.inputs` (join the three files), :mod:`.project`
-(polygons to the ground), :mod:`.votes` (the partition and its votes), :mod:`.layers`
+(polygons to the ground), :mod:`.votes` (the partition and its votes; :mod:`.cells`: cell
+by cell on a wide flight), :mod:`.layers`
 (GeoJSON and GIS layers), :mod:`.summary` (the stage summary and ``report.json``).
 """
 
@@ -33,6 +34,7 @@ from typing import Any
 
 from damagemap.config import LocalizeSettings
 from damagemap.gis import write_layers
+from damagemap.localize.cells import CellMapper, partition_in_cells, serial_cells
 from damagemap.localize.inputs import (
     ESTIMATE_C_LABELS,
     GRID_STATUSES,
@@ -111,19 +113,19 @@ __all__ = [
 ]
 
 
-def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
-    """Build the three estimates and write every output; returns the stage summary."""
+def localize(
+    work: WorkDir, settings: LocalizeSettings, map_cells: CellMapper = serial_cells
+) -> dict[str, Any]:
+    """Build the three estimates and write every output; returns the stage summary.
+
+    ``map_cells`` runs the partition's cells (default: one after the other, here; the Dask
+    driver passes one that runs them as tasks): the same outputs either way."""
     # 1. One record per photo: ingest + georeference + detect, joined by image name.
     inputs = load_inputs(work, settings)
     frame, photos = inputs.frame, inputs.photos
     used = [p for p in photos if p.used]
     used_damage = [p for p in used if p.damage]
-    if not used:
-        log.warning(
-            "localize: no georeferenced photo passed the footprint filters; the estimates are empty"
-        )
-    elif not used_damage:
-        log.warning("localize: no used photo is classified as damage; the estimates are empty")
+    _warn_if_empty(used, used_damage)
 
     # 2. Each used damage photo on the ground: its damage polygons (c) and its footprint (b).
     cam_geoms = [
@@ -134,10 +136,14 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
     context = [p.footprint for p in used if p.footprint is not None]
 
     # 3. The partition of each estimate into regions with votes (and seen by the used photos).
-    grid, min_area = settings.grid_size_m, settings.min_region_area_m2
-    cam_regions, cam_geojson = publish(partition(cam_geoms, context, grid, min_area), frame)
+    #    Cell by cell on a wide flight (:mod:`.cells`), each cell through ``map_cells``.
+    cam_regions, cam_geojson = publish(
+        partition_in_cells(cam_geoms, context, settings, map_cells), frame
+    )
     cam = region_estimate("damage", cam_regions, used_damage, cam_geojson)
-    fp_regions, fp_geojson = publish(partition(fp_geoms, context, grid, min_area), frame)
+    fp_regions, fp_geojson = publish(
+        partition_in_cells(fp_geoms, context, settings, map_cells), frame
+    )
     footprints = region_estimate("damage_footprints", fp_regions, used_damage, fp_geojson)
     points = point_estimate(photos, frame)  # (a): GPS points of the damage photos
 
@@ -183,3 +189,12 @@ def localize(work: WorkDir, settings: LocalizeSettings) -> dict[str, Any]:
         summary["area_km2"]["footprints"],
     )
     return summary
+
+
+def _warn_if_empty(used: list[PhotoInput], used_damage: list[PhotoInput]) -> None:
+    if not used:
+        log.warning(
+            "localize: no georeferenced photo passed the footprint filters; the estimates are empty"
+        )
+    elif not used_damage:
+        log.warning("localize: no used photo is classified as damage; the estimates are empty")
