@@ -179,7 +179,7 @@ def task_table(row: dict[str, Any]) -> None:
     t0 = min(t["started_at"] for t in tasks)
     for t in tasks:
         print(
-            f"    {t['task']:<28} {t['photos']:>4} photos  {t['started_at'] - t0:>6.1f} "
+            f"    {t['task']:<40} {t.get('photos', '-'):>4} photos  {t['started_at'] - t0:>6.1f} "
             f"{t['ended_at'] - t0:>6.1f}  {t['wall_s']:>7.1f} s  "
             f"{t['cpu_s']:>7.1f} CPU-s  {t['peak_rss_mib']:>7.0f} MiB  pid {t['pid']}"
         )
@@ -201,6 +201,11 @@ def main() -> None:
     ap.add_argument("--configs", default="single,1,2", help="single, 1, 2 (workers)")
     ap.add_argument("--project-photos", type=int, default=100_000)
     ap.add_argument("--project-workers", type=int, default=64)
+    ap.add_argument(
+        "--report-only",
+        action="store_true",
+        help="print the tables again from WORK/rows.json (the runs' rows), running nothing",
+    )
     a = ap.parse_args()
     configure(quiet=True)
     a.work.mkdir(parents=True, exist_ok=True)
@@ -211,11 +216,15 @@ def main() -> None:
         print(f"simulated {a.photos} photos in {time.perf_counter() - t0:.0f} s "
               f"({cpu_now() - c0:.0f} CPU-s)")  # fmt: skip
     settings = settings_for(a.tile_size, a.detect_task_photos)
-    rows = []
-    for c in a.configs.split(","):
+    rows: list[dict[str, Any]] = []
+    saved = a.work / "rows.json"  # each run's row as soon as it ends: --report-only reads it
+    if a.report_only:
+        rows = json.loads(saved.read_text(encoding="utf-8"))
+    for c in [] if a.report_only else a.configs.split(","):
         workers = 0 if c == "single" else int(c)
         name = "single" if workers == 0 else f"workers-{workers}"
         rows.append(run_one(name, workers, sim, a.work, settings))
+        saved.write_text(json.dumps(rows), encoding="utf-8")
         print(f"  {name}: {rows[-1]['wall_s']} s wall, {rows[-1]['cpu_s']} CPU-s", flush=True)
     cpus = os.cpu_count()
     print(f"\n{a.photos} photos, tiles of {a.tile_size} (+25 %), {cpus} cores, load 1-min avg")
