@@ -257,6 +257,7 @@ def main() -> None:
     reg = [t for t in one["tasks"] if t["kind"] == "register"]
     det = [t for t in one["tasks"] if t["kind"] == "detect"]
     cells = [t for t in one["tasks"] if t["kind"] == "localize"]
+    ingest = [t for t in one["tasks"] if t["kind"] == "ingest"]
     sfm_photos = sum(t["photos"] for t in sfm) or 1
     # A worker's memory before its first task (imports done, no model) and the growth of
     # each tile's SfM over what its worker already held (a cached detect model included).
@@ -277,6 +278,7 @@ def main() -> None:
         register_s_per_photo=sum(t["cpu_s"] for t in reg) / max(1, sum(t["photos"] for t in reg)),
         localize_s_per_photo=sum(t["cpu_s"] for t in cells) / a.photos,
         cells_per_photo=len(cells) / a.photos,
+        ingest_s_per_photo=sum(t["cpu_s"] for t in ingest) / a.photos,
         **sizes(out, sim),
     )
     print("\nregistration of each tile (measured, 1-worker run; CPU s per tile, s per photo):")
@@ -297,6 +299,7 @@ def main() -> None:
     print(f"\n  {'hours':<38} {'README':>8} {'before':>8} {'now':>8}")
     print(f"  {'':<38} {'(prev.)':>8} {'(driver)':>8} {'(cells)':>8}")
     table = [
+        ("ingest parts (parallel)", None, before["ingest_parallel_s"], plan["ingest_parallel_s"]),
         ("parallel phase (tasks)", 0.26, before["parallel_s"], plan["parallel_s"]),
         ("localize cells (parallel)", None, before["cells_parallel_s"], plan["cells_parallel_s"]),
         ("driver (serial)", 0.88, before["driver_s"], plan["driver_s"]),

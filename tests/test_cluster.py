@@ -46,6 +46,7 @@ OVERRIDES: dict[str, Any] = {
     # damage polygons (so the damage GeoJSON comparison is not vacuous).
     "detect.threshold": 0.01,
     "cluster.detect_task_photos": 8,
+    "cluster.ingest_task_photos": 6,  # 16 photos: 3 ingest tasks
     "localize.formats": ["gpkg"],
     # Cells far smaller than the flight: localize's partition runs as several cell tasks
     # (and cell by cell in the single-process reference).
@@ -88,6 +89,7 @@ def snapshot(out: Path) -> dict[str, Any]:
     evaluation = json.loads((out / "evaluation.json").read_text(encoding="utf-8"))
     detections = json.loads((out / "detections.json").read_text(encoding="utf-8"))
     return {
+        "images": (out / "images.geojson").read_bytes(),
         "footprints": _features(out / "footprints.geojson"),
         "damage": _features(out / "damage.geojson"),
         "damage_footprints": _features(out / "damage_footprints.geojson"),
@@ -148,6 +150,9 @@ def test_two_workers_give_the_single_process_files_and_resume(
         reg = [t for t in tasks if t["kind"] == "register"]
         det = [t for t in tasks if t["kind"] == "detect"]
         cells = [t for t in tasks if t["kind"] == "localize"]
+        ingest = [t for t in tasks if t["kind"] == "ingest"]
+        # The photos were read on the workers, in batches (images.geojson: the same bytes).
+        assert sorted(t["photos"] for t in ingest) == [4, 6, 6]
         assert sorted(t["tile"] for t in sfm) == [0, 1]
         # Localize's partition ran cell by cell on the workers (2 estimates, > 1 cell each).
         assert len(cells) >= 4 and all(t["region_count"] >= 0 for t in cells)
@@ -170,7 +175,8 @@ def test_two_workers_give_the_single_process_files_and_resume(
             loads[t["pid"]] = loads.get(t["pid"], 0) + int(t["model_loaded"])
         assert set(loads.values()) == {1}
         summary = results[-1].summary
-        assert results[-1].stage == "cluster" and summary["tasks"] == 6 + len(cells)
+        assert results[-1].stage == "cluster" and summary["tasks"] == 9 + len(cells)
+        assert summary["ingest_parts"] == 3
         assert summary["localize_cells"] == len(cells)
         assert summary["register_tiles"] == 2
         assert not any(r.skipped for r in results)
@@ -296,7 +302,7 @@ def test_the_slurm_example_gives_the_single_process_files(
     assert_same(out, flight["snapshot"])
     doc = json.loads((out / "cluster.json").read_text(encoding="utf-8"))
     kinds = {t["kind"] for t in doc["tasks"]}
-    assert doc["workers"] >= 1 and kinds == {"sfm", "register", "detect", "localize"}
+    assert doc["workers"] >= 1 and kinds == {"ingest", "sfm", "register", "detect", "localize"}
 
 
 @pytest.mark.slow
@@ -311,7 +317,7 @@ def test_cli_run_on_a_local_cluster(tmp_path: Path) -> None:
     assert "cluster:" in result.output and "dashboard:" in result.output
     doc = json.loads((out / "cluster.json").read_text(encoding="utf-8"))
     assert doc["workers"] == 1
-    assert sorted(t["kind"] for t in doc["tasks"]) == ["detect", "register", "sfm"]
+    assert sorted(t["kind"] for t in doc["tasks"]) == ["detect", "ingest", "register", "sfm"]
     detections = json.loads((out / "detections.json").read_text(encoding="utf-8"))
     assert [e["image"] for e in detections["images"]] == [f"IMG_{i:04d}.jpg" for i in range(3)]
     assert (out / "report.json").is_file() and (out / "map.html").is_file()
@@ -412,3 +418,11 @@ def test_project_plan_bounds() -> None:
     # 1000 cells of 10 s on 64 workers: 16 rounds.
     assert cells["cells_parallel_s"] == pytest.approx(160.0, abs=0.1)
     assert cells["critical_path_s"] == pytest.approx(cells["parallel_s"] + 160.0 + 5000, abs=0.3)
+    # Ingest's parts: the first phase, 391 parts of 256 photos on 64 workers (7 rounds).
+    costs.ingest_s_per_photo = 0.01
+    read = project_plan(100_000, 64, costs)
+    assert read["tasks"]["ingest_parts"] == 391
+    assert read["ingest_parallel_s"] == pytest.approx(7 * 1000 / 391, abs=0.1)
+    assert read["critical_path_s"] == pytest.approx(
+        cells["critical_path_s"] + read["ingest_parallel_s"], abs=0.2
+    )

@@ -657,6 +657,8 @@ class ClusterSettings:
 
     #: Photos per detect task (whole inference batches: a task may take a few more).
     detect_task_photos: int = 64
+    #: Photos per ingest task (each photo read once: its SHA-256 and EXIF).
+    ingest_task_photos: int = 256
     #: Memory limit of each worker of ``--cluster local[:N]`` (Dask's memory_limit: "4GiB",
     #: "auto" = the machine's memory / N). Dask pauses a worker at 80 % and restarts it at 95 %.
     worker_memory: str = "4GiB"
@@ -669,6 +671,7 @@ class ClusterSettings:
 
     def __post_init__(self) -> None:
         _check(self.detect_task_photos >= 1, "cluster.detect_task_photos must be >= 1")
+        _check(self.ingest_task_photos >= 1, "cluster.ingest_task_photos must be >= 1")
         _check(self.worker_threads >= 1, "cluster.worker_threads must be >= 1")
         _check(self.retries >= 0, "cluster.retries must be >= 0")
 

@@ -69,7 +69,7 @@ import stat
 import unicodedata
 import warnings
 from collections import Counter
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import asdict, dataclass, fields
 from datetime import UTC, datetime, timedelta
 from pathlib import Path, PurePosixPath
@@ -1020,24 +1020,43 @@ def _check_listed(entries: list[FolderEntry], images_dir: Path, settings: Ingest
         )
 
 
+#: One photo as read: its record and its GPS tags (placed later, with the whole flight).
+PhotoReading = tuple[PhotoRecord, _Gps]
+#: How the photos are read: ``read_photos(photos, settings)`` wherever (here, with progress,
+#: or in batches on Dask workers); ``photos`` are ``(path, name)`` pairs, in order.
+PhotoReader = Callable[[list[tuple[str, str]], IngestSettings], list[PhotoReading]]
+
+
+def read_photos(photos: Sequence[tuple[str, str]], settings: IngestSettings) -> list[PhotoReading]:
+    """Read ``(path, name)`` photos: the per-photo part of ingest, a pure function of the
+    files (a cluster runs it per batch)."""
+    return [_read_photo(Path(path), rel, settings) for path, rel in photos]
+
+
+def _read_here(photos: list[tuple[str, str]], settings: IngestSettings) -> list[PhotoReading]:
+    """The default :data:`PhotoReader`: one photo after the other, with progress."""
+    return [
+        _read_photo(Path(path), rel, settings)
+        for path, rel in track(photos, desc="ingest", total=len(photos))
+    ]
+
+
 def _read_entries(
-    entries: list[FolderEntry], settings: IngestSettings
+    entries: list[FolderEntry], settings: IngestSettings, reader: PhotoReader | None = None
 ) -> list[tuple[PhotoRecord, _Gps]]:
-    """Read every photo (with progress); the other entries become records as listed."""
-    photos = [e for e in entries if e.kind == _KIND_PHOTO]
+    """Read every photo (through ``reader``); the other entries become records as listed."""
+    photos = [(str(e.path), e.rel) for e in entries if e.kind == _KIND_PHOTO]
+    read = iter((reader or _read_here)(photos, settings))
     readings: list[tuple[PhotoRecord, _Gps]] = []
-    progress = iter(track(photos, desc="ingest", total=len(photos)))
     for entry in entries:
         if entry.kind == _KIND_PHOTO:
-            readings.append(_read_photo(entry.path, entry.rel, settings))
-            next(progress, None)
+            readings.append(next(read))
         else:
             # Listed, never opened: not a photo, or not something that can be read safely.
             record = PhotoRecord(image=entry.rel, status=entry.kind, reason=entry.reason)
             if entry.st is not None and stat.S_ISREG(entry.st.st_mode):
                 record.file_size = entry.st.st_size
             readings.append((record, _Gps()))
-    next(progress, None)
     return readings
 
 
@@ -1131,8 +1150,12 @@ def ingest(
     settings: IngestSettings,
     ladi_metadata: Path | None = None,
     require_gps: bool = True,
+    reader: PhotoReader | None = None,
 ) -> dict[str, Any]:
     """Scan ``images_dir`` and write ``images.geojson``; returns counts per status.
+
+    ``reader`` reads the photos elsewhere (the Dask driver of :mod:`damagemap.cluster`: in
+    batches on the workers); the same records either way.
 
     Raises :class:`InputError` when the folder has no photo files (nothing written), or when
     it has photos but none is usable (``images.geojson`` is written first, listing why).
@@ -1145,7 +1168,7 @@ def ingest(
     entries = scan_folder(images_dir, settings.extensions, settings.recursive, exclude=work.root)
     _check_listed(entries, images_dir, settings)
     ladi = read_ladi_metadata(Path(ladi_metadata)) if ladi_metadata is not None else {}
-    readings = _read_entries(entries, settings)
+    readings = _read_entries(entries, settings, reader)
     records = _place_records(readings, settings, ladi)
     _flag_name_conflicts(records)
     _note_spaces(records)

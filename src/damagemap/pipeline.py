@@ -25,6 +25,7 @@ from damagemap.threads import available_cores, map_in_threads
 from damagemap.workdir import WorkDir, check_output_folder
 
 if TYPE_CHECKING:
+    from damagemap.ingest import PhotoReader
     from damagemap.localize.cells import CellMapper
 
 #: Set in the threads of :func:`_run_side_by_side`: the stages there skip their own sweep
@@ -152,7 +153,9 @@ def stage_ingest(
     ladi_metadata: Path | None = None,
     force: bool = False,
     require_gps: bool = True,
+    reader: PhotoReader | None = None,
 ) -> StageResult:
+    """``reader`` reads the photos elsewhere (the Dask driver): same key, same outputs."""
     from damagemap import ingest
 
     images_dir = Path(images_dir).resolve()
@@ -189,7 +192,12 @@ def stage_ingest(
         "ingest",
         own,
         lambda: ingest.ingest(
-            images_dir, work, settings.ingest, ladi_metadata=ladi_metadata, require_gps=require_gps
+            images_dir,
+            work,
+            settings.ingest,
+            ladi_metadata=ladi_metadata,
+            require_gps=require_gps,
+            reader=reader,
         ),
         force,
     )

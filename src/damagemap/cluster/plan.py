@@ -38,7 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from damagemap.config import DetectSettings, GeoreferenceSettings, Settings
+from damagemap.config import DetectSettings, GeoreferenceSettings, IngestSettings, Settings
 from damagemap.georeference.stage import UnitPlan
 from damagemap.workdir import SFM_MANIFEST, WorkDir
 
@@ -185,6 +185,21 @@ def detect_task(
         "model_loaded": loaded,
         **stats,
     }
+
+
+# -- ingest ----------------------------------------------------------------------------------
+
+
+def ingest_task(photos: list[tuple[str, str]], settings: IngestSettings) -> dict[str, Any]:
+    """One batch of ingest's photos read on a worker (SHA-256, EXIF, header): the records go
+    back to the driver, which places them with the whole flight and writes
+    ``images.geojson``."""
+    from damagemap.ingest import read_photos
+
+    _worker_console()
+    with measured() as stats:
+        readings = read_photos(photos, settings)
+    return {"kind": "ingest", "photos": len(photos), "readings": readings, **stats}
 
 
 # -- localize cells ----------------------------------------------------------------------------
@@ -355,6 +370,8 @@ class UnitCosts:
     #: cells per photo (a cell's cost depends on the photos over it, not on the flight).
     localize_s_per_photo: float = 0.0
     cells_per_photo: float = 0.0
+    #: Ingest task (read a photo: SHA-256, EXIF, header) CPU seconds per photo.
+    ingest_s_per_photo: float = 0.0
 
 
 def project_plan(
@@ -366,16 +383,17 @@ def project_plan(
     detect_task_photos: int = 64,
     register_on_workers: bool = True,
     cells_on_workers: bool = True,
+    ingest_task_photos: int = 256,
 ) -> dict[str, Any]:
     """A projected plan (not a measurement) for ``photos`` on ``workers`` one-thread workers:
     tasks, data moved per task, and the critical path, from measured per-unit costs.
 
-    Tiles: ``ceil(photos / tile_size)`` cores of equal size, each + ``tile_overlap`` members.
-    Workers take the longest tasks first (each tile's SfM, its registration right after it,
-    then detect parts); the makespan is at least the longest task and the total work over
-    the workers. Localize's cells are a second parallel phase; the driver's serial part
-    follows. ``register_on_workers`` / ``cells_on_workers`` False: those run one after the
-    other in the driver (the layouts before)."""
+    Ingest's parts come first (the flight's plan needs the photos). Tiles: ``ceil(photos /
+    tile_size)`` cores of equal size, each + ``tile_overlap`` members; workers take the
+    longest tasks first (each tile's SfM, its registration right after it, then detect
+    parts); the makespan is at least the longest task and the total work over the workers.
+    Localize's cells are a further parallel phase, the driver's serial part follows.
+    ``register_on_workers`` / ``cells_on_workers`` False: run by the driver (layouts before)."""
     tiles = math.ceil(photos / tile_size)
     tile_photos = round(photos / tiles * (1 + tile_overlap))
     parts = math.ceil(photos / detect_task_photos)
@@ -392,10 +410,14 @@ def project_plan(
         loads[k] += t
     parallel_s = max(loads)
     register_s = tiles * register_task_s
-    cell_tasks, cells_driver_s, cells = _cells_phase(photos, workers, costs, cells_on_workers)
-    driver_s = photos * costs.driver_s_per_photo + cells_driver_s
+    ingest_parts = math.ceil(photos / ingest_task_photos) if costs.ingest_s_per_photo else 0
+    ingest = _rounds(ingest_parts, photos * costs.ingest_s_per_photo, workers, True)
+    cell_count = math.ceil(photos * costs.cells_per_photo) if costs.localize_s_per_photo else 0
+    cells = _rounds(cell_count, photos * costs.localize_s_per_photo, workers, cells_on_workers)
+    driver_s = photos * costs.driver_s_per_photo + cells["driver_s"]
     driver_s += 0.0 if register_on_workers else register_s
     registers = tiles if register_on_workers else 0
+    critical_s = ingest["parallel_s"] + parallel_s + cells["parallel_s"] + driver_s
     return {
         "projection": True,
         "photos": photos,
@@ -403,52 +425,55 @@ def project_plan(
         "register_on_workers": register_on_workers,
         "cells_on_workers": cells_on_workers,
         "tasks": {
+            "ingest_parts": ingest_parts,
             "sfm_tiles": tiles,
             "register_tiles": registers,
             "detect_parts": parts,
-            "localize_cells": cell_tasks,
-            "total": tiles + registers + parts + cell_tasks,
+            "localize_cells": cells["tasks"],
+            "total": ingest_parts + tiles + registers + parts + cells["tasks"],
         },
-        **cells,
+        "ingest_part": {
+            "photos": round(photos / ingest_parts, 1) if ingest_parts else 0,
+            "seconds": ingest["task_s"],
+            "read_bytes": round(photos / max(1, ingest_parts) * costs.photo_bytes),
+        },
+        "ingest_parallel_s": ingest["parallel_s"],
+        "localize_cell": {"seconds": cells["task_s"]},
+        "localize_cells_total_s": cells["total_s"],
+        "cells_parallel_s": cells["parallel_s"],
         "register_tile": {"photos": tile_photos, "seconds": round(register_task_s, 1)},
         "register_total_s": round(register_s, 1),
-        "sfm_tile": {
-            "photos": tile_photos,
-            "seconds": round(sfm_task_s, 1),
-            "wire_bytes": round(tile_photos * costs.task_bytes_per_photo),
-            "read_bytes": round(tile_photos * costs.photo_bytes),
-            "written_bytes": round(tile_photos * costs.sfm_out_bytes_per_photo),
-            "peak_mib": round(costs.sfm_mib_base + tile_photos * costs.sfm_mib_per_photo),
-        },
-        "detect_part": {
-            "photos": round(part_photos, 1),
-            "seconds": round(detect_task_s, 1),
-            "wire_bytes": round(part_photos * costs.task_bytes_per_photo),
-            "read_bytes": round(part_photos * costs.photo_bytes),
-            "written_bytes": round(part_photos * costs.detect_out_bytes_per_photo),
-        },
+        "sfm_tile": _unit(tile_photos, sfm_task_s, costs, costs.sfm_out_bytes_per_photo)
+        | {"peak_mib": round(costs.sfm_mib_base + tile_photos * costs.sfm_mib_per_photo)},
+        "detect_part": _unit(part_photos, detect_task_s, costs, costs.detect_out_bytes_per_photo),
         "work_s": round(work_s, 1),
         "lower_bound_s": round(max(work_s / workers, tile_s), 1),
         "parallel_s": round(parallel_s, 1),
         "driver_s": round(driver_s, 1),
-        "critical_path_s": round(parallel_s + cells["cells_parallel_s"] + driver_s, 1),
+        "critical_path_s": round(critical_s, 1),
         "utilisation": round(work_s / (workers * parallel_s), 3) if parallel_s else None,
     }
 
 
-def _cells_phase(
-    photos: int, workers: int, costs: UnitCosts, on_workers: bool
-) -> tuple[int, float, dict[str, Any]]:
-    """Localize's partition cells in the projection: as many per photo as measured, of equal
-    cost, dealt to the workers in rounds (``on_workers``) or run by the driver. Returns the
-    cell tasks, the driver's seconds for them and the plan's cell fields."""
-    cells = math.ceil(photos * costs.cells_per_photo) if costs.localize_s_per_photo else 0
-    total_s = photos * costs.localize_s_per_photo
-    cell_s = total_s / cells if cells else 0.0
-    parallel_s = math.ceil(cells / workers) * cell_s if on_workers else 0.0
-    fields = {
-        "localize_cell": {"seconds": round(cell_s, 1)},
-        "localize_cells_total_s": round(total_s, 1),
-        "cells_parallel_s": round(parallel_s, 1),
+def _unit(photos: float, seconds: float, costs: UnitCosts, out_per_photo: float) -> dict[str, Any]:
+    """A projected task's size: photos, seconds, bytes on the wire, read and written."""
+    return {
+        "photos": round(photos, 1),
+        "seconds": round(seconds, 1),
+        "wire_bytes": round(photos * costs.task_bytes_per_photo),
+        "read_bytes": round(photos * costs.photo_bytes),
+        "written_bytes": round(photos * out_per_photo),
     }
-    return (cells, 0.0, fields) if on_workers else (0, total_s, fields)
+
+
+def _rounds(tasks: int, total_s: float, workers: int, on_workers: bool) -> dict[str, Any]:
+    """A phase of ``tasks`` equal tasks: dealt to the workers in rounds (``on_workers``), or
+    run one after the other by the driver (``driver_s``; no task)."""
+    task_s = total_s / tasks if tasks else 0.0
+    return {
+        "tasks": tasks if on_workers else 0,
+        "task_s": round(task_s, 1),
+        "total_s": round(total_s, 1),
+        "parallel_s": round(math.ceil(tasks / workers) * task_s, 1) if on_workers else 0.0,
+        "driver_s": 0.0 if on_workers else total_s,
+    }

@@ -4,7 +4,9 @@ The driver (the process that runs ``damagemap run``) holds ``OUT/.lock`` as a si
 does and runs the stages with the same keys (:mod:`damagemap.pipeline`); only the heavy units
 go to the workers:
 
-1. ingest (driver; one pass over the folder, it writes one ``images.geojson``);
+1. ingest: the driver lists the folder, the workers read the photos in batches
+   (``cluster.ingest_task_photos``: SHA-256, EXIF, header), and the driver places them with
+   the whole flight (duplicates, name conflicts, GPS defaults) and writes ``images.geojson``;
 2. the SfM of every GPS tile not yet cached, each followed by the tile's georegistration
    (a task that depends on it in Dask), and the detect parts, all submitted at once with
    Dask priorities (the tiles' SfM first, the largest first, each registration as soon as
@@ -20,7 +22,8 @@ go to the workers:
 Resume: finished stages are skipped by their keys, finished tiles by their registration and
 SfM cache keys; a killed worker's tasks are rescheduled by Dask (each unit writes atomically, so a half-written
 unit leaves only a temporary, swept by the next stage). Workers must see ``OUT`` and the photo
-folder at the same paths (a shared filesystem): checked before any task is submitted.
+folder at the same paths (a shared filesystem): checked before any task is submitted (OUT
+by the lock file the driver holds in it).
 """
 
 from __future__ import annotations
@@ -34,7 +37,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from damagemap.config import ClusterSettings, Settings
+from damagemap.config import ClusterSettings, IngestSettings, Settings
 from damagemap.errors import ConfigError, InputError
 from damagemap.progress import is_quiet, log
 from damagemap.threads import available_cores
@@ -43,6 +46,7 @@ from damagemap.workdir import WorkDir, check_output_folder
 if TYPE_CHECKING:
     from dask.distributed import Client, Future
 
+    from damagemap.ingest import PhotoReader, PhotoReading
     from damagemap.localize.cells import CellInput
     from damagemap.localize.votes import Region
     from damagemap.pipeline import RunInputs, StageResult
@@ -109,12 +113,14 @@ def connect(
 
 
 def _worker_view(root: str, images_dir: str) -> dict[str, Any]:
-    """What a worker sees of the run (runs on each worker)."""
+    """What a worker sees of the run (runs on each worker): OUT by the lock file the driver
+    holds in it (an empty folder at the same path is not the shared one)."""
     import damagemap
+    from damagemap.workdir import LOCK_NAME
 
     out = Path(root)
     return {
-        "out": (out / "images.geojson").is_file(),
+        "out": (out / LOCK_NAME).is_file(),
         "writable": os.access(out, os.W_OK),
         "photos": Path(images_dir).is_dir(),
         "version": damagemap.__version__,
@@ -130,7 +136,8 @@ def check_workers(client: Client, work: WorkDir, images_dir: Path) -> int:
     for address, v in sorted(views.items()):
         if not (v["out"] and v["writable"] and v["photos"]):
             raise InputError(
-                f"Dask worker {address} does not see {work.root} (writable, with images.geojson)"
+                f"Dask worker {address} does not see {work.root} (writable, with the driver's "
+                "lock file)"
                 f" and {images_dir}: a cluster run needs OUT and the photos on a filesystem "
                 "shared at the same paths by the driver and every worker (docs/cluster.md)"
             )
@@ -253,6 +260,22 @@ def run_on_cluster(
         return _run(work, client, run, settings)
 
 
+def _ingest_reader(tasks: _Tasks, batch: int) -> PhotoReader:
+    """Ingest's :data:`~damagemap.ingest.PhotoReader` on the workers: batches of ``batch``
+    photos in folder order, their readings back in that order."""
+    from damagemap.cluster.plan import ingest_task
+
+    def read(photos: list[tuple[str, str]], settings: IngestSettings) -> list[PhotoReading]:
+        futures = [
+            tasks.submit(f"ingest photos {k}-{k + len(part) - 1}", ingest_task, part, settings,
+                         priority=PRIORITY_REGISTER)
+            for k, part in ((k, photos[k : k + batch]) for k in range(0, len(photos), batch))
+        ]  # fmt: skip
+        return [r for result in tasks.results_of(futures) for r in result["readings"]]
+
+    return read
+
+
 #: Dask priorities (higher runs first). Without them, tasks submitted within the scheduler's
 #: FIFO window (100 ms) tie and run in no set order: a long SfM tile could start last, after
 #: the short detect parts, and leave the other workers idle at the end (measured: 28 s of
@@ -367,10 +390,13 @@ def _run(work: WorkDir, client: Client, run: RunInputs, settings: Settings) -> l
     start = time.perf_counter()
     images_dir, force = run.images_dir, run.force
     pipeline.check_reference_early(run.reference, run.boundary)  # as run_all: before the work
-    ingest = pipeline.stage_ingest(work, images_dir, settings, run.ladi_metadata, "ingest" in force)
     workers = check_workers(client, work, images_dir)
     log.info("cluster: %d workers, dashboard %s", workers, dashboard_note(client))
     tasks = _Tasks(client, settings.cluster.retries)
+    ingest = pipeline.stage_ingest(
+        work, images_dir, settings, run.ladi_metadata, "ingest" in force,
+        reader=_ingest_reader(tasks, settings.cluster.ingest_task_photos),
+    )  # fmt: skip
     submission = _Submission(work, images_dir, settings, tasks)
     detect = pipeline.stage_detect(
         work,
@@ -401,7 +427,7 @@ def _record(
 ) -> dict[str, Any]:
     """Write ``OUT/cluster.json`` (every task: where, cost, peak memory); return a summary."""
     rows = [
-        {k: v for k, v in r.items() if k not in ("document", "timings", "regions")}
+        {k: v for k, v in r.items() if k not in ("document", "timings", "regions", "readings")}
         for r in tasks.results.values()
     ]
     peaks = [r["peak_rss_mib"] for r in rows if r.get("peak_rss_mib") is not None]
@@ -424,6 +450,7 @@ def _record(
         "register_tiles": sum(r["kind"] == "register" for r in rows),
         "detect_parts": sum(r["kind"] == "detect" for r in rows),
         "localize_cells": sum(r["kind"] == "localize" for r in rows),
+        "ingest_parts": sum(r["kind"] == "ingest" for r in rows),
         "task_peak_rss_mib_max": max(peaks) if peaks else None,
         "task_wall_s_max": max((r["wall_s"] for r in rows), default=None),
         "dashboard": doc["dashboard"],
