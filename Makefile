@@ -32,8 +32,8 @@ test: install-dev
 	$(BIN)/python -m pytest -q -n auto --dist loadfile
 
 lint: install-dev
-	$(BIN)/ruff check src tests benchmarks
-	$(BIN)/ruff format --check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks docs/examples
+	$(BIN)/ruff format --check src tests benchmarks docs/examples
 
 typecheck: install-dev
 	$(BIN)/mypy
