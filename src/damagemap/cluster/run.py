@@ -161,8 +161,9 @@ class _Tasks:
         self.labels: dict[Any, str] = {}
         self.results: dict[Any, dict[str, Any]] = {}
         self.errors: dict[Any, BaseException] = {}
-        #: Per phase ("tasks": detect parts, SfM tiles and registrations; "cells": localize's
-        #: cells), the perf_counter of its first submission and of its last result.
+        #: Per phase ("tasks": ingest parts, detect parts, SfM tiles and registrations;
+        #: "cells": localize's cells), the perf_counter of its first submission and of its
+        #: last result.
         self.spans: dict[str, list[float]] = {}
         self.phase_of: dict[Any, str] = {}
 
