@@ -69,7 +69,7 @@ import stat
 import unicodedata
 import warnings
 from collections import Counter
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, fields
 from datetime import UTC, datetime, timedelta
 from pathlib import Path, PurePosixPath
@@ -1027,7 +1027,7 @@ PhotoReading = tuple[PhotoRecord, _Gps]
 PhotoReader = Callable[[list[tuple[str, str]], IngestSettings], list[PhotoReading]]
 
 
-def read_photos(photos: Sequence[tuple[str, str]], settings: IngestSettings) -> list[PhotoReading]:
+def read_photos(photos: Iterable[tuple[str, str]], settings: IngestSettings) -> list[PhotoReading]:
     """Read ``(path, name)`` photos: the per-photo part of ingest, a pure function of the
     files (a cluster runs it per batch)."""
     return [_read_photo(Path(path), rel, settings) for path, rel in photos]
@@ -1035,10 +1035,7 @@ def read_photos(photos: Sequence[tuple[str, str]], settings: IngestSettings) -> 
 
 def _read_here(photos: list[tuple[str, str]], settings: IngestSettings) -> list[PhotoReading]:
     """The default :data:`PhotoReader`: one photo after the other, with progress."""
-    return [
-        _read_photo(Path(path), rel, settings)
-        for path, rel in track(photos, desc="ingest", total=len(photos))
-    ]
+    return read_photos(track(photos, desc="ingest", total=len(photos)), settings)
 
 
 def _read_entries(

@@ -208,6 +208,12 @@ class _Tasks:
                 self._report(label, result)
             self.spans[self.phase_of[future.key]][1] = time.perf_counter()
 
+    def take(self, futures: list[Future], key: str) -> list[Any]:
+        """The ``key`` payload of each of ``futures`` (waits; raises the first task error),
+        removed from the kept results: the driver holds a payload (regions, photo readings,
+        detect documents) once, and ``cluster.json`` records the rest of the row."""
+        return [row.pop(key) for row in self.results_of(futures)]
+
     def results_of(self, futures: list[Future]) -> list[dict[str, Any]]:
         """The results of ``futures`` in their order (waits); raises the first task error."""
         self.wait(futures)
@@ -244,9 +250,8 @@ def for_workers(settings: Settings) -> Settings:
     return settings
 
 
-def _merge_parts(parts: list[dict[str, Any]]) -> dict[str, Any]:
+def _merge_parts(docs: list[dict[str, Any]]) -> dict[str, Any]:
     """The parts' detect documents as one ``detections.json`` (photos in run order)."""
-    docs = [p["document"] for p in parts]
     return {**docs[0], "images": [e for d in docs for e in d["images"]]}
 
 
@@ -272,7 +277,7 @@ def _ingest_reader(tasks: _Tasks, batch: int) -> PhotoReader:
                          priority=PRIORITY_REGISTER)
             for k, part in ((k, photos[k : k + batch]) for k in range(0, len(photos), batch))
         ]  # fmt: skip
-        return [r for result in tasks.results_of(futures) for r in result["readings"]]
+        return [r for readings in tasks.take(futures, "readings") for r in readings]
 
     return read
 
@@ -360,7 +365,7 @@ class _Submission:
                               localize_cell_task, c, priority=len(c.sources), phase="cells")
             for c in cells
         ]  # fmt: skip
-        return [r["regions"] for r in self.tasks.results_of(futures)]
+        return self.tasks.take(futures, "regions")
 
     def detect(self) -> dict[str, Any]:
         """The detect stage on the workers: the tiles first, then the detect parts; waits
@@ -380,8 +385,8 @@ class _Submission:
 
             return detect(work, self.images_dir, self.settings.detect)
         tasks.wait(parts + self.tiles)  # all of them: progress counts every task
-        done = tasks.results_of(parts)
-        summary = write_detections(work, _merge_parts(done), self.settings.detect)
+        docs = tasks.take(parts, "document")
+        summary = write_detections(work, _merge_parts(docs), self.settings.detect)
         return summary
 
 
@@ -427,10 +432,7 @@ def _record(
     work: WorkDir, tasks: _Tasks, workers: int, client: Client, seconds: float
 ) -> dict[str, Any]:
     """Write ``OUT/cluster.json`` (every task: where, cost, peak memory); return a summary."""
-    rows = [
-        {k: v for k, v in r.items() if k not in ("document", "timings", "regions", "readings")}
-        for r in tasks.results.values()
-    ]
+    rows = [{k: v for k, v in r.items() if k != "timings"} for r in tasks.results.values()]
     peaks = [r["peak_rss_mib"] for r in rows if r.get("peak_rss_mib") is not None]
     # Each phase from its first submission to its last result; the rest is the driver's.
     phase, cells = tasks.seconds("tasks"), tasks.seconds("cells")

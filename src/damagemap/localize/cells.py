@@ -125,9 +125,8 @@ def plan_cells(
             )
             grown = (core[0] - margin, core[1] - margin, core[2] + margin, core[3] + margin)
             window = box(*grown)
-            hit = np.sort(source_tree.query(box(*core), predicate="intersects"))
-            if len(hit) == 0:
-                continue
+            if len(source_tree.query(box(*core), predicate="intersects")) == 0:
+                continue  # no damage in the cell itself
             near = np.sort(source_tree.query(window, predicate="intersects"))
             ctx_near = (
                 np.sort(ctx_tree.query(window, predicate="intersects"))
