@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -287,6 +288,16 @@ def test_crf_refinement_snaps_to_the_image_edge() -> None:
     assert ((refined >= 0) != truth).sum() < 0.5 * ((score >= 0) != truth).sum()
     # Far from the boundary, confident pixels keep their side.
     assert (refined[:, :40] >= 0).all() and (refined[:, 160:] < 0).all()
+
+
+def test_crf_without_its_extra_is_one_clear_error(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A runtime-only install has no pydensecrf2 (the optional ``crf`` extra): asking for the
+    CRF refinement names the extra to install instead of failing with an ImportError."""
+    monkeypatch.setitem(sys.modules, "pydensecrf", None)  # import fails as when absent
+    monkeypatch.setitem(sys.modules, "pydensecrf.densecrf", None)
+    rgb, score, _ = _edge_scene(85.0)
+    with pytest.raises(ConfigError, match=r"pip install 'damagemap\[crf\]'"):
+        camlib.crf_refine(score, rgb)
 
 
 @pytest.mark.parametrize(
