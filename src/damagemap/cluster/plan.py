@@ -38,7 +38,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from damagemap.config import DetectSettings, GeoreferenceSettings, IngestSettings, Settings
+from damagemap.config import (
+    ClusterSettings,
+    DetectSettings,
+    GeoreferenceSettings,
+    IngestSettings,
+    Settings,
+)
 from damagemap.georeference.stage import UnitPlan
 from damagemap.workdir import SFM_MANIFEST, WorkDir
 
@@ -378,12 +384,12 @@ def project_plan(
     photos: int,
     workers: int,
     costs: UnitCosts,
-    tile_size: int = 180,
-    tile_overlap: float = 0.25,
-    detect_task_photos: int = 64,
+    tile_size: int = GeoreferenceSettings.tile_size,
+    tile_overlap: float = GeoreferenceSettings.tile_overlap,
+    detect_task_photos: int = ClusterSettings.detect_task_photos,
     register_on_workers: bool = True,
     cells_on_workers: bool = True,
-    ingest_task_photos: int = 256,
+    ingest_task_photos: int = ClusterSettings.ingest_task_photos,
 ) -> dict[str, Any]:
     """A projected plan (not a measurement) for ``photos`` on ``workers`` one-thread workers:
     tasks, data moved per task, and the critical path, from measured per-unit costs.
