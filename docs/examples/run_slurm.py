@@ -78,7 +78,12 @@ def parse(argv: list[str]) -> tuple[argparse.Namespace, list[str]]:
 def main(argv: list[str] | None = None) -> int:
     args, extra = parse(sys.argv[1:] if argv is None else argv)
     from dask.distributed import Client
-    from dask_jobqueue import SLURMCluster
+
+    try:
+        from dask_jobqueue import SLURMCluster
+    except ImportError:
+        print("run_slurm.py: needs dask-jobqueue: pip install 'damagemap[slurm]'", file=sys.stderr)
+        return 2
 
     prologue = [f"source {shlex.quote(args.venv)}/bin/activate"] if args.venv else []
     with SLURMCluster(
